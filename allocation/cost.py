@@ -1,0 +1,159 @@
+"""Cost matrices from a travel-time oracle (thesis Eq. 3.9, the pre-estimated matrix).
+
+The library never sees a map: it is handed an oracle that answers travel times between
+points in bulk, and asks it once per problem.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Protocol
+
+import numpy as np
+
+from allocation.errors import InfeasibleTask, InvalidInput
+from allocation.problem import Robot, Task
+
+__all__ = ["CostMatrix", "EuclideanOracle", "Problem", "TravelTimeOracle"]
+
+
+class TravelTimeOracle(Protocol):
+    """Anything that answers travel times in seconds between two lists of points."""
+
+    def times(self, sources: Sequence[Sequence[float]],
+              targets: Sequence[Sequence[float]]) -> np.ndarray:
+        """Shape ``(len(sources), len(targets))``; ``inf`` where unreachable."""
+        ...
+
+
+class EuclideanOracle:
+    """Straight-line travel at ``speed`` m/s: for tests and maps without obstacles."""
+
+    def __init__(self, speed: float = 1.0) -> None:
+        if not (speed > 0 and math.isfinite(speed)):
+            raise InvalidInput("speed: must be a positive finite number")
+        self.speed = float(speed)
+
+    def times(self, sources: Sequence[Sequence[float]],
+              targets: Sequence[Sequence[float]]) -> np.ndarray:
+        """Euclidean distance divided by the speed."""
+        s = np.asarray(sources, dtype=float).reshape(-1, 2)
+        t = np.asarray(targets, dtype=float).reshape(-1, 2)
+        return np.hypot(s[:, None, 0] - t[None, :, 0], s[:, None, 1] - t[None, :, 1]) / self.speed
+
+
+@dataclass(frozen=True, eq=False)
+class CostMatrix:
+    """Travel times between a problem's places, in seconds (Eq. 3.9).
+
+    ``carry[j]``: pickup j to dropoff j (t_jj). ``trans[i, j]``: dropoff i to pickup j
+    (t_ij). ``start[r, j]``: robot r's position to pickup j. ``from_node`` stacks
+    ``trans`` over ``start`` and adds a zero column, shape ``(m + n, m + 1)``: row u is
+    where node u ends (task u's dropoff, or robot u - m's position), column m is "nowhere".
+    """
+
+    carry: np.ndarray
+    trans: np.ndarray
+    start: np.ndarray
+    from_node: np.ndarray
+
+    @cached_property
+    def from_node_rows(self) -> list[list[float]]:
+        """``from_node`` as nested lists, for the scalar loops of plan evaluation."""
+        return self.from_node.tolist()
+
+    @classmethod
+    def build(cls, robots: Sequence[Robot], tasks: Sequence[Task],
+              oracle: TravelTimeOracle) -> CostMatrix:
+        """Ask ``oracle`` for every time a plan over these robots and tasks can need."""
+        m, n = len(tasks), len(robots)
+        pick = [t.pickup for t in tasks]
+        drop = [t.dropoff for t in tasks]
+        if m:
+            carry = np.array([oracle.times([t.pickup], [t.dropoff])[0, 0] for t in tasks])
+            trans = np.asarray(oracle.times(drop, pick), dtype=float).reshape(m, m)
+            start = np.asarray(oracle.times([r.position for r in robots], pick),
+                               dtype=float).reshape(n, m)
+        else:
+            carry, trans, start = np.zeros(0), np.zeros((0, 0)), np.zeros((n, 0))
+        return cls.from_arrays(carry, trans, start, [t.id for t in tasks])
+
+    @classmethod
+    def from_arrays(cls, carry: np.ndarray, trans: np.ndarray, start: np.ndarray,
+                    task_ids: Sequence[str] | None = None) -> CostMatrix:
+        """Wrap given arrays; checks shapes and that every dropoff can be reached."""
+        carry = np.asarray(carry, dtype=float)
+        trans = np.asarray(trans, dtype=float)
+        start = np.asarray(start, dtype=float)
+        m = carry.shape[0]
+        if trans.shape != (m, m) or start.ndim != 2 or start.shape[1] != m:
+            raise InvalidInput("cost matrix: shapes of carry, trans and start disagree")
+        ids = list(task_ids) if task_ids is not None else [str(j) for j in range(m)]
+        for j in range(m):
+            if not math.isfinite(carry[j]) or carry[j] < 0:
+                raise InfeasibleTask(ids[j], "its dropoff cannot be reached from its pickup")
+        fn = np.zeros((m + start.shape[0], m + 1))
+        fn[:m, :m] = trans
+        fn[m:, :m] = start
+        for a in (carry, trans, start, fn):
+            a.setflags(write=False)
+        return cls(carry, trans, start, fn)
+
+
+@dataclass(frozen=True, eq=False)
+class Problem:
+    """Robots, tasks and the cost matrix between them: the input of every allocator."""
+
+    robots: tuple[Robot, ...]
+    tasks: tuple[Task, ...]
+    costs: CostMatrix
+
+    @classmethod
+    def build(cls, robots: Sequence[Robot], tasks: Sequence[Task],
+              oracle: TravelTimeOracle) -> Problem:
+        """Validate ids and team sizes, then build the cost matrix from ``oracle``."""
+        robots, tasks = tuple(robots), tuple(tasks)
+        cls._validate(robots, tasks)
+        return cls(robots, tasks, CostMatrix.build(robots, tasks, oracle))
+
+    @classmethod
+    def from_costs(cls, robots: Sequence[Robot], tasks: Sequence[Task],
+                   costs: CostMatrix) -> Problem:
+        """A problem over a cost matrix computed elsewhere."""
+        robots, tasks = tuple(robots), tuple(tasks)
+        cls._validate(robots, tasks)
+        if costs.start.shape != (len(robots), len(tasks)):
+            raise InvalidInput("costs: shape does not match the robots and tasks")
+        return cls(robots, tasks, costs)
+
+    @staticmethod
+    def _validate(robots: tuple[Robot, ...], tasks: tuple[Task, ...]) -> None:
+        if len({r.id for r in robots}) != len(robots):
+            raise InvalidInput("robots: ids must be unique")
+        if len({t.id for t in tasks}) != len(tasks):
+            raise InvalidInput("tasks: ids must be unique")
+        for t in tasks:
+            if t.robots_required > len(robots):
+                raise InfeasibleTask(
+                    t.id, f"needs {t.robots_required} robots but the fleet has {len(robots)}")
+        for r in robots:
+            if not math.isfinite(r.available_at):
+                raise InvalidInput(f"robot {r.id}.available_at: must be finite")
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Completion-objective weight of every task, shape ``(m,)``."""
+        return np.array([t.weight for t in self.tasks])
+
+    @property
+    def required(self) -> np.ndarray:
+        """L_j of every task, shape ``(m,)``."""
+        return np.array([t.robots_required for t in self.tasks], dtype=np.int64)
+
+    @property
+    def available(self) -> np.ndarray:
+        """When each robot is free, shape ``(n,)``."""
+        return np.array([r.available_at for r in self.robots])

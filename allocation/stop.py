@@ -1,0 +1,115 @@
+"""Stopping criteria for the search: small callables, combined with :class:`FirstOf`.
+
+``MaxRuntime`` reads a monotonic performance counter to bound compute time; it is the
+only clock in the library, and no result depends on the time of day.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+from allocation.errors import InvalidInput
+
+__all__ = ["FirstOf", "MaxIterations", "MaxRuntime", "NetGain", "NoImprovement",
+           "SearchState", "StoppingCriterion"]
+
+
+@dataclass(frozen=True)
+class SearchState:
+    """What a criterion may look at after each iteration."""
+
+    iteration: int
+    elapsed_s: float
+    best: float
+    current: float
+    since_improvement: int
+    best_history: tuple[tuple[float, float], ...] = ()  # (elapsed_s, best) at improvements
+
+
+class StoppingCriterion(Protocol):
+    """Returns True when the search should stop."""
+
+    def __call__(self, state: SearchState) -> bool: ...
+
+
+@dataclass(frozen=True)
+class MaxIterations:
+    """Stop after ``n`` iterations."""
+
+    n: int
+
+    def __post_init__(self) -> None:
+        if self.n < 0:
+            raise InvalidInput("MaxIterations.n: must be >= 0")
+
+    def __call__(self, state: SearchState) -> bool:
+        return state.iteration >= self.n
+
+
+@dataclass(frozen=True)
+class MaxRuntime:
+    """Stop once ``seconds`` of compute time have been spent."""
+
+    seconds: float
+
+    def __post_init__(self) -> None:
+        if not (self.seconds >= 0 and math.isfinite(self.seconds)):
+            raise InvalidInput("MaxRuntime.seconds: must be finite and >= 0")
+
+    def __call__(self, state: SearchState) -> bool:
+        return state.elapsed_s >= self.seconds
+
+
+@dataclass(frozen=True)
+class NoImprovement:
+    """Stop after ``n`` iterations without a new best."""
+
+    n: int
+
+    def __post_init__(self) -> None:
+        if self.n < 1:
+            raise InvalidInput("NoImprovement.n: must be >= 1")
+
+    def __call__(self, state: SearchState) -> bool:
+        return state.since_improvement >= self.n
+
+
+@dataclass(frozen=True)
+class NetGain:
+    """Stop when searching on no longer pays (thesis Eq. 3.5-3.8).
+
+    Over the last ``window_s`` of compute, the objective must improve by more than
+    ``rate`` times the compute time spent; otherwise the next second of search is
+    predicted to cost more than it saves.
+    """
+
+    window_s: float = 0.05
+    rate: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (self.window_s > 0 and self.rate >= 0):
+            raise InvalidInput("NetGain: window_s must be > 0 and rate >= 0")
+
+    def __call__(self, state: SearchState) -> bool:
+        if state.elapsed_s < self.window_s:
+            return False
+        cutoff = state.elapsed_s - self.window_s
+        before = next((b for t, b in reversed(state.best_history) if t <= cutoff), None)
+        if before is None:
+            return False
+        return (before - state.best) <= self.rate * self.window_s
+
+
+@dataclass(frozen=True)
+class FirstOf:
+    """Stop as soon as any of ``criteria`` says so."""
+
+    criteria: tuple[StoppingCriterion, ...]
+
+    def __init__(self, *criteria: StoppingCriterion) -> None:
+        object.__setattr__(self, "criteria", tuple(criteria))
+
+    def __call__(self, state: SearchState) -> bool:
+        return any(c(state) for c in self.criteria)

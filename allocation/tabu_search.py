@@ -1,0 +1,524 @@
+"""Tabu search over CNP plans (thesis §3.3.3-3.3.4, Figs. 3.2-3.4).
+
+Neighbourhood: the thesis' swap of two entries of the solution string (two tasks on two
+robots trade places), plus relocate (a task, or one member's share of a team task, moves
+to another place in any queue, its own included). Every move keeps each team task on
+exactly L_j distinct robots; orders that would make team-mates wait on each other
+forever are rejected by the exact evaluation.
+
+Each iteration prices the whole neighbourhood at once from the cached cost matrix
+(Eq. 3.9): a move changes at most four arcs of two queues, so its effect on ``travel``
+is a handful of matrix lookups, and on ``completion`` and ``makespan`` the same lookups
+scaled by the weight behind the move or compared with the other queues' ends. Those
+prices are exact for single-robot queues and estimates where team waits shift; the
+best ``candidates`` of them are then evaluated exactly and incrementally (only the
+touched queues and their team-coupled ones), and the best exact one is taken, unless it
+is tabu (a task returning to a robot it left within ``tenure`` iterations) and does not
+beat the best plan so far (aspiration). On large instances, further improving moves on
+queues the iteration has not touched are applied in the same iteration.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from allocation.contract_net import contract_net
+from allocation.cost import Problem
+from allocation.errors import InvalidInput
+from allocation.problem import Objective, Objectives, Plan
+from allocation.schedule import Schedule, queues_of
+from allocation.stop import (
+    FirstOf,
+    MaxIterations,
+    MaxRuntime,
+    NoImprovement,
+    SearchState,
+    StoppingCriterion,
+)
+
+__all__ = ["SearchResult", "TabuParams", "default_stop", "local_search", "tabu_search"]
+
+_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class TabuParams:
+    """Knobs of the search.
+
+    ``tenure``: iterations a task may not return to a robot it left (a random 0 to
+    tenure/2 is added per move). ``candidates``: best-priced moves evaluated exactly per
+    iteration. ``extra_moves``: improving moves on untouched queues applied besides the
+    main one per iteration (None: a quarter of the fleet). ``block``: at most this many
+    queue entries are candidates to move per iteration, taken in turn from a seeded
+    shuffle, so an iteration costs O(block x entries) however large the plan.
+    """
+
+    tenure: int = 10
+    candidates: int = 8
+    extra_moves: int | None = None
+    block: int = 192
+
+    def __post_init__(self) -> None:
+        if self.tenure < 0:
+            raise InvalidInput("TabuParams.tenure: must be >= 0")
+        if self.candidates < 1:
+            raise InvalidInput("TabuParams.candidates: must be >= 1")
+        if self.extra_moves is not None and self.extra_moves < 0:
+            raise InvalidInput("TabuParams.extra_moves: must be >= 0")
+        if self.block < 1:
+            raise InvalidInput("TabuParams.block: must be >= 1")
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """The best plan found, its objectives, the seed's, and what the search cost."""
+
+    plan: Plan
+    objectives: Objectives
+    seed_objectives: Objectives
+    iterations: int
+    moves: int
+    compute_s: float
+    schedule: Schedule
+
+
+def default_stop(time_budget_s: float = 2.0, patience: int = 60) -> StoppingCriterion:
+    """``patience`` iterations without a new best, or the time budget, whichever first."""
+    return FirstOf(NoImprovement(patience), MaxRuntime(time_budget_s),
+                   MaxIterations(100_000))
+
+
+def local_search(problem: Problem, objective: Objective | str = Objective.COMPLETION,
+                 initial: Plan | Sequence[Sequence[int]] | None = None) -> SearchResult:
+    """The thesis' simplified local search (§3.3.4): one iteration, no tabu list."""
+    return tabu_search(problem, objective, initial, stop=MaxIterations(1), use_tabu=False)
+
+
+def tabu_search(problem: Problem, objective: Objective | str = Objective.COMPLETION,
+                initial: Plan | Sequence[Sequence[int]] | None = None,
+                params: TabuParams | None = None, stop: StoppingCriterion | None = None,
+                seed: int = 0, use_tabu: bool = True) -> SearchResult:
+    """Improve ``initial`` (default: the CNP plan) and return the best plan found.
+
+    The result is never worse than the seed under ``objective``. Deterministic for a
+    given seed when ``stop`` does not depend on time.
+    """
+    t0 = time.perf_counter()
+    objective = Objective(objective)
+    params = params or TabuParams()
+    stop = stop or default_stop()
+    rng = np.random.default_rng(seed)
+    if initial is None:
+        sched = contract_net(problem, objective).schedule
+        sched = Schedule(problem, sched.queues)
+    elif isinstance(initial, Plan):
+        sched = Schedule(problem, queues_of(problem, initial))
+    else:
+        sched = Schedule(problem, initial)
+    seed_obj = sched.objectives
+    m, n = sched.m, sched.n
+    extra = params.extra_moves if params.extra_moves is not None else n // 4
+    current = seed_obj.of(objective)
+    best, best_queues, best_obj = current, [list(q) for q in sched.queues], seed_obj
+    tabu_until = np.zeros((m, n), dtype=np.int64)
+    history: list[tuple[float, float]] = [(0.0, best)]
+    it = since = moves = 0
+    nb = _Neighbourhood(problem, params.block, rng)
+    while m and not stop(SearchState(it, time.perf_counter() - t0, best, current, since,
+                                     tuple(history))):
+        it += 1
+        applied = nb.step(sched, objective, tabu_until if use_tabu else None, it, best,
+                          params.candidates, extra)
+        if not applied:
+            break
+        for t, r_from, _ in applied:
+            if use_tabu:
+                tabu_until[t, r_from] = it + params.tenure + int(
+                    rng.integers(0, params.tenure // 2 + 1))
+        moves += len(applied)
+        current = sched.value(objective)
+        if current < best - _EPS:
+            best, best_queues, best_obj = current, [list(q) for q in sched.queues], \
+                sched.objectives
+            since = 0
+            history.append((time.perf_counter() - t0, best))
+        else:
+            since += 1
+    final = Schedule(problem, best_queues)
+    return SearchResult(final.plan(), best_obj, seed_obj, it, moves,
+                        time.perf_counter() - t0, final)
+
+
+class _Neighbourhood:
+    """Prices every relocate and swap move of a schedule at once (see module doc)."""
+
+    def __init__(self, problem: Problem, block: int, rng: np.random.Generator) -> None:
+        self.block = block
+        self.rng = rng
+        self._order = np.zeros(0, dtype=np.int64)
+        costs = problem.costs
+        self.fn = costs.from_node
+        self.fnT = np.ascontiguousarray(costs.from_node.T)
+        self.carry = costs.carry
+        self.w = problem.weights
+        self.avail = problem.available
+        self.m, self.n = len(problem.tasks), len(problem.robots)
+        self.teams = bool((problem.required > 1).any())
+
+    def _arrays(self, sched: Schedule) -> None:
+        m, w, avail, fn, req = self.m, sched._w, sched._avail, sched._fn, sched._req
+        vt, vr, vprev, vnext, vpos, vF, vW = [], [], [], [], [], [], []
+        su, sn, sr, spos, sF, sW = [], [], [], [], [], []
+        finish, start = sched.finish, sched.start
+        arrivals: dict[int, list[float]] = {}
+        for r, q in enumerate(sched.queues):
+            tf, u = avail[r], m + r
+            for t in q:
+                if req[t] > 1:
+                    arrivals.setdefault(t, []).append(tf + fn[u][t])
+                tf, u = finish[t], t
+        second = {t: sorted(a)[-2] for t, a in arrivals.items()}
+        # per slot: the first team task at or after it (slack, size, gap, weights)
+        tS, tL, tG, tWpre, tWpost = [], [], [], [], []
+        for r, q in enumerate(sched.queues):
+            L = len(q)
+            suf = [0.0] * (L + 1)
+            for k in range(L - 1, -1, -1):
+                suf[k] = suf[k + 1] + w[q[k]]
+            su.append(m + r)
+            sn.append(q[0] if L else m)
+            sr.append(r)
+            spos.append(0)
+            sF.append(avail[r])
+            sW.append(suf[0])
+            prev = m + r
+            tf = avail[r]
+            team_at = [(-1, 0.0, 0.0)] * (L + 1)
+            for k, t in enumerate(q):
+                nxt = q[k + 1] if k + 1 < L else m
+                if req[t] > 1:
+                    slack = start[t] - (tf + fn[prev][t])
+                    gap = start[t] - second[t] if slack <= 1e-9 else 0.0
+                    team_at[k] = (k, slack, gap)
+                vt.append(t)
+                vr.append(r)
+                vprev.append(prev)
+                vnext.append(nxt)
+                vpos.append(k)
+                vF.append(finish[t])
+                vW.append(suf[k + 1])
+                su.append(t)
+                sn.append(nxt)
+                sr.append(r)
+                spos.append(k + 1)
+                sF.append(finish[t])
+                sW.append(suf[k + 1])
+                prev, tf = t, finish[t]
+            nxt_team = (-1, 0.0, 0.0)
+            rows_r = []
+            for k in range(L, -1, -1):
+                if team_at[k][0] >= 0:
+                    nxt_team = team_at[k]
+                j, slack, gap = nxt_team
+                if j < 0:
+                    rows_r.append((0.0, 0, 0.0, suf[k], 0.0))
+                else:
+                    rows_r.append((slack, req[q[j]], gap, suf[k] - suf[j], suf[j]))
+            for row in reversed(rows_r):
+                tS.append(row[0])
+                tL.append(row[1])
+                tG.append(row[2])
+                tWpre.append(row[3])
+                tWpost.append(row[4])
+        i64 = np.int64
+        M = len(vt)
+        if M > self.block:
+            if self._order.size < self.block:
+                self._order = self.rng.permutation(M)
+            rows, self._order = np.sort(self._order[: self.block]), self._order[self.block:]
+            rows = rows[rows < M]
+        else:
+            rows = np.arange(M)
+        self.rows = rows
+        self.vt, self.vr = np.array(vt, i64), np.array(vr, i64)
+        self.vprev, self.vnext = np.array(vprev, i64), np.array(vnext, i64)
+        self.vpos, self.vF, self.vW = np.array(vpos, i64), np.array(vF), np.array(vW)
+        self.su, self.sn, self.sr = np.array(su, i64), np.array(sn, i64), np.array(sr, i64)
+        self.spos, self.sF, self.sW = np.array(spos, i64), np.array(sF), np.array(sW)
+        self.tS, self.tL, self.tG = np.array(tS), np.array(tL, dtype=float), np.array(tG)
+        self.tWpre, self.tWpost = np.array(tWpre), np.array(tWpost)
+        # the slot right after each entry: where that entry's suffix starts
+        self.vslot = np.searchsorted(self.sr, self.vr, side="left") + self.vpos + 1
+        self.tail_rows = self.vslot[rows]
+
+    def _team_shift(self, delta: np.ndarray, slot: np.ndarray) -> np.ndarray:
+        """How far the first team task after ``slot`` moves when its queue shifts."""
+        slack, gap = self.tS[slot], self.tG[slot]
+        later = np.maximum(delta - slack, 0.0)
+        earlier = np.where(slack > 1e-9, 0.0, -np.minimum(-delta, gap))
+        return np.where(delta >= 0, later, earlier)
+
+    def _eff_travel(self, delta: np.ndarray, slot: np.ndarray) -> np.ndarray:
+        """Travel change when the queue after ``slot`` shifts by ``delta`` (s).
+
+        Exact without team tasks downstream; with one, its slack absorbs a delay and
+        every member shares what is left (waits further down are ignored).
+        """
+        if not self.teams:
+            return delta
+        size = self.tL[slot]
+        return np.where(size == 0, delta, size * self._team_shift(delta, slot))
+
+    def _eff_completion(self, delta: np.ndarray, slot: np.ndarray) -> np.ndarray:
+        """Weighted completion change for the same shift (see :meth:`_eff_travel`)."""
+        if not self.teams:
+            return self.tWpre[slot] * delta
+        size = self.tL[slot]
+        return (self.tWpre[slot] * delta
+                + self.tWpost[slot] * size * self._team_shift(delta, slot))
+
+    def _others_max(self, sched: Schedule, ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
+        """Largest queue end among robots other than ``ra`` and ``rb`` (broadcast)."""
+        last = np.array([sched.end[r] if sched.queues[r] else -np.inf
+                         for r in range(self.n)])
+        top = np.argsort(-last)[:3]
+        vals = np.concatenate([last[top], np.full(3 - len(top), -np.inf)])
+        idx = np.concatenate([top, np.full(3 - len(top), -1)])
+        out = np.where((idx[0] != ra) & (idx[0] != rb), vals[0],
+                       np.where((idx[1] != ra) & (idx[1] != rb), vals[1], vals[2]))
+        return np.maximum(out, 0.0)
+
+    def _price(self, sched: Schedule, objective: Objective
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Approximate objective after each move of the block's entries.
+
+        Relocate ``(B, S)``: block entry a into slot s. Swap ``(B, M)``: block entry a
+        trades places with entry b. Invalid moves are flagged in the masks.
+        """
+        fn, fnT, c, w = self.fn, self.fnT, self.carry, self.w
+        R = self.rows
+        vt, vr, vprev, vnext = self.vt, self.vr, self.vprev, self.vnext
+        su, sn, sr = self.su, self.sn, self.sr
+        tR, rR, pR, nR = vt[R], vr[R], vprev[R], vnext[R]
+        member = sched.member_matrix()
+        own_in = fn[vprev, vt]
+        own_out = fn[vt, vnext]
+        cv = c[vt]
+        own = own_in + cv + own_out
+        rem = fn[pR, nR] - own_in[R] - cv[R] - own_out[R]
+        into = fnT[tR][:, su]
+        ins = into + cv[R][:, None] + fn[tR][:, sn] - fn[su, sn][None, :]
+        same = sr[None, :] == rR[:, None]
+        r_valid = ~(member[tR][:, sr] & ~same)
+        r_valid &= ~(same & ((su[None, :] == tR[:, None]) | (su[None, :] == pR[:, None])))
+        p_row = fn[pR][:, vt]
+        drow = p_row + cv[None, :] + fnT[nR][:, vt] - own[R][:, None]
+        p_col = fnT[tR][:, vprev]
+        dcol = p_col + cv[R][:, None] + fn[tR][:, vnext] - own[None, :]
+        s_valid = (rR[:, None] != vr[None, :]) & (tR[:, None] != vt[None, :])
+        s_valid &= ~member[tR][:, vr] & ~member[vt][:, rR].T
+        cur = sched.value(objective)
+        slot_a = self.vslot[R][:, None]
+        slot_s = np.arange(len(su))[None, :]
+        slot_b = self.vslot[None, :]
+        if objective is Objective.TRAVEL:
+            eff = self._eff_travel
+            reloc = cur + eff(rem[:, None], slot_a) + eff(ins, slot_s)
+            swap = cur + eff(drow, slot_a) + eff(dcol, slot_b)
+        elif objective is Objective.COMPLETION:
+            eff = self._eff_completion
+            wv, vF = w[vt], self.vF
+            reloc = (cur + (-wv[R] * vF[R])[:, None] + eff(rem[:, None], slot_a)
+                     + wv[R][:, None] * (self.sF[None, :] + into + cv[R][:, None])
+                     + eff(ins, slot_s))
+            dep = vF - own_in - cv
+            crow = (wv[None, :] * (dep[R][:, None] + p_row + cv[None, :])
+                    - (wv[R] * vF[R])[:, None] + eff(drow, slot_a))
+            ccol = (wv[R][:, None] * (dep[None, :] + p_col + cv[R][:, None])
+                    - (wv * vF)[None, :] + eff(dcol, slot_b))
+            swap = cur + crow + ccol
+        else:
+            end = np.array(sched.end)
+            new_a = end[rR] + rem
+            new_b = np.where(same, new_a[:, None] + ins, end[sr][None, :] + ins)
+            reloc = np.maximum(np.maximum(self._others_max(sched, rR[:, None], sr[None, :]),
+                                          np.where(same, -np.inf, new_a[:, None])), new_b)
+            swap = np.maximum(np.maximum(self._others_max(sched, rR[:, None], vr[None, :]),
+                                         end[rR][:, None] + drow), end[vr][None, :] + dcol)
+        tails, t_valid = self._price_tails(sched, objective, cur)
+        return reloc, r_valid, swap, s_valid, tails, t_valid
+
+    def _price_tails(self, sched: Schedule, objective: Objective, cur: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Approximate objective after exchanging the tails of two queues, ``(B, S)``.
+
+        Slot a (after node u_a, before n_a) and slot b: queue A keeps its head up to
+        u_a and takes B's tail from n_b on, and vice versa (2-opt* between queues).
+        """
+        fn, su, sn, sr, sF, sW = self.fn, self.su, self.sn, self.sr, self.sF, self.sW
+        A = self.tail_rows
+        uA, nA, rA = su[A], sn[A], sr[A]
+        cross_ab = fn[uA][:, sn]  # u_a -> n_b
+        cross_ba = fn[su][:, nA].T  # u_b -> n_a
+        keep_a = fn[uA, nA]
+        keep_b = fn[su, sn]
+        valid = (sr[None, :] != rA[:, None]) & ~((nA[:, None] == self.m)
+                                                 & (sn[None, :] == self.m))
+        FA, FB = sF[A][:, None], sF[None, :]
+        shift_a_tail = FB + cross_ba - FA - keep_a[:, None]  # a's tail now after u_b
+        shift_b_tail = FA + cross_ab - FB - keep_b[None, :]
+        slot_a, slot_b = A[:, None], np.arange(len(su))[None, :]
+        if objective is Objective.TRAVEL:
+            eff = self._eff_travel
+            return cur + eff(shift_a_tail, slot_a) + eff(shift_b_tail, slot_b), valid
+        if objective is Objective.COMPLETION:
+            eff = self._eff_completion
+            return cur + eff(shift_a_tail, slot_a) + eff(shift_b_tail, slot_b), valid
+        end = np.array(sched.end)
+        tail_b = end[sr][None, :] - FB - keep_b[None, :]
+        tail_a = end[rA][:, None] - FA - keep_a[:, None]
+        new_a = FA + cross_ab + tail_b
+        new_b = FB + cross_ba + tail_a
+        others = self._others_max(sched, rA[:, None], sr[None, :])
+        return np.maximum(np.maximum(others, new_a), new_b), valid
+
+    def _changes(self, sched: Schedule, kind: int, a: int, b: int
+                 ) -> tuple[dict[int, list[int]], list[tuple[int, int, int]]] | None:
+        """Queues after a move, and ``(task, from robot, to robot)`` for the tabu list.
+
+        None when the move would put a team task twice into one queue.
+        """
+        q = sched.queues
+        if kind == 2:
+            ra, pa = int(self.sr[a]), int(self.spos[a])
+            rb, pb = int(self.sr[b]), int(self.spos[b])
+            tail_a, tail_b = q[ra][pa:], q[rb][pb:]
+            qa, qb = q[ra][:pa] + tail_b, q[rb][:pb] + tail_a
+            if len(set(qa)) != len(qa) or len(set(qb)) != len(qb):
+                return None
+            moved = [(t, ra, rb) for t in tail_a] + [(t, rb, ra) for t in tail_b]
+            return {ra: qa, rb: qb}, moved
+        if kind == 0:
+            t, ra, pa = int(self.vt[a]), int(self.vr[a]), int(self.vpos[a])
+            rb, pb = int(self.sr[b]), int(self.spos[b])
+            if ra == rb:
+                new = list(q[ra])
+                del new[pa]
+                new.insert(pb if pb <= pa else pb - 1, t)
+                return {ra: new}, [(t, ra, ra)]
+            qa, qb = list(q[ra]), list(q[rb])
+            del qa[pa]
+            qb.insert(pb, t)
+            return {ra: qa, rb: qb}, [(t, ra, rb)]
+        t1, r1, p1 = int(self.vt[a]), int(self.vr[a]), int(self.vpos[a])
+        t2, r2, p2 = int(self.vt[b]), int(self.vr[b]), int(self.vpos[b])
+        qa, qb = list(q[r1]), list(q[r2])
+        qa[p1], qb[p2] = t2, t1
+        return {r1: qa, r2: qb}, [(t1, r1, r2), (t2, r2, r1)]
+
+    def step(self, sched: Schedule, objective: Objective, tabu_until: np.ndarray | None,
+             it: int, best: float, candidates: int, extra: int
+             ) -> list[tuple[int, int, int]]:
+        """Apply one iteration's moves to ``sched``; returns them, empty if none allowed."""
+        self._arrays(sched)
+        reloc, r_valid, swap, s_valid, tails, t_valid = self._price(sched, objective)
+        R = self.rows
+        tR, rR = self.vt[R], self.vr[R]
+        A = self.tail_rows
+        if tabu_until is not None:
+            r_tabu = tabu_until[tR][:, self.sr] > it
+            s_tabu = ((tabu_until[self.vt][:, rR].T > it)
+                      | (tabu_until[tR][:, self.vr] > it))
+            padded = np.vstack([tabu_until, np.zeros((1, self.n), dtype=tabu_until.dtype)])
+            t_tabu = ((padded[self.sn][:, self.sr[A]].T > it)
+                      | (padded[self.sn[A]][:, self.sr] > it))
+        else:
+            r_tabu = np.zeros_like(r_valid)
+            s_tabu = np.zeros_like(s_valid)
+            t_tabu = np.zeros_like(t_valid)
+        aspire_r, aspire_s = reloc < best - _EPS, swap < best - _EPS
+        r_ok = r_valid & (~r_tabu | aspire_r)
+        s_ok = s_valid & (~s_tabu | aspire_s)
+        t_ok = t_valid & (~t_tabu | (tails < best - _EPS))
+        flat = np.concatenate([np.where(r_ok, reloc, np.inf).ravel(),
+                               np.where(s_ok, swap, np.inf).ravel(),
+                               np.where(t_ok, tails, np.inf).ravel()])
+        n_reloc = reloc.size
+        n_swap = n_reloc + swap.size
+        S, M = reloc.shape[1], len(self.vt)
+        finite = int(np.isfinite(flat).sum())
+        if finite == 0:
+            return []
+        pool = min(finite, 4 * candidates + 4 * extra)
+        idx = np.argpartition(flat, pool - 1)[:pool] if pool < flat.size else \
+            np.arange(flat.size)
+        idx = idx[np.argsort(flat[idx], kind="stable")]
+        idx = idx[np.isfinite(flat[idx])]
+
+        def decode(i: int) -> tuple[int, int, int, bool]:
+            if i < n_reloc:
+                a, b = divmod(i, S)
+                return 0, int(R[a]), b, bool(r_tabu[a, b])
+            if i < n_swap:
+                a, b = divmod(i - n_reloc, M)
+                return 1, int(R[a]), b, bool(s_tabu[a, b])
+            a, b = divmod(i - n_swap, S)
+            return 2, int(A[a]), b, bool(t_tabu[a, b])
+
+        chosen = None
+        evaluated = scanned = 0
+        for i in idx:
+            if evaluated >= candidates:
+                break
+            scanned += 1
+            kind, a, b, is_tabu = decode(int(i))
+            move = self._changes(sched, kind, a, b)
+            if move is None:
+                continue
+            changes, tabu_moves = move
+            obj = sched.evaluate(changes)
+            if obj is None:
+                continue
+            evaluated += 1
+            v = obj.of(objective)
+            if is_tabu and v >= best - _EPS:
+                continue
+            if chosen is None or v < chosen[0] - _EPS:
+                chosen = (v, changes, tabu_moves)
+        if chosen is None:
+            return []
+        value, changes, applied = chosen
+        used = set(sched.affected(changes))
+        sched.apply(changes)
+        current = value
+        done = 0
+        for i in idx[scanned:] if extra else ():
+            if done >= extra:
+                break
+            kind, a, b, is_tabu = decode(int(i))
+            if is_tabu or flat[i] >= current - _EPS:
+                continue
+            ra = int(self.sr[a] if kind == 2 else self.vr[a])
+            rb = int(self.vr[b] if kind == 1 else self.sr[b])
+            if ra in used or rb in used:
+                continue
+            move = self._changes(sched, kind, a, b)
+            if move is None:
+                continue
+            changes, tabu_moves = move
+            closure = sched.affected(changes)
+            if used.intersection(closure):
+                continue
+            obj = sched.evaluate(changes)
+            if obj is None or obj.of(objective) >= current - _EPS:
+                continue
+            sched.apply(changes)
+            current = obj.of(objective)
+            used.update(closure)
+            applied = applied + tabu_moves
+            done += 1
+        return applied

@@ -1,0 +1,235 @@
+"""Scenario files (shared scenario-format.md): parsing and structural validation.
+
+Geometry (is a point free and reachable?) is checked by :class:`sim.warehouse.Warehouse`;
+this module only guarantees a well-formed document, with errors that name the field.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from sim.errors import ScenarioError
+
+__all__ = [
+    "BoxObstacle",
+    "CircleObstacle",
+    "Event",
+    "Formation",
+    "MapSpec",
+    "RobotModel",
+    "RobotSpec",
+    "Scenario",
+    "TaskSpec",
+    "load_scenario",
+    "parse_scenario",
+]
+
+Point = tuple[float, float]
+Pose = tuple[float, float, float]
+Positive = Annotated[float, Field(gt=0)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+class MapSpec(_Strict):
+    """The known map: size, grid resolution, racks as ``[x_min, y_min, x_max, y_max]``."""
+
+    width: Positive
+    height: Positive
+    resolution: Positive = 0.25
+    racks: list[tuple[float, float, float, float]] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _check(self) -> MapSpec:
+        if self.resolution > min(self.width, self.height):
+            raise ValueError("resolution must not exceed the map's width or height")
+        for k, (x0, y0, x1, y1) in enumerate(self.racks):
+            if not (x0 < x1 and y0 < y1):
+                raise ValueError(f"racks[{k}] needs x_min < x_max and y_min < y_max")
+            if x0 < 0 or y0 < 0 or x1 > self.width or y1 > self.height:
+                raise ValueError(f"racks[{k}] extends beyond the map")
+        return self
+
+
+class CircleObstacle(_Strict):
+    """An unmapped round obstacle."""
+
+    type: Literal["circle"]
+    center: Point
+    radius: Positive
+
+
+class BoxObstacle(_Strict):
+    """An unmapped rectangular obstacle, ``size`` = (length along yaw, width)."""
+
+    type: Literal["box"]
+    center: Point
+    size: tuple[Positive, Positive]
+    yaw: float = 0.0
+
+
+Obstacle = Annotated[CircleObstacle | BoxObstacle, Field(discriminator="type")]
+
+
+class RobotModel(_Strict):
+    """Differential-drive parameters (thesis Fig. 2.1, Eq. 2.52), Husky-like defaults."""
+
+    wheel_radius: Positive = 0.165
+    wheel_base: Positive = 0.555
+    offset: Positive = 0.2
+    max_wheel_speed: Positive = 6.0
+    radius: Positive = 0.5
+
+    @property
+    def max_speed(self) -> float:
+        """Top linear speed of the axle centre in m/s (both wheels at their limit)."""
+        return self.wheel_radius * self.max_wheel_speed
+
+
+class RobotSpec(_Strict):
+    """A robot and its starting pose ``[x, y, theta]`` of the axle centre."""
+
+    id: Annotated[str, Field(min_length=1, max_length=64)]
+    pose: Pose
+
+
+class Formation(_Strict):
+    """Team shape: a regular polygon of side ``spacing``, or explicit mounting offsets."""
+
+    spacing: Positive | None = None
+    offsets: list[Point] | None = None
+    graph: Literal["complete", "minimal"] | None = None
+
+    @model_validator(mode="after")
+    def _one_shape(self) -> Formation:
+        if self.spacing is not None and self.offsets is not None:
+            raise ValueError("give either spacing or offsets, not both")
+        return self
+
+
+class TaskSpec(_Strict):
+    """A pick-and-drop task as the scenario file states it."""
+
+    id: Annotated[str, Field(min_length=1, max_length=64)]
+    pickup: Point
+    dropoff: Point
+    dropoff_heading: float | None = None
+    robots_required: Annotated[int, Field(ge=1)] = 1
+    priority: Annotated[int, Field(ge=0, le=100)] = 50
+    release_time: Annotated[float, Field(ge=0)] = 0.0
+    formation: Formation | None = None
+
+    @field_validator("priority", "robots_required", mode="before")
+    @classmethod
+    def _no_float_ints(cls, value: Any) -> Any:
+        if isinstance(value, float):
+            raise ValueError("must be an integer")
+        return value
+
+    @model_validator(mode="after")
+    def _check_formation(self) -> TaskSpec:
+        f = self.formation
+        if f is not None and f.offsets is not None and len(f.offsets) != self.robots_required:
+            raise ValueError(
+                f"formation.offsets has {len(f.offsets)} points but robots_required is "
+                f"{self.robots_required}"
+            )
+        return self
+
+
+class Event(_Strict):
+    """A fault or maintenance event: a robot going offline or back online."""
+
+    time: Annotated[float, Field(ge=0)]
+    robot: str
+    type: Literal["offline", "online"]
+
+
+class Scenario(_Strict):
+    """A whole scenario document (shared scenario-format.md)."""
+
+    name: Annotated[str, Field(min_length=1)]
+    map: MapSpec
+    obstacles: list[Obstacle] = Field(default_factory=list)
+    robot_model: RobotModel = Field(default_factory=RobotModel)
+    robots: Annotated[list[RobotSpec], Field(min_length=1)]
+    tasks: list[TaskSpec] = Field(default_factory=list)
+    events: list[Event] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _check_ids(self) -> Scenario:
+        _unique([r.id for r in self.robots], "robots")
+        _unique([t.id for t in self.tasks], "tasks")
+        known = {r.id for r in self.robots}
+        for k, e in enumerate(self.events):
+            if e.robot not in known:
+                raise ValueError(f"events[{k}].robot: unknown robot {e.robot!r}")
+        for k, r in enumerate(self.robots):
+            x, y, _ = r.pose
+            if not (0 <= x <= self.map.width and 0 <= y <= self.map.height):
+                raise ValueError(f"robots[{k}].pose ({x:g}, {y:g}) is off the map")
+        return self
+
+
+def _unique(ids: list[str], what: str) -> None:
+    seen: set[str] = set()
+    for k, i in enumerate(ids):
+        if i in seen:
+            raise ValueError(f"{what}[{k}].id: duplicate id {i!r}")
+        seen.add(i)
+
+
+def _field_path(loc: tuple[int | str, ...]) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif part in ("circle", "box", "function-after[_one_shape(), Formation]"):
+            continue  # discriminator / validator tags pydantic puts in the path
+        else:
+            out += f".{part}" if out else str(part)
+    return out
+
+
+def parse_scenario(data: Any, source: str = "scenario") -> Scenario:
+    """Validate a decoded JSON document; raise :class:`ScenarioError` naming each field."""
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as exc:
+        problems = []
+        for err in exc.errors():
+            field = _field_path(tuple(err["loc"]))
+            msg = err["msg"].removeprefix("Value error, ")
+            problems.append((field, msg))
+        raise ScenarioError(source, problems) from None
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file; any failure is a :class:`ScenarioError`."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(str(p), [("", f"cannot read file: {exc.strerror}")]) from None
+    try:
+        data = json.loads(text, parse_constant=_reject_constant)
+    except (json.JSONDecodeError, ValueError) as exc:
+        raise ScenarioError(str(p), [("", f"not valid JSON: {exc}")]) from None
+    return parse_scenario(data, str(p))
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(f"{name} is not a finite number")

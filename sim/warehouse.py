@@ -1,0 +1,144 @@
+"""The known warehouse map as an occupancy grid, racks inflated by a robot's radius.
+
+Cell ``(ix, iy)`` covers ``[ix*res, (ix+1)*res) x [iy*res, (iy+1)*res)``; cells are
+numbered ``iy * nx + ix``. A cell is free when a disc of the inflation radius centred on
+the cell centre touches no rack and stays inside the map.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse.csgraph import connected_components
+
+from sim.errors import MapError
+from sim.scenario import MapSpec
+
+__all__ = ["Warehouse"]
+
+Rect = tuple[float, float, float, float]
+
+
+def _rect_distance(x: np.ndarray, y: np.ndarray, rect: Rect) -> np.ndarray:
+    """Euclidean distance from points to an axis-aligned rectangle (0 inside)."""
+    x0, y0, x1, y1 = rect
+    dx = np.maximum(np.maximum(x0 - x, 0.0), x - x1)
+    dy = np.maximum(np.maximum(y0 - y, 0.0), y - y1)
+    return np.hypot(dx, dy)
+
+
+@dataclass(eq=False)
+class Warehouse:
+    """Occupancy grid of a map, with racks inflated by ``inflation`` metres.
+
+    ``free`` is a boolean array of shape ``(ny, nx)``; ``component`` labels the
+    8-connected free regions (-1 for blocked cells), so reachability is one comparison.
+    """
+
+    width: float
+    height: float
+    resolution: float
+    racks: tuple[Rect, ...]
+    inflation: float
+    free: np.ndarray = field(init=False, repr=False)
+    component: np.ndarray = field(init=False, repr=False)
+
+    @classmethod
+    def from_spec(cls, spec: MapSpec, inflation: float) -> Warehouse:
+        """Grid of a scenario's map, racks and walls inflated by ``inflation`` (m)."""
+        return cls(spec.width, spec.height, spec.resolution,
+                   tuple(tuple(r) for r in spec.racks), inflation)
+
+    def __post_init__(self) -> None:
+        if self.inflation < 0:
+            raise ValueError("inflation must be >= 0")
+        self.nx = max(1, math.ceil(self.width / self.resolution - 1e-9))
+        self.ny = max(1, math.ceil(self.height / self.resolution - 1e-9))
+        xs, ys = self.cell_centers()
+        self.free = self._clearance_ok(xs, ys).reshape(self.ny, self.nx)
+        self.component = self._label_components()
+
+    @property
+    def n_cells(self) -> int:
+        """Number of grid cells, ``nx * ny``."""
+        return self.nx * self.ny
+
+    def cell_centers(self) -> tuple[np.ndarray, np.ndarray]:
+        """Centres of every cell as flat arrays ``(x, y)`` in cell-index order."""
+        ix = np.arange(self.nx)
+        iy = np.arange(self.ny)
+        gx, gy = np.meshgrid((ix + 0.5) * self.resolution, (iy + 0.5) * self.resolution)
+        return gx.ravel(), gy.ravel()
+
+    def center_of(self, cell: int) -> tuple[float, float]:
+        """Centre ``(x, y)`` of a cell index."""
+        iy, ix = divmod(int(cell), self.nx)
+        return ((ix + 0.5) * self.resolution, (iy + 0.5) * self.resolution)
+
+    def _clearance_ok(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        r = self.inflation
+        ok = (x >= r) & (x <= self.width - r) & (y >= r) & (y <= self.height - r)
+        for rect in self.racks:
+            ok &= _rect_distance(x, y, rect) > r
+        return ok
+
+    def _label_components(self) -> np.ndarray:
+        from sim.planning import grid_graph  # graph construction lives with the planner
+
+        graph = grid_graph(self.free, self.resolution)
+        _, labels = connected_components(graph, directed=False)
+        labels = labels.astype(np.int64)
+        labels[~self.free.ravel()] = -1
+        return labels
+
+    def why_blocked(self, point: Sequence[float]) -> str | None:
+        """Why a robot of radius ``inflation`` cannot stand at ``point``; None if it can."""
+        x, y = float(point[0]), float(point[1])
+        if not (math.isfinite(x) and math.isfinite(y)):
+            return "is not a finite point"
+        if not (0 <= x <= self.width and 0 <= y <= self.height):
+            return f"is off the map (0..{self.width:g} x 0..{self.height:g})"
+        px, py = np.array([x]), np.array([y])
+        for k, rect in enumerate(self.racks):
+            d = float(_rect_distance(px, py, rect)[0])
+            if d == 0.0:
+                return f"is inside rack {k}"
+            if d <= self.inflation:
+                return f"is {d:.2f} m from rack {k}, closer than the robot radius"
+        r = self.inflation
+        if not (r <= x <= self.width - r and r <= y <= self.height - r):
+            return "is closer to the map's edge than the robot radius"
+        return None
+
+    def cell_of(self, point: Sequence[float], what: str = "point") -> int:
+        """The free cell a robot standing at ``point`` occupies.
+
+        A point that is free in continuous space but whose cell centre is blocked snaps
+        to the nearest free cell within two cells. Raises :class:`MapError` otherwise.
+        """
+        reason = self.why_blocked(point)
+        if reason is not None:
+            raise MapError((point[0], point[1]), reason, what)
+        x, y = float(point[0]), float(point[1])
+        ix = min(int(x / self.resolution), self.nx - 1)
+        iy = min(int(y / self.resolution), self.ny - 1)
+        if self.free[iy, ix]:
+            return iy * self.nx + ix
+        best, best_d = -1, math.inf
+        for jy in range(max(0, iy - 2), min(self.ny, iy + 3)):
+            for jx in range(max(0, ix - 2), min(self.nx, ix + 3)):
+                if self.free[jy, jx]:
+                    cx, cy = (jx + 0.5) * self.resolution, (jy + 0.5) * self.resolution
+                    d = math.hypot(cx - x, cy - y)
+                    if d < best_d:
+                        best, best_d = jy * self.nx + jx, d
+        if best < 0:
+            raise MapError((x, y), "has no free grid cell nearby", what)
+        return best
+
+    def reachable(self, a: int, b: int) -> bool:
+        """Whether free cells ``a`` and ``b`` lie in the same connected region."""
+        return bool(self.component[a] >= 0 and self.component[a] == self.component[b])

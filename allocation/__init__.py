@@ -1,0 +1,78 @@
+"""Task allocation for a robot fleet (thesis ch. 3): CNP, Tabu search, two levels.
+
+A pure library: it is handed a travel-time oracle and never sees a map or a clock.
+"""
+
+from allocation.bound import assignment_bound
+from allocation.contract_net import Award, CNPResult, announcement_order, contract_net
+from allocation.cost import CostMatrix, EuclideanOracle, Problem, TravelTimeOracle
+from allocation.dispatcher import (
+    AllocationResult,
+    Decision,
+    Dispatcher,
+    DispatcherParams,
+    Method,
+    allocate,
+)
+from allocation.errors import AllocationError, InfeasibleTask, InvalidInput, InvalidPlan
+from allocation.problem import Objective, Objectives, Plan, Robot, Task, priority_weight
+from allocation.schedule import Schedule, evaluate, queues_of
+from allocation.stop import (
+    FirstOf,
+    MaxIterations,
+    MaxRuntime,
+    NetGain,
+    NoImprovement,
+    SearchState,
+    StoppingCriterion,
+)
+from allocation.tabu_search import (
+    SearchResult,
+    TabuParams,
+    default_stop,
+    local_search,
+    tabu_search,
+)
+
+__all__ = [
+    "AllocationError",
+    "AllocationResult",
+    "Award",
+    "CNPResult",
+    "CostMatrix",
+    "Decision",
+    "Dispatcher",
+    "DispatcherParams",
+    "EuclideanOracle",
+    "FirstOf",
+    "InfeasibleTask",
+    "InvalidInput",
+    "InvalidPlan",
+    "MaxIterations",
+    "MaxRuntime",
+    "Method",
+    "NetGain",
+    "NoImprovement",
+    "Objective",
+    "Objectives",
+    "Plan",
+    "Problem",
+    "Robot",
+    "Schedule",
+    "SearchResult",
+    "SearchState",
+    "StoppingCriterion",
+    "TabuParams",
+    "Task",
+    "TravelTimeOracle",
+    "allocate",
+    "announcement_order",
+    "assignment_bound",
+    "contract_net",
+    "default_stop",
+    "evaluate",
+    "local_search",
+    "priority_weight",
+    "queues_of",
+    "tabu_search",
+]

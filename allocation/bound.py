@@ -25,7 +25,7 @@ def assignment_bound(problem: Problem) -> float:
     """
     costs = problem.costs
     req = problem.required
-    m, n = len(problem.tasks), len(problem.robots)
+    m = len(problem.tasks)
     if m == 0:
         return 0.0
     rows = np.repeat(np.arange(m), req)

@@ -50,19 +50,24 @@ class CNPResult:
     schedule: Schedule
 
 
-def announcement_order(problem: Problem, subset: Sequence[int] | None = None) -> list[int]:
+def announcement_order(
+    problem: Problem, subset: Sequence[int] | None = None
+) -> list[int]:
     """Task indices by priority (high first), then release time, then input order."""
     idx = range(len(problem.tasks)) if subset is None else subset
     tasks = problem.tasks
     return sorted(idx, key=lambda j: (-tasks[j].priority, tasks[j].release_time, j))
 
 
-def contract_net(problem: Problem, objective: Objective | str = Objective.COMPLETION,
-                 order: Sequence[int] | None = None,
-                 initial: Sequence[Sequence[int]] | None = None) -> CNPResult:
+def contract_net(
+    problem: Problem,
+    objective: Objective | str = Objective.COMPLETION,
+    order: Sequence[int] | None = None,
+    initial: Sequence[Sequence[int]] | None = None,
+) -> CNPResult:
     """Allocate every task of ``problem`` by CNP, appending to each robot's queue.
 
-    ``initial`` queues (task indices) are kept as they are and bid after; tasks they hold
+    ``initial`` queues (task indices) are kept and bid after; tasks they hold
     are not announced again. ``order`` overrides the announcement order.
     """
     t0 = time.perf_counter()
@@ -72,16 +77,23 @@ def contract_net(problem: Problem, objective: Objective | str = Objective.COMPLE
     fn = costs.from_node
     carry = costs.carry
     weights = problem.weights
-    queues = [list(q) for q in initial] if initial is not None else [[] for _ in range(n)]
+    queues = (
+        [list(q) for q in initial] if initial is not None else [[] for _ in range(n)]
+    )
     held = {t for q in queues for t in q}
     sched0 = Schedule(problem, queues, partial=True)
     end = np.array(sched0.end, dtype=float)
-    last = np.array([q[-1] if q else m + r for r, q in enumerate(queues)], dtype=np.int64)
+    last = np.array(
+        [q[-1] if q else m + r for r, q in enumerate(queues)], dtype=np.int64
+    )
     makespan = sched0.makespan
     robot_ids = [r.id for r in problem.robots]
     awards = []
-    todo = [j for j in (announcement_order(problem) if order is None else order)
-            if j not in held]
+    todo = [
+        j
+        for j in (announcement_order(problem) if order is None else order)
+        if j not in held
+    ]
     for j in todo:
         L = problem.tasks[j].robots_required
         arrival = end + fn[last, j]
@@ -96,27 +108,56 @@ def contract_net(problem: Problem, objective: Objective | str = Objective.COMPLE
             order_r = np.argsort(bid, kind="stable")
             r = int(order_r[0])
             team, start, cost = [r], float(arrival[r]), float(bid[r])
-            runner = (robot_ids[int(order_r[1])], float(bid[order_r[1]])) if n > 1 else None
+            runner = (
+                (robot_ids[int(order_r[1])], float(bid[order_r[1]])) if n > 1 else None
+            )
         else:
             team, start, cost, runner = _award_team(
-                objective, L, arrival, end, float(carry[j]), float(weights[j]), makespan,
-                robot_ids)
+                objective,
+                L,
+                arrival,
+                end,
+                float(carry[j]),
+                float(weights[j]),
+                makespan,
+                robot_ids,
+            )
         finish = start + float(carry[j])
         for r in team:
             queues[r].append(j)
             end[r] = finish
             last[r] = j
         makespan = max(makespan, finish)
-        awards.append(Award(problem.tasks[j].id, tuple(robot_ids[r] for r in team), cost,
-                            start, finish, runner))
+        awards.append(
+            Award(
+                problem.tasks[j].id,
+                tuple(robot_ids[r] for r in team),
+                cost,
+                start,
+                finish,
+                runner,
+            )
+        )
     schedule = Schedule(problem, queues, partial=initial is not None or len(todo) < m)
-    return CNPResult(schedule.plan(), schedule.objectives, tuple(awards),
-                     time.perf_counter() - t0, schedule)
+    return CNPResult(
+        schedule.plan(),
+        schedule.objectives,
+        tuple(awards),
+        time.perf_counter() - t0,
+        schedule,
+    )
 
 
-def _award_team(objective: Objective, L: int, arrival: np.ndarray, end: np.ndarray,
-                carry: float, weight: float, makespan: float, robot_ids: list[str]
-                ) -> tuple[list[int], float, float, tuple[str, float] | None]:
+def _award_team(
+    objective: Objective,
+    L: int,
+    arrival: np.ndarray,
+    end: np.ndarray,
+    carry: float,
+    weight: float,
+    makespan: float,
+    robot_ids: list[str],
+) -> tuple[list[int], float, float, tuple[str, float] | None]:
     """Cheapest team of ``L`` robots for one task; see the module docstring."""
     by_arrival = np.argsort(arrival, kind="stable")
     best: tuple[float, float, list[int]] | None = None
@@ -136,7 +177,8 @@ def _award_team(objective: Objective, L: int, arrival: np.ndarray, end: np.ndarr
                 cost = weight * (s + carry)
             else:
                 cost = max(s + carry - makespan, 0.0) + 1e-6 * float(
-                    sum(s - end[r] for r in team))
+                    sum(s - end[r] for r in team)
+                )
         if best is None or cost < best[0] - 1e-12:
             if best is not None:
                 second = (best[0], best[2])

@@ -23,8 +23,9 @@ __all__ = ["CostMatrix", "EuclideanOracle", "Problem", "TravelTimeOracle"]
 class TravelTimeOracle(Protocol):
     """Anything that answers travel times in seconds between two lists of points."""
 
-    def times(self, sources: Sequence[Sequence[float]],
-              targets: Sequence[Sequence[float]]) -> np.ndarray:
+    def times(
+        self, sources: Sequence[Sequence[float]], targets: Sequence[Sequence[float]]
+    ) -> np.ndarray:
         """Shape ``(len(sources), len(targets))``; ``inf`` where unreachable."""
         ...
 
@@ -37,12 +38,16 @@ class EuclideanOracle:
             raise InvalidInput("speed: must be a positive finite number")
         self.speed = float(speed)
 
-    def times(self, sources: Sequence[Sequence[float]],
-              targets: Sequence[Sequence[float]]) -> np.ndarray:
+    def times(
+        self, sources: Sequence[Sequence[float]], targets: Sequence[Sequence[float]]
+    ) -> np.ndarray:
         """Euclidean distance divided by the speed."""
         s = np.asarray(sources, dtype=float).reshape(-1, 2)
         t = np.asarray(targets, dtype=float).reshape(-1, 2)
-        return np.hypot(s[:, None, 0] - t[None, :, 0], s[:, None, 1] - t[None, :, 1]) / self.speed
+        return (
+            np.hypot(s[:, None, 0] - t[None, :, 0], s[:, None, 1] - t[None, :, 1])
+            / self.speed
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -52,7 +57,8 @@ class CostMatrix:
     ``carry[j]``: pickup j to dropoff j (t_jj). ``trans[i, j]``: dropoff i to pickup j
     (t_ij). ``start[r, j]``: robot r's position to pickup j. ``from_node`` stacks
     ``trans`` over ``start`` and adds a zero column, shape ``(m + n, m + 1)``: row u is
-    where node u ends (task u's dropoff, or robot u - m's position), column m is "nowhere".
+    where node u ends (task u's dropoff, or robot u - m's position); column m is
+    "nowhere".
     """
 
     carry: np.ndarray
@@ -66,24 +72,33 @@ class CostMatrix:
         return self.from_node.tolist()
 
     @classmethod
-    def build(cls, robots: Sequence[Robot], tasks: Sequence[Task],
-              oracle: TravelTimeOracle) -> CostMatrix:
+    def build(
+        cls, robots: Sequence[Robot], tasks: Sequence[Task], oracle: TravelTimeOracle
+    ) -> CostMatrix:
         """Ask ``oracle`` for every time a plan over these robots and tasks can need."""
         m, n = len(tasks), len(robots)
         pick = [t.pickup for t in tasks]
         drop = [t.dropoff for t in tasks]
         if m:
-            carry = np.array([oracle.times([t.pickup], [t.dropoff])[0, 0] for t in tasks])
+            carry = np.array(
+                [oracle.times([t.pickup], [t.dropoff])[0, 0] for t in tasks]
+            )
             trans = np.asarray(oracle.times(drop, pick), dtype=float).reshape(m, m)
-            start = np.asarray(oracle.times([r.position for r in robots], pick),
-                               dtype=float).reshape(n, m)
+            start = np.asarray(
+                oracle.times([r.position for r in robots], pick), dtype=float
+            ).reshape(n, m)
         else:
             carry, trans, start = np.zeros(0), np.zeros((0, 0)), np.zeros((n, 0))
         return cls.from_arrays(carry, trans, start, [t.id for t in tasks])
 
     @classmethod
-    def from_arrays(cls, carry: np.ndarray, trans: np.ndarray, start: np.ndarray,
-                    task_ids: Sequence[str] | None = None) -> CostMatrix:
+    def from_arrays(
+        cls,
+        carry: np.ndarray,
+        trans: np.ndarray,
+        start: np.ndarray,
+        task_ids: Sequence[str] | None = None,
+    ) -> CostMatrix:
         """Wrap given arrays; checks shapes and that every dropoff can be reached."""
         carry = np.asarray(carry, dtype=float)
         trans = np.asarray(trans, dtype=float)
@@ -94,7 +109,9 @@ class CostMatrix:
         ids = list(task_ids) if task_ids is not None else [str(j) for j in range(m)]
         for j in range(m):
             if not math.isfinite(carry[j]) or carry[j] < 0:
-                raise InfeasibleTask(ids[j], "its dropoff cannot be reached from its pickup")
+                raise InfeasibleTask(
+                    ids[j], "its dropoff cannot be reached from its pickup"
+                )
         fn = np.zeros((m + start.shape[0], m + 1))
         fn[:m, :m] = trans
         fn[m:, :m] = start
@@ -112,16 +129,18 @@ class Problem:
     costs: CostMatrix
 
     @classmethod
-    def build(cls, robots: Sequence[Robot], tasks: Sequence[Task],
-              oracle: TravelTimeOracle) -> Problem:
+    def build(
+        cls, robots: Sequence[Robot], tasks: Sequence[Task], oracle: TravelTimeOracle
+    ) -> Problem:
         """Validate ids and team sizes, then build the cost matrix from ``oracle``."""
         robots, tasks = tuple(robots), tuple(tasks)
         cls._validate(robots, tasks)
         return cls(robots, tasks, CostMatrix.build(robots, tasks, oracle))
 
     @classmethod
-    def from_costs(cls, robots: Sequence[Robot], tasks: Sequence[Task],
-                   costs: CostMatrix) -> Problem:
+    def from_costs(
+        cls, robots: Sequence[Robot], tasks: Sequence[Task], costs: CostMatrix
+    ) -> Problem:
         """A problem over a cost matrix computed elsewhere."""
         robots, tasks = tuple(robots), tuple(tasks)
         cls._validate(robots, tasks)
@@ -138,7 +157,9 @@ class Problem:
         for t in tasks:
             if t.robots_required > len(robots):
                 raise InfeasibleTask(
-                    t.id, f"needs {t.robots_required} robots but the fleet has {len(robots)}")
+                    t.id,
+                    f"needs {t.robots_required} robots but the fleet has {len(robots)}",
+                )
         for r in robots:
             if not math.isfinite(r.available_at):
                 raise InvalidInput(f"robot {r.id}.available_at: must be finite")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from types import MappingProxyType
 
 from allocation.errors import InvalidInput
@@ -41,7 +41,9 @@ class Robot:
     def __post_init__(self) -> None:
         if not self.id:
             raise InvalidInput("robot.id: must not be empty")
-        object.__setattr__(self, "position", _point(self.position, f"robot {self.id}.position"))
+        object.__setattr__(
+            self, "position", _point(self.position, f"robot {self.id}.position")
+        )
         if not math.isfinite(self.available_at):
             raise InvalidInput(f"robot {self.id}.available_at: must be finite")
 
@@ -60,9 +62,15 @@ class Task:
     def __post_init__(self) -> None:
         if not self.id:
             raise InvalidInput("task.id: must not be empty")
-        object.__setattr__(self, "pickup", _point(self.pickup, f"task {self.id}.pickup"))
-        object.__setattr__(self, "dropoff", _point(self.dropoff, f"task {self.id}.dropoff"))
-        if isinstance(self.robots_required, bool) or not isinstance(self.robots_required, int):
+        object.__setattr__(
+            self, "pickup", _point(self.pickup, f"task {self.id}.pickup")
+        )
+        object.__setattr__(
+            self, "dropoff", _point(self.dropoff, f"task {self.id}.dropoff")
+        )
+        if isinstance(self.robots_required, bool) or not isinstance(
+            self.robots_required, int
+        ):
             raise InvalidInput(f"task {self.id}.robots_required: must be an integer")
         if self.robots_required < 1:
             raise InvalidInput(f"task {self.id}.robots_required: must be at least 1")
@@ -75,11 +83,11 @@ class Task:
 
     @property
     def weight(self) -> float:
-        """This task's weight in the ``completion`` objective (:func:`priority_weight`)."""
+        """Weight of this task in the ``completion`` objective (priority_weight)."""
         return priority_weight(self.priority)
 
 
-class Objective(str, Enum):
+class Objective(StrEnum):
     """What a plan minimises.
 
     ``travel``: Eq. 3.4, the sum over robots of travel to each pickup, carry to its
@@ -110,13 +118,16 @@ class Objectives:
 
     def as_dict(self) -> dict[str, float]:
         """``{"travel_s": ..., "completion_s": ..., "makespan_s": ...}``."""
-        return {"travel_s": self.travel_s, "completion_s": self.completion_s,
-                "makespan_s": self.makespan_s}
+        return {
+            "travel_s": self.travel_s,
+            "completion_s": self.completion_s,
+            "makespan_s": self.makespan_s,
+        }
 
 
 @dataclass(frozen=True)
 class Plan:
-    """Each robot's ordered queue of task ids; a team task is in every member's queue."""
+    """Each robot's ordered queue of task ids; a team task is in every member's."""
 
     queues: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
 

@@ -35,8 +35,9 @@ class Schedule:
     that members wait on each other forever.
     """
 
-    def __init__(self, problem: Problem, queues: Sequence[Sequence[int]],
-                 partial: bool = False) -> None:
+    def __init__(
+        self, problem: Problem, queues: Sequence[Sequence[int]], partial: bool = False
+    ) -> None:
         self.problem = problem
         self.m = len(problem.tasks)
         self.n = len(problem.robots)
@@ -53,7 +54,9 @@ class Schedule:
         for r, q in enumerate(self.queues):
             for t in q:
                 if not 0 <= t < self.m:
-                    raise InvalidPlan(f"robot {problem.robots[r].id}: unknown task index {t}")
+                    raise InvalidPlan(
+                        f"robot {problem.robots[r].id}: unknown task index {t}"
+                    )
                 self.members[t].append(r)
         for t, mem in enumerate(self.members):
             task = problem.tasks[t]
@@ -62,15 +65,19 @@ class Schedule:
             if len(mem) != task.robots_required or len(set(mem)) != len(mem):
                 raise InvalidPlan(
                     f"task {task.id!r} is held by {len(mem)} queue entries, "
-                    f"needs {task.robots_required} distinct robots")
+                    f"needs {task.robots_required} distinct robots"
+                )
         self.start: list[float] = [0.0] * self.m
         self.finish: list[float] = [0.0] * self.m
         self.end: list[float] = list(self._avail)
-        self._pos: list[dict[int, int]] = [{t: k for k, t in enumerate(q)}
-                                           for q in self.queues]
+        self._pos: list[dict[int, int]] = [
+            {t: k for k, t in enumerate(q)} for q in self.queues
+        ]
         run = self._run(dict.fromkeys(range(self.n), 0), self.queues.__getitem__)
         if run is None:
-            raise InvalidPlan("team tasks are ordered so that their members wait forever")
+            raise InvalidPlan(
+                "team tasks are ordered so that their members wait forever"
+            )
         start, finish, ends = run
         for t, s in start.items():
             self.start[t] = s
@@ -82,8 +89,9 @@ class Schedule:
 
     # -- evaluation --------------------------------------------------------------
 
-    def _run(self, starts: Mapping[int, int], queue_of: Callable[[int], list[int]]
-             ) -> tuple[dict[int, float], dict[int, float], dict[int, float]] | None:
+    def _run(
+        self, starts: Mapping[int, int], queue_of: Callable[[int], list[int]]
+    ) -> tuple[dict[int, float], dict[int, float], dict[int, float]] | None:
         """Timeline of each robot r in ``starts`` from queue position ``starts[r]`` on.
 
         Earlier positions keep their stored times. Every member of a team task met on
@@ -187,9 +195,16 @@ class Schedule:
                         todo.append(g)
         return first
 
-    def _evaluate(self, changes: Mapping[int, list[int]]
-                  ) -> tuple[dict[int, int], tuple[dict[int, float], dict[int, float],
-                                                   dict[int, float]], Objectives] | None:
+    def _evaluate(
+        self, changes: Mapping[int, list[int]]
+    ) -> (
+        tuple[
+            dict[int, int],
+            tuple[dict[int, float], dict[int, float], dict[int, float]],
+            Objectives,
+        ]
+        | None
+    ):
         firsts = self._affected(changes)
 
         def queue_of(r: int) -> list[int]:
@@ -198,7 +213,7 @@ class Schedule:
         run = self._run(firsts, queue_of)
         if run is None:
             return None
-        start, finish, ends = run
+        _, finish, ends = run
         w, finish_old, end_old = self._w, self.finish, self.end
         travel = self.travel
         completion = self.completion
@@ -231,10 +246,12 @@ class Schedule:
         return sorted(self._affected(changes))
 
     def apply(self, changes: Mapping[int, list[int]]) -> Objectives:
-        """Replace the queues in ``changes``; raises :class:`InvalidPlan` on deadlock."""
+        """Replace the queues in ``changes``; :class:`InvalidPlan` on deadlock."""
         out = self._evaluate(changes)
         if out is None:
-            raise InvalidPlan("the change orders team tasks so that members wait forever")
+            raise InvalidPlan(
+                "the change orders team tasks so that members wait forever"
+            )
         firsts, (start, finish, ends), objectives = out
         for r, q in changes.items():
             for t in self.queues[r]:
@@ -281,8 +298,12 @@ class Schedule:
     def plan(self) -> Plan:
         """The queues as a :class:`Plan` of ids."""
         tasks, robots = self.problem.tasks, self.problem.robots
-        return Plan({robots[r].id: tuple(tasks[t].id for t in q)
-                     for r, q in enumerate(self.queues)})
+        return Plan(
+            {
+                robots[r].id: tuple(tasks[t].id for t in q)
+                for r, q in enumerate(self.queues)
+            }
+        )
 
     def member_matrix(self) -> np.ndarray:
         """Boolean ``(m, n)``: whether robot r holds task t."""

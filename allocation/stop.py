@@ -12,8 +12,15 @@ from typing import Protocol
 
 from allocation.errors import InvalidInput
 
-__all__ = ["FirstOf", "MaxIterations", "MaxRuntime", "NetGain", "NoImprovement",
-           "SearchState", "StoppingCriterion"]
+__all__ = [
+    "FirstOf",
+    "MaxIterations",
+    "MaxRuntime",
+    "NetGain",
+    "NoImprovement",
+    "SearchState",
+    "StoppingCriterion",
+]
 
 
 @dataclass(frozen=True)
@@ -25,7 +32,9 @@ class SearchState:
     best: float
     current: float
     since_improvement: int
-    best_history: tuple[tuple[float, float], ...] = ()  # (elapsed_s, best) at improvements
+    best_history: tuple[
+        tuple[float, float], ...
+    ] = ()  # (elapsed_s, best) at improvements
 
 
 class StoppingCriterion(Protocol):

@@ -43,6 +43,27 @@ from allocation.stop import (
 __all__ = ["SearchResult", "TabuParams", "default_stop", "local_search", "tabu_search"]
 
 _EPS = 1e-9
+_TIE = 1e-3  # weight of travel per robot that breaks makespan ties between moves
+
+
+def _score(obj: Objectives, objective: Objective, n: int) -> float:
+    """What moves are ranked by: the objective, makespan with a small travel tie-break
+    so the search can cross its plateaus."""
+    if objective is Objective.MAKESPAN:
+        return obj.makespan_s + _TIE * obj.travel_s / max(n, 1)
+    return obj.of(objective)
+
+
+def _better(a: Objectives, b: Objectives, objective: Objective) -> bool:
+    """Whether ``a`` beats ``b``: on the objective first, then (makespan) on travel."""
+    va, vb = a.of(objective), b.of(objective)
+    if va < vb - _EPS:
+        return True
+    return (
+        objective is Objective.MAKESPAN
+        and va <= vb + _EPS
+        and a.travel_s < b.travel_s - _EPS
+    )
 
 
 @dataclass(frozen=True)
@@ -87,21 +108,32 @@ class SearchResult:
 
 
 def default_stop(time_budget_s: float = 2.0, patience: int = 60) -> StoppingCriterion:
-    """``patience`` iterations without a new best, or the time budget, whichever first."""
-    return FirstOf(NoImprovement(patience), MaxRuntime(time_budget_s),
-                   MaxIterations(100_000))
+    """``patience`` iterations without a new best, or the time budget: the first."""
+    return FirstOf(
+        NoImprovement(patience), MaxRuntime(time_budget_s), MaxIterations(100_000)
+    )
 
 
-def local_search(problem: Problem, objective: Objective | str = Objective.COMPLETION,
-                 initial: Plan | Sequence[Sequence[int]] | None = None) -> SearchResult:
+def local_search(
+    problem: Problem,
+    objective: Objective | str = Objective.COMPLETION,
+    initial: Plan | Sequence[Sequence[int]] | None = None,
+) -> SearchResult:
     """The thesis' simplified local search (§3.3.4): one iteration, no tabu list."""
-    return tabu_search(problem, objective, initial, stop=MaxIterations(1), use_tabu=False)
+    return tabu_search(
+        problem, objective, initial, stop=MaxIterations(1), use_tabu=False
+    )
 
 
-def tabu_search(problem: Problem, objective: Objective | str = Objective.COMPLETION,
-                initial: Plan | Sequence[Sequence[int]] | None = None,
-                params: TabuParams | None = None, stop: StoppingCriterion | None = None,
-                seed: int = 0, use_tabu: bool = True) -> SearchResult:
+def tabu_search(
+    problem: Problem,
+    objective: Objective | str = Objective.COMPLETION,
+    initial: Plan | Sequence[Sequence[int]] | None = None,
+    params: TabuParams | None = None,
+    stop: StoppingCriterion | None = None,
+    seed: int = 0,
+    use_tabu: bool = True,
+) -> SearchResult:
     """Improve ``initial`` (default: the CNP plan) and return the best plan found.
 
     The result is never worse than the seed under ``objective``. Deterministic for a
@@ -122,35 +154,58 @@ def tabu_search(problem: Problem, objective: Objective | str = Objective.COMPLET
     seed_obj = sched.objectives
     m, n = sched.m, sched.n
     extra = params.extra_moves if params.extra_moves is not None else n // 4
-    current = seed_obj.of(objective)
+    current = _score(seed_obj, objective, n)
     best, best_queues, best_obj = current, [list(q) for q in sched.queues], seed_obj
     tabu_until = np.zeros((m, n), dtype=np.int64)
-    history: list[tuple[float, float]] = [(0.0, best)]
+    # a tenure longer than the instance has (task, robot) pairs would forbid every move
+    tenure = min(params.tenure, max(1, (m * n) // 4))
+    history: list[tuple[float, float]] = [(0.0, seed_obj.of(objective))]
     it = since = moves = 0
     nb = _Neighbourhood(problem, params.block, rng)
-    while m and not stop(SearchState(it, time.perf_counter() - t0, best, current, since,
-                                     tuple(history))):
+    while m and not stop(
+        SearchState(
+            it,
+            time.perf_counter() - t0,
+            best_obj.of(objective),
+            current,
+            since,
+            tuple(history),
+        )
+    ):
         it += 1
-        applied = nb.step(sched, objective, tabu_until if use_tabu else None, it, best,
-                          params.candidates, extra)
+        applied = nb.step(
+            sched,
+            objective,
+            tabu_until if use_tabu else None,
+            it,
+            best,
+            params.candidates,
+            extra,
+        )
+        if not applied and use_tabu:  # every move is tabu: take the best one anyway
+            applied = nb.step(
+                sched, objective, None, it, best, params.candidates, extra
+            )
         if not applied:
             break
         for t, r_from, _ in applied:
             if use_tabu:
-                tabu_until[t, r_from] = it + params.tenure + int(
-                    rng.integers(0, params.tenure // 2 + 1))
+                tabu_until[t, r_from] = (
+                    it + tenure + int(rng.integers(0, tenure // 2 + 1))
+                )
         moves += len(applied)
-        current = sched.value(objective)
-        if current < best - _EPS:
-            best, best_queues, best_obj = current, [list(q) for q in sched.queues], \
-                sched.objectives
+        now = sched.objectives
+        current = _score(now, objective, n)
+        if _better(now, best_obj, objective):
+            best, best_queues, best_obj = current, [list(q) for q in sched.queues], now
             since = 0
-            history.append((time.perf_counter() - t0, best))
+            history.append((time.perf_counter() - t0, best_obj.of(objective)))
         else:
             since += 1
     final = Schedule(problem, best_queues)
-    return SearchResult(final.plan(), best_obj, seed_obj, it, moves,
-                        time.perf_counter() - t0, final)
+    return SearchResult(
+        final.plan(), best_obj, seed_obj, it, moves, time.perf_counter() - t0, final
+    )
 
 
 class _Neighbourhood:
@@ -236,10 +291,13 @@ class _Neighbourhood:
                 tWpost.append(row[4])
         i64 = np.int64
         M = len(vt)
-        if M > self.block:
+        if self.block < M:
             if self._order.size < self.block:
                 self._order = self.rng.permutation(M)
-            rows, self._order = np.sort(self._order[: self.block]), self._order[self.block:]
+            rows, self._order = (
+                np.sort(self._order[: self.block]),
+                self._order[self.block :],
+            )
             rows = rows[rows < M]
         else:
             rows = np.arange(M)
@@ -247,9 +305,17 @@ class _Neighbourhood:
         self.vt, self.vr = np.array(vt, i64), np.array(vr, i64)
         self.vprev, self.vnext = np.array(vprev, i64), np.array(vnext, i64)
         self.vpos, self.vF, self.vW = np.array(vpos, i64), np.array(vF), np.array(vW)
-        self.su, self.sn, self.sr = np.array(su, i64), np.array(sn, i64), np.array(sr, i64)
+        self.su, self.sn, self.sr = (
+            np.array(su, i64),
+            np.array(sn, i64),
+            np.array(sr, i64),
+        )
         self.spos, self.sF, self.sW = np.array(spos, i64), np.array(sF), np.array(sW)
-        self.tS, self.tL, self.tG = np.array(tS), np.array(tL, dtype=float), np.array(tG)
+        self.tS, self.tL, self.tG = (
+            np.array(tS),
+            np.array(tL, dtype=float),
+            np.array(tG),
+        )
         self.tWpre, self.tWpost = np.array(tWpre), np.array(tWpost)
         # the slot right after each entry: where that entry's suffix starts
         self.vslot = np.searchsorted(self.sr, self.vr, side="left") + self.vpos + 1
@@ -278,22 +344,30 @@ class _Neighbourhood:
         if not self.teams:
             return self.tWpre[slot] * delta
         size = self.tL[slot]
-        return (self.tWpre[slot] * delta
-                + self.tWpost[slot] * size * self._team_shift(delta, slot))
+        return self.tWpre[slot] * delta + self.tWpost[slot] * size * self._team_shift(
+            delta, slot
+        )
 
-    def _others_max(self, sched: Schedule, ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
+    def _others_max(
+        self, sched: Schedule, ra: np.ndarray, rb: np.ndarray
+    ) -> np.ndarray:
         """Largest queue end among robots other than ``ra`` and ``rb`` (broadcast)."""
-        last = np.array([sched.end[r] if sched.queues[r] else -np.inf
-                         for r in range(self.n)])
+        last = np.array(
+            [sched.end[r] if sched.queues[r] else -np.inf for r in range(self.n)]
+        )
         top = np.argsort(-last)[:3]
         vals = np.concatenate([last[top], np.full(3 - len(top), -np.inf)])
         idx = np.concatenate([top, np.full(3 - len(top), -1)])
-        out = np.where((idx[0] != ra) & (idx[0] != rb), vals[0],
-                       np.where((idx[1] != ra) & (idx[1] != rb), vals[1], vals[2]))
+        out = np.where(
+            (idx[0] != ra) & (idx[0] != rb),
+            vals[0],
+            np.where((idx[1] != ra) & (idx[1] != rb), vals[1], vals[2]),
+        )
         return np.maximum(out, 0.0)
 
-    def _price(self, sched: Schedule, objective: Objective
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _price(
+        self, sched: Schedule, objective: Objective
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Approximate objective after each move of the block's entries.
 
         Relocate ``(B, S)``: block entry a into slot s. Swap ``(B, M)``: block entry a
@@ -314,7 +388,9 @@ class _Neighbourhood:
         ins = into + cv[R][:, None] + fn[tR][:, sn] - fn[su, sn][None, :]
         same = sr[None, :] == rR[:, None]
         r_valid = ~(member[tR][:, sr] & ~same)
-        r_valid &= ~(same & ((su[None, :] == tR[:, None]) | (su[None, :] == pR[:, None])))
+        r_valid &= ~(
+            same & ((su[None, :] == tR[:, None]) | (su[None, :] == pR[:, None]))
+        )
         p_row = fn[pR][:, vt]
         drow = p_row + cv[None, :] + fnT[nR][:, vt] - own[R][:, None]
         p_col = fnT[tR][:, vprev]
@@ -332,42 +408,67 @@ class _Neighbourhood:
         elif objective is Objective.COMPLETION:
             eff = self._eff_completion
             wv, vF = w[vt], self.vF
-            reloc = (cur + (-wv[R] * vF[R])[:, None] + eff(rem[:, None], slot_a)
-                     + wv[R][:, None] * (self.sF[None, :] + into + cv[R][:, None])
-                     + eff(ins, slot_s))
+            reloc = (
+                cur
+                + (-wv[R] * vF[R])[:, None]
+                + eff(rem[:, None], slot_a)
+                + wv[R][:, None] * (self.sF[None, :] + into + cv[R][:, None])
+                + eff(ins, slot_s)
+            )
             dep = vF - own_in - cv
-            crow = (wv[None, :] * (dep[R][:, None] + p_row + cv[None, :])
-                    - (wv[R] * vF[R])[:, None] + eff(drow, slot_a))
-            ccol = (wv[R][:, None] * (dep[None, :] + p_col + cv[R][:, None])
-                    - (wv * vF)[None, :] + eff(dcol, slot_b))
+            crow = (
+                wv[None, :] * (dep[R][:, None] + p_row + cv[None, :])
+                - (wv[R] * vF[R])[:, None]
+                + eff(drow, slot_a)
+            )
+            ccol = (
+                wv[R][:, None] * (dep[None, :] + p_col + cv[R][:, None])
+                - (wv * vF)[None, :]
+                + eff(dcol, slot_b)
+            )
             swap = cur + crow + ccol
         else:
             end = np.array(sched.end)
             new_a = end[rR] + rem
             new_b = np.where(same, new_a[:, None] + ins, end[sr][None, :] + ins)
-            reloc = np.maximum(np.maximum(self._others_max(sched, rR[:, None], sr[None, :]),
-                                          np.where(same, -np.inf, new_a[:, None])), new_b)
-            swap = np.maximum(np.maximum(self._others_max(sched, rR[:, None], vr[None, :]),
-                                         end[rR][:, None] + drow), end[vr][None, :] + dcol)
+            reloc = np.maximum(
+                np.maximum(
+                    self._others_max(sched, rR[:, None], sr[None, :]),
+                    np.where(same, -np.inf, new_a[:, None]),
+                ),
+                new_b,
+            )
+            swap = np.maximum(
+                np.maximum(
+                    self._others_max(sched, rR[:, None], vr[None, :]),
+                    end[rR][:, None] + drow,
+                ),
+                end[vr][None, :] + dcol,
+            )
+            tie = _TIE * (sched.travel + 0.0) / max(self.n, 1)
+            reloc = reloc + tie + _TIE / max(self.n, 1) * (rem[:, None] + ins)
+            swap = swap + tie + _TIE / max(self.n, 1) * (drow + dcol)
         tails, t_valid = self._price_tails(sched, objective, cur)
         return reloc, r_valid, swap, s_valid, tails, t_valid
 
-    def _price_tails(self, sched: Schedule, objective: Objective, cur: float
-                     ) -> tuple[np.ndarray, np.ndarray]:
+    def _price_tails(
+        self, sched: Schedule, objective: Objective, cur: float
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Approximate objective after exchanging the tails of two queues, ``(B, S)``.
 
         Slot a (after node u_a, before n_a) and slot b: queue A keeps its head up to
         u_a and takes B's tail from n_b on, and vice versa (2-opt* between queues).
         """
-        fn, su, sn, sr, sF, sW = self.fn, self.su, self.sn, self.sr, self.sF, self.sW
+        fn, su, sn, sr, sF = self.fn, self.su, self.sn, self.sr, self.sF
         A = self.tail_rows
         uA, nA, rA = su[A], sn[A], sr[A]
         cross_ab = fn[uA][:, sn]  # u_a -> n_b
         cross_ba = fn[su][:, nA].T  # u_b -> n_a
         keep_a = fn[uA, nA]
         keep_b = fn[su, sn]
-        valid = (sr[None, :] != rA[:, None]) & ~((nA[:, None] == self.m)
-                                                 & (sn[None, :] == self.m))
+        valid = (sr[None, :] != rA[:, None]) & ~(
+            (nA[:, None] == self.m) & (sn[None, :] == self.m)
+        )
         FA, FB = sF[A][:, None], sF[None, :]
         shift_a_tail = FB + cross_ba - FA - keep_a[:, None]  # a's tail now after u_b
         shift_b_tail = FA + cross_ab - FB - keep_b[None, :]
@@ -384,10 +485,47 @@ class _Neighbourhood:
         new_a = FA + cross_ab + tail_b
         new_b = FB + cross_ba + tail_a
         others = self._others_max(sched, rA[:, None], sr[None, :])
-        return np.maximum(np.maximum(others, new_a), new_b), valid
+        tie = _TIE / max(self.n, 1) * (sched.travel + shift_a_tail + shift_b_tail)
+        return np.maximum(np.maximum(others, new_a), new_b) + tie, valid
 
-    def _changes(self, sched: Schedule, kind: int, a: int, b: int
-                 ) -> tuple[dict[int, list[int]], list[tuple[int, int, int]]] | None:
+    @staticmethod
+    def _repair(
+        sched: Schedule,
+        changes: dict[int, list[int]],
+        moved: list[tuple[int, int, int]],
+    ) -> dict[int, list[int]] | None:
+        """Re-slot each moved team task in its other members' queues so that its order
+        with the other team tasks agrees with the queue it moved into; None if it can't.
+        """
+        req, queues = sched._req, sched.queues
+        new = dict(changes)
+        touched = False
+        for t, _, leader in moved:
+            if req[t] == 1:
+                continue
+            lead = new.get(leader, queues[leader])
+            if t not in lead:
+                continue
+            k = lead.index(t)
+            before = {u for u in lead[:k] if req[u] > 1}
+            after = {u for u in lead[k + 1 :] if req[u] > 1}
+            holders = {g for g in sched.members[t] if g not in new}
+            holders.update(g for g, q in new.items() if t in q)
+            for g in holders - {leader}:
+                gq = list(new.get(g, queues[g]))
+                gq.remove(t)
+                at = 1 + max((i for i, u in enumerate(gq) if u in before), default=-1)
+                if any(u in after for u in gq[:at]):
+                    return None
+                gq.insert(at, t)
+                if gq != new.get(g, queues[g]):
+                    new[g] = gq
+                    touched = True
+        return new if touched else None
+
+    def _changes(
+        self, sched: Schedule, kind: int, a: int, b: int
+    ) -> tuple[dict[int, list[int]], list[tuple[int, int, int]]] | None:
         """Queues after a move, and ``(task, from robot, to robot)`` for the tabu list.
 
         None when the move would put a team task twice into one queue.
@@ -420,10 +558,17 @@ class _Neighbourhood:
         qa[p1], qb[p2] = t2, t1
         return {r1: qa, r2: qb}, [(t1, r1, r2), (t2, r2, r1)]
 
-    def step(self, sched: Schedule, objective: Objective, tabu_until: np.ndarray | None,
-             it: int, best: float, candidates: int, extra: int
-             ) -> list[tuple[int, int, int]]:
-        """Apply one iteration's moves to ``sched``; returns them, empty if none allowed."""
+    def step(
+        self,
+        sched: Schedule,
+        objective: Objective,
+        tabu_until: np.ndarray | None,
+        it: int,
+        best: float,
+        candidates: int,
+        extra: int,
+    ) -> list[tuple[int, int, int]]:
+        """Apply one iteration's moves to ``sched`` and return them (empty: none)."""
         self._arrays(sched)
         reloc, r_valid, swap, s_valid, tails, t_valid = self._price(sched, objective)
         R = self.rows
@@ -431,11 +576,15 @@ class _Neighbourhood:
         A = self.tail_rows
         if tabu_until is not None:
             r_tabu = tabu_until[tR][:, self.sr] > it
-            s_tabu = ((tabu_until[self.vt][:, rR].T > it)
-                      | (tabu_until[tR][:, self.vr] > it))
-            padded = np.vstack([tabu_until, np.zeros((1, self.n), dtype=tabu_until.dtype)])
-            t_tabu = ((padded[self.sn][:, self.sr[A]].T > it)
-                      | (padded[self.sn[A]][:, self.sr] > it))
+            s_tabu = (it < tabu_until[self.vt][:, rR].T) | (
+                tabu_until[tR][:, self.vr] > it
+            )
+            padded = np.vstack(
+                [tabu_until, np.zeros((1, self.n), dtype=tabu_until.dtype)]
+            )
+            t_tabu = (it < padded[self.sn][:, self.sr[A]].T) | (
+                padded[self.sn[A]][:, self.sr] > it
+            )
         else:
             r_tabu = np.zeros_like(r_valid)
             s_tabu = np.zeros_like(s_valid)
@@ -444,9 +593,13 @@ class _Neighbourhood:
         r_ok = r_valid & (~r_tabu | aspire_r)
         s_ok = s_valid & (~s_tabu | aspire_s)
         t_ok = t_valid & (~t_tabu | (tails < best - _EPS))
-        flat = np.concatenate([np.where(r_ok, reloc, np.inf).ravel(),
-                               np.where(s_ok, swap, np.inf).ravel(),
-                               np.where(t_ok, tails, np.inf).ravel()])
+        flat = np.concatenate(
+            [
+                np.where(r_ok, reloc, np.inf).ravel(),
+                np.where(s_ok, swap, np.inf).ravel(),
+                np.where(t_ok, tails, np.inf).ravel(),
+            ]
+        )
         n_reloc = reloc.size
         n_swap = n_reloc + swap.size
         S, M = reloc.shape[1], len(self.vt)
@@ -454,8 +607,11 @@ class _Neighbourhood:
         if finite == 0:
             return []
         pool = min(finite, 4 * candidates + 4 * extra)
-        idx = np.argpartition(flat, pool - 1)[:pool] if pool < flat.size else \
-            np.arange(flat.size)
+        idx = (
+            np.argpartition(flat, pool - 1)[:pool]
+            if pool < flat.size
+            else np.arange(flat.size)
+        )
         idx = idx[np.argsort(flat[idx], kind="stable")]
         idx = idx[np.isfinite(flat[idx])]
 
@@ -482,9 +638,12 @@ class _Neighbourhood:
             changes, tabu_moves = move
             obj = sched.evaluate(changes)
             if obj is None:
-                continue
+                changes = self._repair(sched, changes, tabu_moves)
+                obj = sched.evaluate(changes) if changes is not None else None
+                if obj is None or changes is None:
+                    continue
             evaluated += 1
-            v = obj.of(objective)
+            v = _score(obj, objective, self.n)
             if is_tabu and v >= best - _EPS:
                 continue
             if chosen is None or v < chosen[0] - _EPS:
@@ -514,10 +673,10 @@ class _Neighbourhood:
             if used.intersection(closure):
                 continue
             obj = sched.evaluate(changes)
-            if obj is None or obj.of(objective) >= current - _EPS:
+            if obj is None or _score(obj, objective, self.n) >= current - _EPS:
                 continue
             sched.apply(changes)
-            current = obj.of(objective)
+            current = _score(obj, objective, self.n)
             used.update(closure)
             applied = applied + tabu_moves
             done += 1

@@ -1,0 +1,1 @@
+"""The dispatcher service: wires allocation, control and sim together."""

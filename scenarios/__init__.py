@@ -1,4 +1,4 @@
-"""The example scenario files shipped with the dispatcher (see shared scenario-format)."""
+"""The example scenario files shipped with the dispatcher (scenario-format.md)."""
 
 from __future__ import annotations
 

@@ -17,18 +17,19 @@ class ScenarioError(SimError):
     def __init__(self, source: str, problems: list[tuple[str, str]]) -> None:
         self.source = source
         self.problems = problems
-        lines = "; ".join(f"{field}: {reason}" if field else reason
-                          for field, reason in problems)
+        lines = "; ".join(
+            f"{field}: {reason}" if field else reason for field, reason in problems
+        )
         super().__init__(f"{source}: {lines}")
 
 
 class MapError(SimError):
     """A point that is off the map, inside a rack, too close to one, or unreachable."""
 
-    def __init__(self, point: tuple[float, float], reason: str, what: str = "point") -> None:
+    def __init__(
+        self, point: tuple[float, float], reason: str, what: str = "point"
+    ) -> None:
         self.point = (float(point[0]), float(point[1]))
         self.reason = reason
         self.what = what
-        super().__init__(
-            f"{what} ({self.point[0]:g}, {self.point[1]:g}) {reason}"
-        )
+        super().__init__(f"{what} ({self.point[0]:g}, {self.point[1]:g}) {reason}")

@@ -24,7 +24,7 @@ Point = tuple[float, float]
 
 
 def grid_graph(free: np.ndarray, resolution: float) -> csr_matrix:
-    """8-connected graph of the free cells of a ``(ny, nx)`` grid, edge weights in metres.
+    """8-connected graph of the free cells of a ``(ny, nx)`` grid, weights in metres.
 
     Diagonal moves need both orthogonal neighbours free, so paths never cut a corner.
     """
@@ -32,8 +32,9 @@ def grid_graph(free: np.ndarray, resolution: float) -> csr_matrix:
     idx = np.arange(nx * ny).reshape(ny, nx)
     rows, cols, weights = [], [], []
 
-    def link(a_sl: tuple[slice, slice], b_sl: tuple[slice, slice], ok: np.ndarray,
-             w: float) -> None:
+    def link(
+        a_sl: tuple[slice, slice], b_sl: tuple[slice, slice], ok: np.ndarray, w: float
+    ) -> None:
         a, b = idx[a_sl][ok], idx[b_sl][ok]
         rows.extend((a, b))
         cols.extend((b, a))
@@ -41,10 +42,12 @@ def grid_graph(free: np.ndarray, resolution: float) -> csr_matrix:
 
     s = slice(None)
     # right and up neighbours
-    link((s, slice(0, nx - 1)), (s, slice(1, nx)),
-         free[:, :-1] & free[:, 1:], resolution)
-    link((slice(0, ny - 1), s), (slice(1, ny), s),
-         free[:-1, :] & free[1:, :], resolution)
+    link(
+        (s, slice(0, nx - 1)), (s, slice(1, nx)), free[:, :-1] & free[:, 1:], resolution
+    )
+    link(
+        (slice(0, ny - 1), s), (slice(1, ny), s), free[:-1, :] & free[1:, :], resolution
+    )
     diag = resolution * math.sqrt(2.0)
     # up-right: (iy, ix) -> (iy+1, ix+1), needs (iy, ix+1) and (iy+1, ix)
     ok = free[:-1, :-1] & free[1:, 1:] & free[:-1, 1:] & free[1:, :-1]
@@ -60,9 +63,9 @@ def grid_graph(free: np.ndarray, resolution: float) -> csr_matrix:
 class TravelTimes:
     """Travel-time oracle over a :class:`Warehouse` at a nominal ``speed`` (m/s).
 
-    ``times(sources, targets)`` is the interface ``allocation`` is handed; ``path`` gives
-    the waypoints of the same shortest path. ``searches`` counts Dijkstra runs, one per
-    distinct source cell over the oracle's lifetime.
+    ``times(sources, targets)`` is the interface ``allocation`` is handed; ``path``
+    gives the waypoints of the same shortest path. ``searches`` counts Dijkstra runs,
+    one per distinct source cell over the oracle's lifetime.
     """
 
     def __init__(self, warehouse: Warehouse, speed: float) -> None:
@@ -79,19 +82,23 @@ class TravelTimes:
         todo = sorted({int(c) for c in cells} - self._dist.keys())
         if not todo:
             return
-        dist, pred = dijkstra(self._graph, directed=False, indices=todo,
-                              return_predecessors=True)
+        dist, pred = dijkstra(
+            self._graph, directed=False, indices=todo, return_predecessors=True
+        )
         for k, c in enumerate(todo):
             self._dist[c] = dist[k].astype(np.float32)
             self._pred[c] = pred[k].astype(np.int32)
         self.searches += len(todo)
 
-    def cells(self, points: Sequence[Sequence[float]], what: str = "point") -> list[int]:
+    def cells(
+        self, points: Sequence[Sequence[float]], what: str = "point"
+    ) -> list[int]:
         """Free cells of ``points``; :class:`MapError` names the first bad one."""
         return [self.warehouse.cell_of(p, what) for p in points]
 
-    def distances(self, sources: Sequence[Sequence[float]],
-                  targets: Sequence[Sequence[float]]) -> np.ndarray:
+    def distances(
+        self, sources: Sequence[Sequence[float]], targets: Sequence[Sequence[float]]
+    ) -> np.ndarray:
         """Shortest-path lengths in metres, shape ``(len(sources), len(targets))``.
 
         ``inf`` where a target is not reachable from a source.
@@ -113,8 +120,9 @@ class TravelTimes:
             out[k] = row
         return out
 
-    def times(self, sources: Sequence[Sequence[float]],
-              targets: Sequence[Sequence[float]]) -> np.ndarray:
+    def times(
+        self, sources: Sequence[Sequence[float]], targets: Sequence[Sequence[float]]
+    ) -> np.ndarray:
         """Travel times in seconds at the nominal speed, shape ``(S, T)``."""
         return self.distances(sources, targets) / self.speed
 
@@ -122,13 +130,15 @@ class TravelTimes:
         """Travel time in seconds from ``a`` to ``b``."""
         return float(self.times([a], [b])[0, 0])
 
-    def check_reachable(self, a: Sequence[float], b: Sequence[float],
-                        what: str = "point") -> None:
+    def check_reachable(
+        self, a: Sequence[float], b: Sequence[float], what: str = "point"
+    ) -> None:
         """Raise :class:`MapError` naming ``b`` if it cannot be reached from ``a``."""
         ca, cb = self.warehouse.cell_of(a), self.warehouse.cell_of(b, what)
         if not self.warehouse.reachable(ca, cb):
-            raise MapError((b[0], b[1]), f"cannot be reached from ({a[0]:g}, {a[1]:g})",
-                           what)
+            raise MapError(
+                (b[0], b[1]), f"cannot be reached from ({a[0]:g}, {a[1]:g})", what
+            )
 
     def path(self, a: Sequence[float], b: Sequence[float]) -> list[Point]:
         """Waypoints of the shortest path from ``a`` to ``b``, ends included.
@@ -149,7 +159,9 @@ class TravelTimes:
         for k, p in enumerate(pts):
             nxt = pts[k + 1] if k + 1 < len(pts) else (float(b[0]), float(b[1]))
             prv = out[-1]
-            cross = (p[0] - prv[0]) * (nxt[1] - p[1]) - (p[1] - prv[1]) * (nxt[0] - p[0])
+            cross = (p[0] - prv[0]) * (nxt[1] - p[1]) - (p[1] - prv[1]) * (
+                nxt[0] - p[0]
+            )
             if abs(cross) > 1e-9:
                 out.append(p)
         out.append((float(b[0]), float(b[1])))

@@ -1,7 +1,8 @@
 """Scenario files (shared scenario-format.md): parsing and structural validation.
 
-Geometry (is a point free and reachable?) is checked by :class:`sim.warehouse.Warehouse`;
-this module only guarantees a well-formed document, with errors that name the field.
+Geometry (is a point free and reachable?) is checked by
+:class:`sim.warehouse.Warehouse`; this module only guarantees a well-formed document,
+with errors that name the field.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ class _Strict(BaseModel):
 
 
 class MapSpec(_Strict):
-    """The known map: size, grid resolution, racks as ``[x_min, y_min, x_max, y_max]``."""
+    """The known map: size, grid resolution, racks ``[x_min, y_min, x_max, y_max]``."""
 
     width: Positive
     height: Positive
@@ -85,7 +86,7 @@ Obstacle = Annotated[CircleObstacle | BoxObstacle, Field(discriminator="type")]
 
 
 class RobotModel(_Strict):
-    """Differential-drive parameters (thesis Fig. 2.1, Eq. 2.52), Husky-like defaults."""
+    """Differential-drive parameters (thesis Fig. 2.1, Eq. 2.52); Husky defaults."""
 
     wheel_radius: Positive = 0.165
     wheel_base: Positive = 0.555
@@ -107,7 +108,7 @@ class RobotSpec(_Strict):
 
 
 class Formation(_Strict):
-    """Team shape: a regular polygon of side ``spacing``, or explicit mounting offsets."""
+    """Team shape: a regular polygon of side ``spacing``, or explicit mount offsets."""
 
     spacing: Positive | None = None
     offsets: list[Point] | None = None
@@ -142,7 +143,11 @@ class TaskSpec(_Strict):
     @model_validator(mode="after")
     def _check_formation(self) -> TaskSpec:
         f = self.formation
-        if f is not None and f.offsets is not None and len(f.offsets) != self.robots_required:
+        if (
+            f is not None
+            and f.offsets is not None
+            and len(f.offsets) != self.robots_required
+        ):
             raise ValueError(
                 f"formation.offsets has {len(f.offsets)} points but robots_required is "
                 f"{self.robots_required}"
@@ -205,7 +210,7 @@ def _field_path(loc: tuple[int | str, ...]) -> str:
 
 
 def parse_scenario(data: Any, source: str = "scenario") -> Scenario:
-    """Validate a decoded JSON document; raise :class:`ScenarioError` naming each field."""
+    """Validate a decoded JSON document; :class:`ScenarioError` names each bad field."""
     try:
         return Scenario.model_validate(data)
     except ValidationError as exc:
@@ -223,7 +228,9 @@ def load_scenario(path: str | Path) -> Scenario:
     try:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ScenarioError(str(p), [("", f"cannot read file: {exc.strerror}")]) from None
+        raise ScenarioError(
+            str(p), [("", f"cannot read file: {exc.strerror}")]
+        ) from None
     try:
         data = json.loads(text, parse_constant=_reject_constant)
     except (json.JSONDecodeError, ValueError) as exc:

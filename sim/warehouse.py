@@ -49,8 +49,13 @@ class Warehouse:
     @classmethod
     def from_spec(cls, spec: MapSpec, inflation: float) -> Warehouse:
         """Grid of a scenario's map, racks and walls inflated by ``inflation`` (m)."""
-        return cls(spec.width, spec.height, spec.resolution,
-                   tuple(tuple(r) for r in spec.racks), inflation)
+        return cls(
+            spec.width,
+            spec.height,
+            spec.resolution,
+            tuple(tuple(r) for r in spec.racks),
+            inflation,
+        )
 
     def __post_init__(self) -> None:
         if self.inflation < 0:
@@ -95,7 +100,7 @@ class Warehouse:
         return labels
 
     def why_blocked(self, point: Sequence[float]) -> str | None:
-        """Why a robot of radius ``inflation`` cannot stand at ``point``; None if it can."""
+        """Why a robot of radius ``inflation`` cannot stand at ``point``, or None."""
         x, y = float(point[0]), float(point[1])
         if not (math.isfinite(x) and math.isfinite(y)):
             return "is not a finite point"

@@ -1,0 +1,474 @@
+"""The two-level dispatcher (thesis §3.2) and the static allocation it runs.
+
+Level 1: a task at or above the urgent threshold is auctioned at once by CNP among the
+robots online now, each bidding from the point where its started work ends; the winners
+take it before their queued work. Level 2: every batch period, the pool of other tasks
+is allocated in one static batch from the ends of the robots' queues, by CNP, Tabu
+seeded by CNP, or ``auto``, which searches only while the predicted gain pays for the
+compute it costs (Eq. 3.5-3.8, the trade-off of Fig. 3.16). Tasks a robot has
+started are never taken from it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+from allocation.contract_net import Award, contract_net
+from allocation.cost import Problem, TravelTimeOracle
+from allocation.errors import InfeasibleTask, InvalidInput
+from allocation.problem import Objective, Objectives, Plan, Robot, Task
+from allocation.schedule import Schedule
+from allocation.stop import FirstOf, NetGain
+from allocation.tabu_search import default_stop, local_search, tabu_search
+
+__all__ = [
+    "AllocationResult",
+    "Decision",
+    "Dispatcher",
+    "DispatcherParams",
+    "Method",
+    "allocate",
+]
+
+Method = Literal["cnp", "tabu", "auto"]
+Point = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class AllocationResult:
+    """A static allocation: the plan, its objectives, CNP's on the same input, and why.
+
+    ``method`` is what produced the plan (``auto`` resolves to ``cnp`` or ``tabu``).
+    """
+
+    plan: Plan
+    objective: Objective
+    objectives: Objectives
+    cnp_objectives: Objectives
+    method: str
+    compute_s: float
+    iterations: int
+    awards: tuple[Award, ...]
+    reason: str
+
+
+def allocate(
+    problem: Problem,
+    method: Method = "auto",
+    objective: Objective | str = Objective.COMPLETION,
+    time_budget_s: float = 0.5,
+    seed: int = 0,
+) -> AllocationResult:
+    """Allocate every task of ``problem`` by ``method`` under ``objective``.
+
+    ``tabu`` searches from the CNP plan until its stopping rule or the time budget.
+    ``auto`` first prices one local-search iteration: if what it saved does not exceed
+    the compute it took (Eq. 3.8), CNP's plan is returned; otherwise Tabu runs on while
+    each window of search saves more seconds of objective than it spends.
+    """
+    objective = Objective(objective)
+    if method not in ("cnp", "tabu", "auto"):
+        raise InvalidInput(f"method: must be cnp, tabu or auto, not {method!r}")
+    if not (time_budget_s >= 0 and math.isfinite(time_budget_s)):
+        raise InvalidInput("time_budget_s: must be finite and >= 0")
+    cnp = contract_net(problem, objective)
+    base = cnp.objectives.of(objective)
+    if method == "cnp" or not problem.tasks:
+        return AllocationResult(
+            cnp.plan,
+            objective,
+            cnp.objectives,
+            cnp.objectives,
+            "cnp",
+            cnp.compute_s,
+            0,
+            cnp.awards,
+            "CNP as asked",
+        )
+    if method == "tabu":
+        res = tabu_search(
+            problem,
+            objective,
+            cnp.schedule.queues,
+            stop=default_stop(time_budget_s),
+            seed=seed,
+        )
+        return AllocationResult(
+            res.plan,
+            objective,
+            res.objectives,
+            cnp.objectives,
+            "tabu",
+            cnp.compute_s + res.compute_s,
+            res.iterations,
+            cnp.awards,
+            f"Tabu from CNP: {base - res.objectives.of(objective):.1f} s "
+            f"better in {res.compute_s * 1e3:.1f} ms",
+        )
+    probe = local_search(problem, objective, cnp.schedule.queues)
+    gain = base - probe.objectives.of(objective)
+    spent = cnp.compute_s + probe.compute_s
+    if gain <= probe.compute_s:
+        return AllocationResult(
+            cnp.plan,
+            objective,
+            cnp.objectives,
+            cnp.objectives,
+            "cnp",
+            spent,
+            0,
+            cnp.awards,
+            f"auto: one search iteration saved {gain:.3f} s for "
+            f"{probe.compute_s * 1e3:.1f} ms of compute (Eq. 3.8)",
+        )
+    stop = FirstOf(
+        NetGain(window_s=max(0.02, 5 * probe.compute_s)),
+        default_stop(max(0.0, time_budget_s - probe.compute_s)),
+    )
+    res = tabu_search(problem, objective, probe.schedule.queues, stop=stop, seed=seed)
+    total = base - res.objectives.of(objective)
+    return AllocationResult(
+        res.plan,
+        objective,
+        res.objectives,
+        cnp.objectives,
+        "tabu",
+        spent + res.compute_s,
+        res.iterations + 1,
+        cnp.awards,
+        f"auto: search saved {total:.1f} s for "
+        f"{(probe.compute_s + res.compute_s) * 1e3:.1f} ms (Eq. 3.8)",
+    )
+
+
+@dataclass(frozen=True)
+class DispatcherParams:
+    """Knobs of the two-level dispatcher (thesis §3.2)."""
+
+    urgent_threshold: int = 80
+    batch_period_s: float = 5.0
+    method: Method = "auto"
+    objective: Objective = Objective.COMPLETION
+    time_budget_s: float = 0.2
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.urgent_threshold <= 101:
+            raise InvalidInput("urgent_threshold: must be between 0 and 101")
+        if not (self.batch_period_s > 0 and math.isfinite(self.batch_period_s)):
+            raise InvalidInput("batch_period_s: must be a positive number")
+        if self.method not in ("cnp", "tabu", "auto"):
+            raise InvalidInput("method: must be cnp, tabu or auto")
+        if not (self.time_budget_s >= 0 and math.isfinite(self.time_budget_s)):
+            raise InvalidInput("time_budget_s: must be finite and >= 0")
+        object.__setattr__(self, "objective", Objective(self.objective))
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One allocation decision: level, method, what went where, its cost, and why."""
+
+    level: int
+    time: float
+    method: str
+    assignments: Mapping[str, tuple[str, ...]]
+    objectives: Objectives
+    cnp_objectives: Objectives
+    compute_s: float
+    awards: tuple[Award, ...]
+    reason: str
+
+
+@dataclass
+class _RobotState:
+    position: Point
+    available_at: float
+    online: bool = True
+    queue: list[str] = field(default_factory=list)
+    active: str | None = None
+
+
+class Dispatcher:
+    """Owns robots' queues and the pool; the runtime reports what robots do.
+
+    ``submit`` and ``tick`` allocate; ``start``, ``finish``, ``abort``, ``set_offline``
+    and ``set_online`` keep the dispatcher's view of the fleet true. Times are the
+    caller's clock in seconds.
+    """
+
+    def __init__(
+        self,
+        robots: Sequence[Robot],
+        oracle: TravelTimeOracle,
+        params: DispatcherParams | None = None,
+    ) -> None:
+        self.params = params or DispatcherParams()
+        self.oracle = oracle
+        self._robots = {r.id: _RobotState(r.position, r.available_at) for r in robots}
+        if len(self._robots) != len(robots):
+            raise InvalidInput("robots: ids must be unique")
+        self._tasks: dict[str, Task] = {}
+        self._holders: dict[str, list[str]] = {}
+        self._pool: list[str] = []
+        self._next_batch = -math.inf
+
+    # -- views -------------------------------------------------------------------
+
+    @property
+    def pool(self) -> tuple[str, ...]:
+        """Ids of tasks waiting for the next batch, in arrival order."""
+        return tuple(self._pool)
+
+    def queue(self, robot_id: str) -> tuple[str, ...]:
+        """Tasks assigned to ``robot_id`` and not started, in order."""
+        return tuple(self._state(robot_id).queue)
+
+    def active(self, robot_id: str) -> str | None:
+        """The task ``robot_id`` has started, if any."""
+        return self._state(robot_id).active
+
+    def robots_of(self, task_id: str) -> tuple[str, ...]:
+        """Robots holding ``task_id`` (queued or started); empty while it is pooled."""
+        return tuple(self._holders.get(task_id, ()))
+
+    def next_task(self, robot_id: str) -> str | None:
+        """The head of the robot's queue when it has nothing started, else None."""
+        st = self._state(robot_id)
+        return st.queue[0] if st.online and st.active is None and st.queue else None
+
+    def online(self) -> list[str]:
+        """Ids of robots online."""
+        return [rid for rid, st in self._robots.items() if st.online]
+
+    def _state(self, robot_id: str) -> _RobotState:
+        try:
+            return self._robots[robot_id]
+        except KeyError:
+            raise InvalidInput(f"robot: unknown id {robot_id!r}") from None
+
+    # -- allocation --------------------------------------------------------------
+
+    def submit(self, task: Task, now: float) -> Decision | None:
+        """Take a new task: urgent ones are auctioned now, others wait for the batch."""
+        if task.id in self._tasks:
+            raise InvalidInput(f"task {task.id!r}: already submitted")
+        if task.robots_required > len(self._robots):
+            raise InfeasibleTask(
+                task.id,
+                f"needs {task.robots_required} robots but the "
+                f"fleet has {len(self._robots)}",
+            )
+        self._tasks[task.id] = task
+        return self._route(task.id, now)
+
+    def _route(self, task_id: str, now: float) -> Decision | None:
+        task = self._tasks[task_id]
+        if (
+            task.priority >= self.params.urgent_threshold
+            and task.robots_required <= len(self.online())
+        ):
+            return self._auction(task, now)
+        self._pool.append(task_id)
+        return None
+
+    def _auction(self, task: Task, now: float) -> Decision:
+        ids = self.online()
+        robots = [
+            Robot(
+                rid,
+                self._robots[rid].position,
+                max(now, self._robots[rid].available_at),
+            )
+            for rid in ids
+        ]
+        problem = Problem.build(robots, [task], self.oracle)
+        res = contract_net(problem, self.params.objective)
+        winners = res.plan.robots_of(task.id)
+        for rid in winners:
+            self._robots[rid].queue.insert(0, task.id)
+        self._holders[task.id] = list(winners)
+        return Decision(
+            1,
+            now,
+            "cnp",
+            {task.id: winners},
+            res.objectives,
+            res.objectives,
+            res.compute_s,
+            res.awards,
+            f"urgent: priority {task.priority} >= "
+            f"{self.params.urgent_threshold}, auctioned at once",
+        )
+
+    def tick(self, now: float) -> Decision | None:
+        """Run the level-2 batch if its period has passed and the pool holds work."""
+        if now < self._next_batch:
+            return None
+        self._next_batch = now + self.params.batch_period_s
+        return self.batch(now)
+
+    def batch(self, now: float) -> Decision | None:
+        """Allocate the pool now, from the ends of the online robots' queues."""
+        ids = self.online()
+        todo = [t for t in self._pool if self._tasks[t].robots_required <= len(ids)]
+        if not todo or not ids:
+            return None
+        ends = self._queue_ends(ids, now)
+        robots = [Robot(rid, ends[rid][0], ends[rid][1]) for rid in ids]
+        problem = Problem.build(robots, [self._tasks[t] for t in todo], self.oracle)
+        res = allocate(
+            problem,
+            self.params.method,
+            self.params.objective,
+            self.params.time_budget_s,
+            self.params.seed,
+        )
+        assignments: dict[str, list[str]] = {}
+        for rid in ids:
+            for tid in res.plan.queue(rid):
+                self._robots[rid].queue.append(tid)
+                assignments.setdefault(tid, []).append(rid)
+        for tid, rids in assignments.items():
+            self._holders[tid] = rids
+        taken = set(assignments)
+        self._pool = [t for t in self._pool if t not in taken]
+        return Decision(
+            2,
+            now,
+            res.method,
+            {t: tuple(r) for t, r in assignments.items()},
+            res.objectives,
+            res.cnp_objectives,
+            res.compute_s,
+            res.awards,
+            res.reason,
+        )
+
+    def _queue_ends(self, ids: list[str], now: float) -> dict[str, tuple[Point, float]]:
+        """Where and when each robot finishes its queued work (estimated)."""
+        queued = sorted({t for rid in ids for t in self._robots[rid].queue})
+        robots = [
+            Robot(
+                rid,
+                self._robots[rid].position,
+                max(now, self._robots[rid].available_at),
+            )
+            for rid in ids
+        ]
+        if not queued:
+            return {r.id: (r.position, r.available_at) for r in robots}
+        tasks = [self._tasks[t] for t in queued]
+        problem = Problem.build(robots, tasks, self.oracle)
+        index = {t: k for k, t in enumerate(queued)}
+        sched = Schedule(
+            problem, [[index[t] for t in self._robots[rid].queue] for rid in ids]
+        )
+        out = {}
+        for k, rid in enumerate(ids):
+            q = self._robots[rid].queue
+            pos = self._tasks[q[-1]].dropoff if q else robots[k].position
+            out[rid] = (pos, sched.end[k])
+        return out
+
+    # -- what the fleet reports --------------------------------------------------
+
+    def start(
+        self, task_id: str, now: float, positions: Mapping[str, Point] | None = None
+    ) -> None:
+        """The task's robots set off for it; it can no longer be reallocated.
+
+        ``positions`` (where each robot is now) refines when they will be free.
+        """
+        holders = self._holders.get(task_id)
+        if not holders:
+            raise InvalidInput(f"task {task_id!r}: not assigned to any robot")
+        for rid in holders:
+            st = self._robots[rid]
+            if st.active is not None or not st.queue or st.queue[0] != task_id:
+                raise InvalidInput(
+                    f"task {task_id!r}: robot {rid!r} cannot start it now"
+                )
+        task = self._tasks[task_id]
+        pos = {
+            rid: (positions or {}).get(rid, self._robots[rid].position)
+            for rid in holders
+        }
+        arrive = self.oracle.times([pos[r] for r in holders], [task.pickup])[:, 0]
+        carry = float(self.oracle.times([task.pickup], [task.dropoff])[0, 0])
+        begin = max(
+            max(now, self._robots[r].available_at) + float(a)
+            for r, a in zip(holders, arrive, strict=True)
+        )
+        for rid in holders:
+            st = self._robots[rid]
+            st.queue.pop(0)
+            st.active = task_id
+            st.position = task.dropoff
+            st.available_at = begin + carry
+
+    def finish(self, task_id: str, now: float) -> None:
+        """The task is done: its robots are free at its dropoff from ``now``."""
+        task = self._tasks.get(task_id)
+        if task is None:
+            raise InvalidInput(f"task {task_id!r}: unknown")
+        for rid in self._holders.pop(task_id, []):
+            st = self._robots[rid]
+            if st.active == task_id:
+                st.active = None
+                st.position = task.dropoff
+                st.available_at = now
+
+    def abort(
+        self, task_id: str, now: float, positions: Mapping[str, Point] | None = None
+    ) -> None:
+        """Drop a task wherever it stands (canceled or failed); it is not requeued."""
+        if task_id in self._pool:
+            self._pool.remove(task_id)
+        for rid in self._holders.pop(task_id, []):
+            st = self._robots[rid]
+            if task_id in st.queue:
+                st.queue.remove(task_id)
+            if st.active == task_id:
+                st.active = None
+                st.available_at = now
+                if positions and rid in positions:
+                    st.position = positions[rid]
+
+    def requeue(
+        self, task_id: str, now: float, positions: Mapping[str, Point] | None = None
+    ) -> Decision | None:
+        """Take a task back from its robots (a member failed) and allocate it again."""
+        self.abort(task_id, now, positions)
+        return self._route(task_id, now)
+
+    def set_offline(
+        self, robot_id: str, now: float, position: Point | None = None
+    ) -> list[str]:
+        """Take a robot out of service; what it held goes back to be allocated again.
+
+        Returns the ids of the released tasks (they are re-routed: urgent ones
+        auctioned at once among the robots still online, others pooled).
+        """
+        st = self._state(robot_id)
+        st.online = False
+        if position is not None:
+            st.position = position
+        released = ([st.active] if st.active else []) + list(st.queue)
+        for tid in released:
+            self.abort(tid, now)
+        for tid in released:
+            self._route(tid, now)
+        return released
+
+    def set_online(
+        self, robot_id: str, now: float, position: Point | None = None
+    ) -> None:
+        """Return a robot to service, free from ``now`` at ``position``."""
+        st = self._state(robot_id)
+        st.online = True
+        st.available_at = now
+        if position is not None:
+            st.position = position

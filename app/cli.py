@@ -1,0 +1,120 @@
+"""The ``dispatcher`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import scenarios
+from allocation import AllocationError, Objective, allocate
+from app.world import build_world
+from sim import SimError, load_scenario
+
+__all__ = ["main"]
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def _scenario_path(value: str) -> Path:
+    p = Path(value)
+    if p.exists() or value.endswith(".json") or "/" in value:
+        return p
+    try:
+        return scenarios.path(value)
+    except KeyError:
+        raise CliError(
+            f"scenario {value!r}: no such file, and no shipped scenario of "
+            f"that name (shipped: {', '.join(scenarios.names())})"
+        ) from None
+
+
+def _non_negative(value: str) -> float:
+    try:
+        x = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{value!r} is not a number") from None
+    if not x >= 0 or x == float("inf"):
+        raise argparse.ArgumentTypeError(f"{value!r} must be a finite number >= 0")
+    return x
+
+
+def _cmd_allocate(args: argparse.Namespace) -> int:
+    scenario = load_scenario(_scenario_path(args.scenario))
+    world = build_world(scenario)
+    problem = world.problem()
+    res = allocate(problem, args.method, args.objective, args.time_budget, args.seed)
+    out = {
+        "scenario": scenario.name,
+        "method": res.method,
+        "requested_method": args.method,
+        "objective": res.objective.value,
+        "robots": len(problem.robots),
+        "tasks": len(problem.tasks),
+        "objective_s": round(res.objectives.of(res.objective), 3),
+        "cnp_objective_s": round(res.cnp_objectives.of(res.objective), 3),
+        "objectives": {k: round(v, 3) for k, v in res.objectives.as_dict().items()},
+        "compute_s": round(res.compute_s, 6),
+        "reason": res.reason,
+        "plan": res.plan.as_dict(),
+    }
+    if args.json:
+        json.dump(out, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        print(
+            f"{scenario.name}: {len(problem.tasks)} tasks on {len(problem.robots)} "
+            f"robots by {res.method} ({res.reason})"
+        )
+        print(
+            f"  {res.objective.value}: {out['objective_s']:.1f} s "
+            f"(CNP {out['cnp_objective_s']:.1f} s), computed in "
+            f"{res.compute_s * 1e3:.1f} ms"
+        )
+        for rid, queue in out["plan"].items():
+            print(f"  {rid}: {' '.join(queue) if queue else '-'}")
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dispatcher", description="Warehouse task dispatcher for robot fleets."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("allocate", help="allocate a scenario's tasks (no motion)")
+    p.add_argument("scenario", help="scenario file, or the name of a shipped scenario")
+    p.add_argument("--method", choices=["cnp", "tabu", "auto"], default="auto")
+    p.add_argument(
+        "--objective",
+        choices=[o.value for o in Objective],
+        default=Objective.COMPLETION.value,
+    )
+    p.add_argument(
+        "--time-budget",
+        type=_non_negative,
+        default=1.0,
+        metavar="S",
+        help="compute budget of the search in seconds (default 1)",
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_allocate)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the exit status (0 ok, 2 bad input)."""
+    args = _parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (CliError, SimError, AllocationError) as exc:
+        print(f"dispatcher {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""From a scenario to the values the allocation library takes, checked against the map.
+
+Every point is checked before anything is allocated, so a bad scenario fails with the
+task or robot and the reason, never half way through a run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from allocation import InfeasibleTask, Problem, Robot, Task
+from sim import MapError, Scenario, TravelTimes, Warehouse
+
+__all__ = ["NOMINAL_SPEED_FACTOR", "World", "build_world", "task_of"]
+
+NOMINAL_SPEED_FACTOR = 0.8
+"""Planned cruising speed as a share of the robot's top speed (headroom for turns)."""
+
+
+@dataclass(frozen=True, eq=False)
+class World:
+    """A scenario's map, its travel-time oracle, and its fleet and tasks as values."""
+
+    scenario: Scenario
+    warehouse: Warehouse
+    oracle: TravelTimes
+    robots: tuple[Robot, ...]
+    tasks: tuple[Task, ...]
+
+    def problem(self) -> Problem:
+        """The static allocation problem of every task in the scenario."""
+        return Problem.build(self.robots, self.tasks, self.oracle)
+
+
+def task_of(
+    spec_id: str,
+    pickup: tuple[float, float],
+    dropoff: tuple[float, float],
+    robots_required: int,
+    priority: int,
+    release_time: float,
+) -> Task:
+    """An allocation task from scenario or API fields."""
+    return Task(spec_id, pickup, dropoff, robots_required, priority, release_time)
+
+
+def build_world(scenario: Scenario) -> World:
+    """Grid, oracle and values of ``scenario``; :class:`MapError` or
+    :class:`InfeasibleTask` name the first robot or task that cannot be served."""
+    model = scenario.robot_model
+    warehouse = Warehouse.from_spec(scenario.map, model.radius)
+    oracle = TravelTimes(warehouse, model.max_speed * NOMINAL_SPEED_FACTOR)
+    robot_cells = []
+    for r in scenario.robots:
+        xy = (r.pose[0], r.pose[1])
+        robot_cells.append(warehouse.cell_of(xy, f"robot {r.id} pose"))
+    components = {int(warehouse.component[c]) for c in robot_cells}
+    tasks = []
+    for spec in scenario.tasks:
+        pick = warehouse.cell_of(spec.pickup, f"task {spec.id} pickup")
+        drop = warehouse.cell_of(spec.dropoff, f"task {spec.id} dropoff")
+        if int(warehouse.component[pick]) not in components:
+            raise MapError(
+                spec.pickup, "cannot be reached by any robot", f"task {spec.id} pickup"
+            )
+        if not warehouse.reachable(pick, drop):
+            raise MapError(
+                spec.dropoff,
+                "cannot be reached from the task's pickup",
+                f"task {spec.id} dropoff",
+            )
+        if spec.robots_required > len(scenario.robots):
+            raise InfeasibleTask(
+                spec.id,
+                f"needs {spec.robots_required} robots but the "
+                f"fleet has {len(scenario.robots)}",
+            )
+        tasks.append(
+            task_of(
+                spec.id,
+                spec.pickup,
+                spec.dropoff,
+                spec.robots_required,
+                spec.priority,
+                spec.release_time,
+            )
+        )
+    robots = tuple(Robot(r.id, (r.pose[0], r.pose[1])) for r in scenario.robots)
+    return World(scenario, warehouse, oracle, robots, tuple(tasks))

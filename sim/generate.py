@@ -1,0 +1,123 @@
+"""Generated warehouse scenarios for benchmarks: rack rows, docks, a fleet and tasks.
+
+The layout scales with the fleet: rows of racks with aisles between them and a cross
+aisle in the middle, docks along the bottom wall. Tasks carry a load from a dock to a
+rack face or back (a team task from one open floor spot to another), so travel times
+follow the aisles as in a real warehouse. Same arguments, same scenario.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sim.planning import TravelTimes
+from sim.scenario import Scenario, parse_scenario
+from sim.warehouse import Warehouse
+
+__all__ = ["generate_scenario"]
+
+
+def generate_scenario(
+    robots: int,
+    tasks: int,
+    team_share: float = 0.1,
+    seed: int = 0,
+    max_team: int = 4,
+    name: str | None = None,
+) -> Scenario:
+    """A warehouse with ``robots`` robots and ``tasks`` tasks, ``team_share`` of teams.
+
+    Team tasks need 2 to ``max_team`` robots (never more than the fleet).
+    """
+    if robots < 1 or tasks < 0:
+        raise ValueError("need at least one robot and a non-negative number of tasks")
+    if not 0.0 <= team_share <= 1.0:
+        raise ValueError("team_share must lie in [0, 1]")
+    rng = np.random.default_rng(seed)
+    rows = max(3, min(12, math.ceil(math.sqrt(robots) * 1.5)))
+    rack_len, rack_depth, aisle = 20.0, 1.2, 3.8
+    width = 2 * rack_len + 16.0
+    dock_band = 10.0
+    height = dock_band + rows * (rack_depth + aisle) + 6.0
+    racks = []
+    for k in range(rows):
+        y0 = dock_band + aisle / 2 + k * (rack_depth + aisle)
+        racks.append([5.0, y0, 5.0 + rack_len, y0 + rack_depth])
+        racks.append([width - 5.0 - rack_len, y0, width - 5.0, y0 + rack_depth])
+    spec = {"width": width, "height": height, "resolution": 0.5, "racks": racks}
+    radius = 0.5
+    wh = Warehouse(width, height, 0.5, tuple(tuple(r) for r in racks), radius)
+    oracle = TravelTimes(wh, 1.0)
+
+    def free_spot(x: float, y: float) -> list[float] | None:
+        try:
+            oracle.cells([(x, y)])
+        except ValueError:
+            return None
+        return [round(x, 2), round(y, 2)]
+
+    faces = []
+    for x0, y0, x1, y1 in racks:
+        for y in (y0 - 0.9, y1 + 0.9):
+            for x in np.arange(x0 + 1.0, x1 - 0.5, 2.0):
+                p = free_spot(float(x), y)
+                if p is not None:
+                    faces.append(p)
+    docks = [
+        p
+        for x in np.arange(4.0, width - 3.0, 5.0)
+        if (p := free_spot(float(x), 2.0)) is not None
+    ]
+    floor = [
+        p
+        for x in np.arange(6.0, width - 6.0, 3.0)
+        for y in (5.5, 7.5)
+        if (p := free_spot(float(x), y)) is not None
+    ]
+    n_teams = round(tasks * team_share)
+    team_ids = (
+        set(rng.choice(tasks, size=n_teams, replace=False).tolist()) if tasks else set()
+    )
+    task_list = []
+    for j in range(tasks):
+        if j in team_ids and robots >= 2:
+            a, b = rng.choice(len(floor), size=2, replace=False)
+            size = int(rng.integers(2, min(max_team, robots) + 1))
+            task_list.append(
+                {
+                    "id": f"t{j}",
+                    "pickup": floor[a],
+                    "dropoff": floor[b],
+                    "robots_required": size,
+                    "formation": {"spacing": 2.0},
+                }
+            )
+            continue
+        dock = docks[int(rng.integers(len(docks)))]
+        face = faces[int(rng.integers(len(faces)))]
+        pick, drop = (dock, face) if rng.random() < 0.5 else (face, dock)
+        task_list.append(
+            {
+                "id": f"t{j}",
+                "pickup": pick,
+                "dropoff": drop,
+                "priority": int(rng.choice([20, 50, 50, 50, 90])),
+            }
+        )
+    starts = rng.choice(len(faces), size=min(robots, len(faces)), replace=False)
+    robot_list = [
+        {"id": f"r{i}", "pose": [*faces[int(s)], 0.0]} for i, s in enumerate(starts)
+    ]
+    if len(robot_list) < robots:
+        raise ValueError(
+            "the generated warehouse has too few parking spots for the fleet"
+        )
+    doc = {
+        "name": name or f"generated-{robots}x{tasks}-s{seed}",
+        "map": spec,
+        "robots": robot_list,
+        "tasks": task_list,
+    }
+    return parse_scenario(doc, doc["name"])

@@ -1,0 +1,89 @@
+"""Shortest-path travel times and waypoints, and their per-cell cache."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sim import MapError, MapSpec, TravelTimes, Warehouse
+
+
+@pytest.fixture
+def one_aisle_oracle() -> TravelTimes:
+    """A rack row across a 20 x 10 map with a gap at the right end; 1 m/s."""
+    spec = MapSpec(width=20, height=10, resolution=0.25, racks=[(0.0, 4.5, 16.0, 5.5)])
+    return TravelTimes(Warehouse.from_spec(spec, 0.5), speed=1.0)
+
+
+def test_open_floor_time_is_close_to_straight_line() -> None:
+    """Without racks, grid time is within the 8-connected detour (<= 8.3%) of Euclid."""
+    wh = Warehouse.from_spec(MapSpec(width=30, height=30, resolution=0.25), 0.5)
+    tt = TravelTimes(wh, speed=2.0)
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(1, 29, size=(20, 2))
+    times = tt.times(pts, pts)
+    euclid = np.hypot(*(pts[:, None, :] - pts[None, :, :]).transpose(2, 0, 1)) / 2.0
+    assert np.all(times >= euclid - 0.25)
+    assert np.all(times <= euclid * 1.083 + 0.5)
+
+
+def test_rack_forces_the_detour(one_aisle_oracle: TravelTimes) -> None:
+    """Crossing the rack row takes the gap at the right end, not the straight line."""
+    t = one_aisle_oracle.time((2.0, 2.0), (2.0, 8.0))
+    assert t > 2 * math.hypot(15.0, 3.0)  # out to the gap beyond x=16.5 and back
+    path = one_aisle_oracle.path((2.0, 2.0), (2.0, 8.0))
+    assert path[0] == (2.0, 2.0) and path[-1] == (2.0, 8.0)
+    assert max(x for x, _ in path) > 16.5
+    wh = one_aisle_oracle.warehouse
+    for x, y in path:
+        assert wh.why_blocked((x, y)) is None
+
+
+def test_path_length_matches_travel_time(one_aisle_oracle: TravelTimes) -> None:
+    """The waypoints' polyline is as long as the travel time says (speed 1 m/s)."""
+    a, b = (1.5, 1.5), (3.0, 9.0)
+    path = np.array(one_aisle_oracle.path(a, b))
+    length = np.hypot(*np.diff(path, axis=0).T).sum()
+    assert length == pytest.approx(one_aisle_oracle.time(a, b), rel=0.02)
+
+
+def test_one_search_per_source_cell(one_aisle_oracle: TravelTimes) -> None:
+    """Repeated and batched queries never search twice from the same cell."""
+    tt = one_aisle_oracle
+    sources = [(2.0, 2.0), (2.01, 2.02), (10.0, 8.0)]  # first two share a cell
+    tt.times(sources, [(5.0, 8.0), (18.0, 5.0)])
+    assert tt.searches == 2
+    tt.times(sources, [(1.0, 1.0)])
+    tt.time((10.0, 8.0), (2.0, 2.0))
+    tt.path((2.0, 2.0), (5.0, 8.0))
+    assert tt.searches == 2
+    tt.time((5.0, 8.0), (2.0, 2.0))
+    assert tt.searches == 3
+
+
+def test_travel_times_are_symmetric(one_aisle_oracle: TravelTimes) -> None:
+    """On an undirected grid, a to b takes as long as b to a."""
+    pts = [(2.0, 2.0), (10.0, 8.0), (18.0, 5.0), (1.0, 9.0)]
+    m = one_aisle_oracle.times(pts, pts)
+    assert np.allclose(m, m.T, atol=1e-4)
+    assert np.allclose(np.diag(m), 0.0)
+
+
+def test_unreachable_target_is_an_error() -> None:
+    """A target sealed off by a wall is inf in bulk and a MapError for a path."""
+    spec = MapSpec(width=10, height=10, resolution=0.25, racks=[(4.0, 0.0, 5.0, 10.0)])
+    tt = TravelTimes(Warehouse.from_spec(spec, 0.3), 1.0)
+    assert tt.time((1, 5), (8, 5)) == math.inf
+    with pytest.raises(MapError, match="cannot be reached"):
+        tt.path((1, 5), (8, 5))
+    with pytest.raises(MapError, match=r"dropoff \(8, 5\) cannot be reached"):
+        tt.check_reachable((1, 5), (8, 5), "dropoff")
+
+
+def test_speed_must_be_positive(one_aisle_oracle: TravelTimes) -> None:
+    """A zero or infinite nominal speed is refused."""
+    for bad in (0.0, -1.0, math.inf):
+        with pytest.raises(ValueError, match="speed"):
+            TravelTimes(one_aisle_oracle.warehouse, bad)

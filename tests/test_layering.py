@@ -1,0 +1,63 @@
+"""The import direction of design.md: allocation/ and control/ import none of our other
+packages, sim/ only control/, and nothing imports app/ but app/ itself."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+OURS = {"allocation", "control", "sim", "app", "scenarios"}
+ALLOWED = {
+    "allocation": set(),
+    "control": set(),
+    "sim": {"control"},
+    "scenarios": set(),
+    "app": {"allocation", "control", "sim", "scenarios"},
+}
+
+
+def _imports(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    found: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found.update(a.name.split(".")[0] for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            found.add(node.module.split(".")[0])
+    return found & OURS
+
+
+@pytest.mark.parametrize("package", sorted(ALLOWED))
+def test_package_imports_follow_the_layering(package: str) -> None:
+    """Every module of ``package`` imports only itself and the packages below it."""
+    files = sorted((ROOT / package).rglob("*.py"))
+    assert files, f"{package} has no modules"
+    bad = {
+        str(f.relative_to(ROOT)): sorted(_imports(f) - ALLOWED[package] - {package})
+        for f in files
+    }
+    assert {k: v for k, v in bad.items() if v} == {}
+
+
+def test_pure_libraries_need_only_numeric_packages() -> None:
+    """allocation/ and control/ import nothing third-party beyond numpy, scipy and osqp."""
+    allowed_third_party = {"numpy", "scipy", "osqp"}
+    import sys
+
+    stdlib = set(sys.stdlib_module_names)
+    for package in ("allocation", "control"):
+        for f in (ROOT / package).rglob("*.py"):
+            tree = ast.parse(f.read_text(encoding="utf-8"))
+            for node in ast.walk(tree):
+                names = []
+                if isinstance(node, ast.Import):
+                    names = [a.name.split(".")[0] for a in node.names]
+                elif (
+                    isinstance(node, ast.ImportFrom) and node.level == 0 and node.module
+                ):
+                    names = [node.module.split(".")[0]]
+                for name in names:
+                    assert name in stdlib | allowed_third_party | {package}, (f, name)

@@ -170,6 +170,9 @@ class Schedule:
             while k < top and old[k] == new[k]:
                 k += 1
             first[r] = k
+        req = self._req
+        if not any(req[t] > 1 for r, new in changes.items() for t in new[first[r] :]):
+            return first  # no team task downstream of any change: nothing else moves
         holders: dict[int, list[int]] = {}
         for r, new in changes.items():
             for t in new:

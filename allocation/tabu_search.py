@@ -107,7 +107,7 @@ class SearchResult:
     schedule: Schedule
 
 
-def default_stop(time_budget_s: float = 2.0, patience: int = 60) -> StoppingCriterion:
+def default_stop(time_budget_s: float = 2.0, patience: int = 20) -> StoppingCriterion:
     """``patience`` iterations without a new best, or the time budget: the first."""
     return FirstOf(
         NoImprovement(patience), MaxRuntime(time_budget_s), MaxIterations(100_000)
@@ -221,77 +221,99 @@ class _Neighbourhood:
         self.carry = costs.carry
         self.w = problem.weights
         self.avail = problem.available
+        self.req = problem.required
         self.m, self.n = len(problem.tasks), len(problem.robots)
         self.teams = bool((problem.required > 1).any())
 
     def _arrays(self, sched: Schedule) -> None:
-        m, w, avail, fn, req = self.m, sched._w, sched._avail, sched._fn, sched._req
-        vt, vr, vprev, vnext, vpos, vF, vW = [], [], [], [], [], [], []
-        su, sn, sr, spos, sF, sW = [], [], [], [], [], []
-        finish, start = sched.finish, sched.start
-        arrivals: dict[int, list[float]] = {}
-        for r, q in enumerate(sched.queues):
-            tf, u = avail[r], m + r
-            for t in q:
-                if req[t] > 1:
-                    arrivals.setdefault(t, []).append(tf + fn[u][t])
-                tf, u = finish[t], t
-        second = {t: sorted(a)[-2] for t, a in arrivals.items()}
-        # per slot: the first team task at or after it (slack, size, gap, weights)
-        tS, tL, tG, tWpre, tWpost = [], [], [], [], []
-        for r, q in enumerate(sched.queues):
-            L = len(q)
-            suf = [0.0] * (L + 1)
-            for k in range(L - 1, -1, -1):
-                suf[k] = suf[k + 1] + w[q[k]]
-            su.append(m + r)
-            sn.append(q[0] if L else m)
-            sr.append(r)
-            spos.append(0)
-            sF.append(avail[r])
-            sW.append(suf[0])
-            prev = m + r
-            tf = avail[r]
-            team_at = [(-1, 0.0, 0.0)] * (L + 1)
-            for k, t in enumerate(q):
-                nxt = q[k + 1] if k + 1 < L else m
-                if req[t] > 1:
-                    slack = start[t] - (tf + fn[prev][t])
-                    gap = start[t] - second[t] if slack <= 1e-9 else 0.0
-                    team_at[k] = (k, slack, gap)
-                vt.append(t)
-                vr.append(r)
-                vprev.append(prev)
-                vnext.append(nxt)
-                vpos.append(k)
-                vF.append(finish[t])
-                vW.append(suf[k + 1])
-                su.append(t)
-                sn.append(nxt)
-                sr.append(r)
-                spos.append(k + 1)
-                sF.append(finish[t])
-                sW.append(suf[k + 1])
-                prev, tf = t, finish[t]
-            nxt_team = (-1, 0.0, 0.0)
-            rows_r = []
-            for k in range(L, -1, -1):
-                if team_at[k][0] >= 0:
-                    nxt_team = team_at[k]
-                j, slack, gap = nxt_team
-                if j < 0:
-                    rows_r.append((0.0, 0, 0.0, suf[k], 0.0))
-                else:
-                    rows_r.append((slack, req[q[j]], gap, suf[k] - suf[j], suf[j]))
-            for row in reversed(rows_r):
-                tS.append(row[0])
-                tL.append(row[1])
-                tG.append(row[2])
-                tWpre.append(row[3])
-                tWpost.append(row[4])
+        """Flatten the queues into entry ("visit") and insertion-slot arrays.
+
+        Visits are queue entries in robot order; slot k of a queue of length L is the
+        gap before entry k (slot L: after the last), so each queue has L + 1 slots.
+        """
+        m, n = self.m, self.n
         i64 = np.int64
-        M = len(vt)
-        if self.block < M:
+        lens = np.array([len(q) for q in sched.queues], dtype=i64)
+        M = int(lens.sum())
+        vt = (
+            np.fromiter((t for q in sched.queues for t in q), dtype=i64, count=M)
+            if M
+            else np.zeros(0, dtype=i64)
+        )
+        vr = np.repeat(np.arange(n, dtype=i64), lens)
+        first_v = np.concatenate([[0], np.cumsum(lens)[:-1]])
+        vpos = np.arange(M, dtype=i64) - first_v[vr]
+        finish = np.asarray(sched.finish)
+        start = np.asarray(sched.start)
+        avail = self.avail
+        is_first = vpos == 0
+        is_last = vpos == lens[vr] - 1
+        prev_t = np.roll(vt, 1)
+        next_t = np.roll(vt, -1)
+        vprev = np.where(is_first, m + vr, prev_t)
+        vnext = np.where(is_last, m, next_t)
+        vF = finish[vt]
+        w = self.w[vt]
+        # suffix weights within each queue: total of the queue minus the running sum
+        csum = np.cumsum(w)
+        route_total = np.zeros(n)
+        np.add.at(route_total, vr, w)
+        before_incl = csum - np.concatenate([[0.0], csum])[first_v[vr]]
+        vW = route_total[vr] - before_incl  # weights after this entry
+        # slots: one per robot (before its first entry) then one after each entry
+        S = M + n
+        first_s = first_v + np.arange(n, dtype=i64)
+        sr = np.repeat(np.arange(n, dtype=i64), lens + 1)
+        spos = np.arange(S, dtype=i64) - first_s[sr]
+        slot_of_v = first_s[vr] + vpos + 1
+        su = np.empty(S, dtype=i64)
+        sn = np.empty(S, dtype=i64)
+        sF = np.empty(S)
+        sW = np.empty(S)
+        su[first_s] = m + np.arange(n)
+        sn[first_s] = np.where(
+            lens > 0, vt[np.minimum(first_v, max(M - 1, 0))] if M else m, m
+        )
+        sF[first_s] = avail
+        sW[first_s] = route_total
+        su[slot_of_v] = vt
+        sn[slot_of_v] = vnext
+        sF[slot_of_v] = vF
+        sW[slot_of_v] = vW
+        # the first team task at or after each slot, and this robot's slack there
+        team_v = self.req[vt] > 1 if M else np.zeros(0, dtype=bool)
+        if self.teams and team_v.any():
+            fn = self.fn
+            dep = np.where(is_first, avail[vr], np.roll(vF, 1))
+            arrival = dep + fn[vprev, vt]
+            slack_v = start[vt] - arrival
+            # second-latest arrival of each team task, for a last member arriving early
+            order = np.lexsort((arrival, vt))
+            st, sa = vt[order], arrival[order]
+            last_of_task = np.r_[st[1:] != st[:-1], True]
+            second = np.full(m, -np.inf)
+            idx2 = np.flatnonzero(last_of_task) - 1
+            ok = (idx2 >= 0) & (st[np.maximum(idx2, 0)] == st[last_of_task])
+            second[st[last_of_task][ok]] = sa[idx2[ok]]
+            gap_v = np.where(slack_v <= 1e-9, start[vt] - second[vt], 0.0)
+            cand = np.full(S, np.iinfo(i64).max, dtype=i64)
+            # slot before entry v is slot_of_v - 1: a team entry v is "at or after" it
+            cand[slot_of_v[team_v] - 1] = np.flatnonzero(team_v)
+            nxt = np.minimum.accumulate(cand[::-1])[::-1]
+            has = nxt < M
+            has[has] = vr[nxt[has]] == sr[has]
+            j = np.where(has, nxt, 0)
+            self.tS = np.where(has, slack_v[j], 0.0)
+            self.tL = np.where(has, self.req[vt[j]], 0).astype(float)
+            self.tG = np.where(has, gap_v[j], 0.0)
+            w_from_team = np.where(has, vW[j] + w[j], 0.0)
+            self.tWpost = w_from_team
+            self.tWpre = sW - w_from_team
+        else:
+            self.tS = self.tG = np.zeros(S)
+            self.tL = np.zeros(S)
+            self.tWpre, self.tWpost = sW, np.zeros(S)
+        if M > self.block:
             if self._order.size < self.block:
                 self._order = self.rng.permutation(M)
             rows, self._order = (
@@ -302,24 +324,20 @@ class _Neighbourhood:
         else:
             rows = np.arange(M)
         self.rows = rows
-        self.vt, self.vr = np.array(vt, i64), np.array(vr, i64)
-        self.vprev, self.vnext = np.array(vprev, i64), np.array(vnext, i64)
-        self.vpos, self.vF, self.vW = np.array(vpos, i64), np.array(vF), np.array(vW)
-        self.su, self.sn, self.sr = (
-            np.array(su, i64),
-            np.array(sn, i64),
-            np.array(sr, i64),
+        self.vt, self.vr, self.vprev, self.vnext, self.vpos = vt, vr, vprev, vnext, vpos
+        self.vF, self.vW = vF, vW
+        self.su, self.sn, self.sr, self.spos, self.sF, self.sW = (
+            su,
+            sn,
+            sr,
+            spos,
+            sF,
+            sW,
         )
-        self.spos, self.sF, self.sW = np.array(spos, i64), np.array(sF), np.array(sW)
-        self.tS, self.tL, self.tG = (
-            np.array(tS),
-            np.array(tL, dtype=float),
-            np.array(tG),
-        )
-        self.tWpre, self.tWpost = np.array(tWpre), np.array(tWpost)
-        # the slot right after each entry: where that entry's suffix starts
-        self.vslot = np.searchsorted(self.sr, self.vr, side="left") + self.vpos + 1
-        self.tail_rows = self.vslot[rows]
+        self.vslot = slot_of_v
+        self.tail_rows = slot_of_v[rows]
+        self.member = np.zeros((m, n), dtype=bool)
+        self.member[vt, vr] = True
 
     def _team_shift(self, delta: np.ndarray, slot: np.ndarray) -> np.ndarray:
         """How far the first team task after ``slot`` moves when its queue shifts."""
@@ -378,7 +396,7 @@ class _Neighbourhood:
         vt, vr, vprev, vnext = self.vt, self.vr, self.vprev, self.vnext
         su, sn, sr = self.su, self.sn, self.sr
         tR, rR, pR, nR = vt[R], vr[R], vprev[R], vnext[R]
-        member = sched.member_matrix()
+        member = self.member
         own_in = fn[vprev, vt]
         own_out = fn[vt, vnext]
         cv = c[vt]
@@ -538,7 +556,12 @@ class _Neighbourhood:
             qa, qb = q[ra][:pa] + tail_b, q[rb][:pb] + tail_a
             if len(set(qa)) != len(qa) or len(set(qb)) != len(qb):
                 return None
-            moved = [(t, ra, rb) for t in tail_a] + [(t, rb, ra) for t in tail_b]
+            # the tails' first tasks define the move: those may not go back for a while
+            moved = [
+                (q[0], r_from, r_to)
+                for q, r_from, r_to in ((tail_a, ra, rb), (tail_b, rb, ra))
+                if q
+            ]
             return {ra: qa, rb: qb}, moved
         if kind == 0:
             t, ra, pa = int(self.vt[a]), int(self.vr[a]), int(self.vpos[a])

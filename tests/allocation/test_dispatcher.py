@@ -1,0 +1,156 @@
+"""The two-level dispatcher and static allocate(): urgent now, batch later, never steal."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from allocation import (
+    Dispatcher,
+    DispatcherParams,
+    EuclideanOracle,
+    InfeasibleTask,
+    InvalidInput,
+    Objective,
+    Robot,
+    Task,
+    allocate,
+)
+from tests.conftest import random_problem
+
+
+@pytest.fixture
+def fleet() -> list[Robot]:
+    """Four robots along the x axis, 10 m apart."""
+    return [Robot(f"r{i}", (10.0 * i, 0.0)) for i in range(4)]
+
+
+def _dispatcher(fleet: list[Robot], **kwargs) -> Dispatcher:
+    return Dispatcher(fleet, EuclideanOracle(1.0), DispatcherParams(**kwargs))
+
+
+def test_urgent_task_is_assigned_at_once(fleet: list[Robot]) -> None:
+    """Priority at or above the threshold is auctioned on submit, to the nearest robot."""
+    d = _dispatcher(fleet)
+    decision = d.submit(Task("hot", (21.0, 1.0), (25.0, 1.0), priority=80), now=0.0)
+    assert decision is not None and decision.level == 1
+    assert decision.assignments == {"hot": ("r2",)}
+    assert d.next_task("r2") == "hot" and d.pool == ()
+
+
+def test_other_tasks_wait_for_the_batch(fleet: list[Robot]) -> None:
+    """Below the threshold a task is pooled; tick allocates the pool every period."""
+    d = _dispatcher(fleet, batch_period_s=5.0)
+    assert d.tick(0.0) is None  # empty pool: nothing to do, but the period starts
+    assert d.submit(Task("a", (1.0, 1.0), (2.0, 1.0)), now=0.5) is None
+    assert d.pool == ("a",)
+    assert d.tick(3.0) is None  # period not over
+    decision = d.tick(5.0)
+    assert decision is not None and decision.level == 2
+    assert decision.assignments == {"a": ("r0",)} and d.pool == ()
+
+
+def test_urgent_task_jumps_the_queue_but_not_a_started_task(fleet: list[Robot]) -> None:
+    """The urgent task goes after the started one and before queued ones."""
+    d = _dispatcher(fleet[:1], batch_period_s=1.0, method="cnp")
+    for k in range(3):
+        d.submit(Task(f"q{k}", (float(k), 1.0), (float(k), 2.0)), now=0.0)
+    d.tick(0.0)
+    first = d.next_task("r0")
+    d.start(first, now=0.0)
+    d.submit(Task("hot", (5.0, 5.0), (6.0, 6.0), priority=95), now=1.0)
+    assert d.active("r0") == first
+    assert d.queue("r0")[0] == "hot"
+    assert d.next_task("r0") is None  # busy until the started task finishes
+    d.finish(first, now=4.0)
+    assert d.next_task("r0") == "hot"
+
+
+def test_batch_never_moves_started_tasks(fleet: list[Robot]) -> None:
+    """Later batches append to queues; a started task stays with its robots."""
+    d = _dispatcher(fleet, batch_period_s=1.0, method="tabu")
+    for k in range(8):
+        d.submit(Task(f"t{k}", (float(5 * k), 3.0), (float(5 * k), 6.0)), now=0.0)
+    d.tick(0.0)
+    started = {}
+    for rid in d.online():
+        task = d.next_task(rid)
+        if task is not None and d.robots_of(task) == (rid,):
+            d.start(task, now=0.0)
+            started[rid] = task
+    for k in range(8, 16):
+        d.submit(Task(f"t{k}", (float(3 * k), 8.0), (float(3 * k), 9.0)), now=0.5)
+    d.tick(1.0)
+    for rid, task in started.items():
+        assert d.active(rid) == task
+        assert d.robots_of(task) == (rid,)
+
+
+def test_team_task_goes_to_enough_robots(fleet: list[Robot]) -> None:
+    """A team task is held by exactly robots_required robots, all starting together."""
+    d = _dispatcher(fleet, batch_period_s=1.0)
+    d.submit(Task("lift", (15.0, 2.0), (15.0, 8.0), robots_required=3), now=0.0)
+    decision = d.tick(0.0)
+    assert decision is not None and len(decision.assignments["lift"]) == 3
+    for rid in decision.assignments["lift"]:
+        assert d.next_task(rid) == "lift"
+
+
+def test_offline_robot_releases_its_work(fleet: list[Robot]) -> None:
+    """Taking a robot offline pools what it held; a team waits until enough are online."""
+    d = _dispatcher(fleet[:2], batch_period_s=1.0)
+    d.submit(Task("pair", (5.0, 2.0), (5.0, 8.0), robots_required=2), now=0.0)
+    d.tick(0.0)
+    d.start("pair", now=0.0)
+    released = d.set_offline("r1", now=2.0)
+    assert released == ["pair"] and d.pool == ("pair",)
+    assert d.active("r0") is None and d.active("r1") is None
+    assert d.tick(3.0) is None  # one robot online: the pair cannot be served
+    d.set_online("r1", now=4.0, position=(1.0, 1.0))
+    decision = d.tick(4.0)
+    assert decision is not None and set(decision.assignments["pair"]) == {"r0", "r1"}
+
+
+def test_bad_calls_are_refused(fleet: list[Robot]) -> None:
+    """Duplicate ids, teams beyond the fleet and unknown robots are clear errors."""
+    d = _dispatcher(fleet)
+    d.submit(Task("x", (1.0, 1.0), (2.0, 2.0)), now=0.0)
+    with pytest.raises(InvalidInput, match="already submitted"):
+        d.submit(Task("x", (1.0, 1.0), (2.0, 2.0)), now=0.0)
+    with pytest.raises(InfeasibleTask, match="needs 5 robots"):
+        d.submit(Task("huge", (1.0, 1.0), (2.0, 2.0), robots_required=5), now=0.0)
+    with pytest.raises(InvalidInput, match="unknown id 'ghost'"):
+        d.queue("ghost")
+    with pytest.raises(InvalidInput, match="not assigned"):
+        d.start("x", now=0.0)
+    with pytest.raises(InvalidInput, match="batch_period_s"):
+        DispatcherParams(batch_period_s=0.0)
+
+
+@pytest.mark.parametrize("method", ["cnp", "tabu", "auto"])
+def test_allocate_reports_every_objective(
+    method: str, rng: np.random.Generator
+) -> None:
+    """allocate() returns a valid plan, all three objectives, and CNP's for comparison."""
+    p = random_problem(rng, 5, 20, team_share=0.1)
+    res = allocate(p, method, Objective.TRAVEL, time_budget_s=0.2)
+    assert res.method in ("cnp", "tabu")
+    assert res.objectives.travel_s <= res.cnp_objectives.travel_s + 1e-9
+    for t in p.tasks:
+        assert len(res.plan.robots_of(t.id)) == t.robots_required
+    assert res.reason
+
+
+def test_auto_keeps_cnp_when_search_cannot_pay() -> None:
+    """With one robot and one task nothing can improve: auto returns CNP's plan."""
+    p = random_problem(np.random.default_rng(0), 1, 1)
+    res = allocate(p, "auto")
+    assert res.method == "cnp" and "Eq. 3.8" in res.reason
+
+
+def test_auto_searches_when_it_pays(rng: np.random.Generator) -> None:
+    """On 10 x 40 one iteration saves far more than it costs, so auto runs Tabu."""
+    p = random_problem(rng, 10, 40)
+    res = allocate(p, "auto", Objective.TRAVEL, time_budget_s=0.5)
+    assert res.method == "tabu"
+    assert res.objectives.travel_s < res.cnp_objectives.travel_s

@@ -1,0 +1,140 @@
+"""``dispatcher allocate``: JSON on stdout, clear errors and exit 2 on bad scenarios."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+import scenarios
+from app.cli import main
+
+
+def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.mark.parametrize("method", ["cnp", "tabu", "auto"])
+def test_allocate_json(capsys: pytest.CaptureFixture[str], method: str) -> None:
+    """The JSON has the keys scenario-format.md names, and a plan covering every task."""
+    code, out, _ = _run(
+        capsys,
+        "allocate",
+        "warehouse-demo",
+        "--method",
+        method,
+        "--objective",
+        "travel",
+        "--json",
+        "--time-budget",
+        "0.3",
+    )
+    assert code == 0
+    doc = json.loads(out)
+    for key in (
+        "scenario",
+        "method",
+        "objective",
+        "robots",
+        "tasks",
+        "objective_s",
+        "cnp_objective_s",
+        "objectives",
+        "compute_s",
+        "plan",
+    ):
+        assert key in doc
+    assert doc["scenario"] == "warehouse-demo" and doc["objective"] == "travel"
+    assert set(doc["objectives"]) == {"travel_s", "completion_s", "makespan_s"}
+    assert doc["objective_s"] == doc["objectives"]["travel_s"]
+    assert doc["objective_s"] <= doc["cnp_objective_s"]
+    held = [t for queue in doc["plan"].values() for t in queue]
+    sc = json.loads(scenarios.path("warehouse-demo").read_text())
+    for task in sc["tasks"]:
+        assert held.count(task["id"]) == task.get("robots_required", 1)
+
+
+def test_allocate_text_output(capsys: pytest.CaptureFixture[str]) -> None:
+    """Without --json a short human summary is printed."""
+    code, out, _ = _run(capsys, "allocate", "thesis-sim1", "--method", "cnp")
+    assert code == 0 and "thesis-sim1" in out and "r0: carry" in out
+
+
+def _write(tmp_path: Path, doc: dict[str, Any]) -> str:
+    f = tmp_path / "s.json"
+    f.write_text(json.dumps(doc))
+    return str(f)
+
+
+def _demo() -> dict[str, Any]:
+    return copy.deepcopy(json.loads(scenarios.path("warehouse-demo").read_text()))
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        # a pickup inside the first rack
+        (
+            lambda d: d["tasks"][3].update(pickup=[10.0, 14.5]),
+            "task t3 pickup (10, 14.5) is inside rack 0",
+        ),
+        # a dropoff off the map
+        (
+            lambda d: d["tasks"][0].update(dropoff=[99.0, 2.0]),
+            "task t0 dropoff (99, 2) is off the map",
+        ),
+        # a team larger than the fleet
+        (
+            lambda d: d["tasks"][5].update(robots_required=11),
+            "task 'team5': needs 11 robots but the fleet has 10",
+        ),
+        # a robot parked in a rack
+        (lambda d: d["robots"][2].update(pose=[6.0, 14.5, 0.0]), "robot r2 pose"),
+        # a malformed field
+        (lambda d: d["tasks"][1].update(priority="high"), "tasks[1].priority"),
+    ],
+)
+def test_bad_scenarios_exit_2_naming_what_is_wrong(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, edit: Any, message: str
+) -> None:
+    """Each bad scenario prints one error line naming the task or field, exit 2."""
+    doc = _demo()
+    edit(doc)
+    code, out, err = _run(capsys, "allocate", _write(tmp_path, doc), "--json")
+    assert code == 2 and out == ""
+    assert message in err and "Traceback" not in err
+
+
+def test_unreachable_pickup(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    """A pickup in a region no robot can reach is refused, naming the task."""
+    doc = _demo()
+    doc["map"]["racks"].append([0.0, 0.0, 60.0, 1.6])  # nothing: keep free border
+    doc["map"]["racks"].append([40.0, 3.0, 41.0, 12.0])
+    doc["map"]["racks"].append([40.0, 3.0, 60.0, 4.0])
+    doc["map"]["racks"].append([40.0, 11.0, 60.0, 12.0])
+    doc["tasks"][0]["pickup"] = [50.0, 7.5]
+    code, _, err = _run(capsys, "allocate", _write(tmp_path, doc))
+    assert (
+        code == 2 and "task t0 pickup (50, 7.5) cannot be reached by any robot" in err
+    )
+
+
+def test_unknown_scenario_name(capsys: pytest.CaptureFixture[str]) -> None:
+    """A name that is neither a file nor a shipped scenario lists the shipped ones."""
+    code, _, err = _run(capsys, "allocate", "no-such-place")
+    assert code == 2 and "warehouse-demo" in err
+
+
+def test_bad_option_values(capsys: pytest.CaptureFixture[str]) -> None:
+    """argparse refuses a negative budget or an unknown method, exit 2."""
+    with pytest.raises(SystemExit) as info:
+        main(["allocate", "warehouse-demo", "--time-budget", "-1"])
+    assert info.value.code == 2
+    with pytest.raises(SystemExit):
+        main(["allocate", "warehouse-demo", "--method", "genetic"])
+    assert "invalid choice" in capsys.readouterr().err

@@ -24,6 +24,7 @@ from allocation.stop import (
     NetGain,
     NoImprovement,
     SearchState,
+    SmallGain,
     StoppingCriterion,
 )
 from allocation.tabu_search import (
@@ -61,6 +62,7 @@ __all__ = [
     "Schedule",
     "SearchResult",
     "SearchState",
+    "SmallGain",
     "StoppingCriterion",
     "TabuParams",
     "Task",

@@ -21,8 +21,10 @@ from allocation.cost import Problem, TravelTimeOracle
 from allocation.errors import InfeasibleTask, InvalidInput
 from allocation.problem import Objective, Objectives, Plan, Robot, Task
 from allocation.schedule import Schedule
-from allocation.stop import FirstOf, NetGain
-from allocation.tabu_search import default_stop, local_search, tabu_search
+from allocation.stop import FirstOf, MaxIterations, MaxRuntime, NetGain
+from allocation.tabu_search import default_stop, tabu_search
+
+_PROBE_ITERATIONS = 10  # the short search whose gain predicts the rest's (Eq. 3.8)
 
 __all__ = [
     "AllocationResult",
@@ -65,7 +67,7 @@ def allocate(
     """Allocate every task of ``problem`` by ``method`` under ``objective``.
 
     ``tabu`` searches from the CNP plan until its stopping rule or the time budget.
-    ``auto`` first prices one local-search iteration: if what it saved does not exceed
+    ``auto`` first runs a short probe of the search: if what it saved does not exceed
     the compute it took (Eq. 3.8), CNP's plan is returned; otherwise Tabu runs on while
     each window of search saves more seconds of objective than it spends.
     """
@@ -108,7 +110,13 @@ def allocate(
             f"Tabu from CNP: {base - res.objectives.of(objective):.1f} s "
             f"better in {res.compute_s * 1e3:.1f} ms",
         )
-    probe = local_search(problem, objective, cnp.schedule.queues)
+    probe = tabu_search(
+        problem,
+        objective,
+        cnp.schedule.queues,
+        stop=FirstOf(MaxIterations(_PROBE_ITERATIONS), MaxRuntime(time_budget_s)),
+        seed=seed,
+    )
     gain = base - probe.objectives.of(objective)
     spent = cnp.compute_s + probe.compute_s
     if gain <= probe.compute_s:
@@ -119,13 +127,14 @@ def allocate(
             cnp.objectives,
             "cnp",
             spent,
-            0,
+            probe.iterations,
             cnp.awards,
-            f"auto: one search iteration saved {gain:.3f} s for "
-            f"{probe.compute_s * 1e3:.1f} ms of compute (Eq. 3.8)",
+            f"auto: {probe.iterations} search iterations saved "
+            f"{gain:.3f} s for {probe.compute_s * 1e3:.1f} ms of "
+            f"compute (Eq. 3.8)",
         )
     stop = FirstOf(
-        NetGain(window_s=max(0.02, 5 * probe.compute_s)),
+        NetGain(window_s=max(0.02, probe.compute_s)),
         default_stop(max(0.0, time_budget_s - probe.compute_s)),
     )
     res = tabu_search(problem, objective, probe.schedule.queues, stop=stop, seed=seed)
@@ -137,7 +146,7 @@ def allocate(
         cnp.objectives,
         "tabu",
         spent + res.compute_s,
-        res.iterations + 1,
+        probe.iterations + res.iterations,
         cnp.awards,
         f"auto: search saved {total:.1f} s for "
         f"{(probe.compute_s + res.compute_s) * 1e3:.1f} ms (Eq. 3.8)",

@@ -5,14 +5,15 @@ a team task has arrived (the last arrival sets the start, and waiting counts), c
 the load to the dropoff, and moves on. Times are seconds from the plan's origin.
 
 :class:`Schedule` evaluates a plan once in full, then evaluates changes to a few queues
-incrementally: only the changed queues and the queues coupled to them through team
-tasks are recomputed (with single-robot tasks only, just the changed queues).
+incrementally: a changed queue is recomputed from its first changed entry, and a team
+task's other members only when that task's start actually moves.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -23,7 +24,14 @@ from allocation.problem import Objective, Objectives, Plan
 __all__ = ["Schedule", "evaluate", "queues_of"]
 
 _INF = math.inf
-_BIG = 1 << 62
+
+
+class _Run(NamedTuple):
+    """What one recomputation produced: new start/finish times and queue ends."""
+
+    start: dict[int, float]
+    finish: dict[int, float]
+    ends: dict[int, float]
 
 
 class Schedule:
@@ -73,16 +81,15 @@ class Schedule:
         self._pos: list[dict[int, int]] = [
             {t: k for k, t in enumerate(q)} for q in self.queues
         ]
-        run = self._run(dict.fromkeys(range(self.n), 0), self.queues.__getitem__)
-        if run is None:
+        run = self._run(dict.fromkeys(range(self.n), 0), {})
+        if not isinstance(run, _Run):
             raise InvalidPlan(
                 "team tasks are ordered so that their members wait forever"
             )
-        start, finish, ends = run
-        for t, s in start.items():
+        for t, s in run.start.items():
             self.start[t] = s
-            self.finish[t] = finish[t]
-        for r, e in ends.items():
+            self.finish[t] = run.finish[t]
+        for r, e in run.ends.items():
             self.end[r] = e
         self.travel = sum(self.end[r] - self._avail[r] for r in range(self.n))
         self.completion = sum(self._w[t] * self.finish[t] for t in range(self.m))
@@ -90,23 +97,42 @@ class Schedule:
     # -- evaluation --------------------------------------------------------------
 
     def _run(
-        self, starts: Mapping[int, int], queue_of: Callable[[int], list[int]]
-    ) -> tuple[dict[int, float], dict[int, float], dict[int, float]] | None:
-        """Timeline of each robot r in ``starts`` from queue position ``starts[r]`` on.
+        self, starts: Mapping[int, int], changes: Mapping[int, list[int]]
+    ) -> _Run | dict[int, int] | None:
+        """Recompute timelines from ``starts`` (robot -> first queue position) on.
 
-        Earlier positions keep their stored times. Every member of a team task met on
-        the way must be in ``starts`` at or before that task. None on deadlock.
+        Positions before a start keep their stored times. At a team task, members that
+        are not being recomputed there arrive when the stored timeline says; only if
+        the task's start moves are they recomputed from it on (the change propagates
+        no further than it reaches). If a stored arrival was read that a later
+        propagation invalidates, returns a larger start set to run again; None on
+        deadlock.
         """
         fn, carry, req, avail = self._fn, self._carry, self._req, self._avail
-        m, finish_old = self.m, self.finish
+        m, stored_finish, stored_start = self.m, self.finish, self.start
+        queues = self.queues
+        members = self.members
+        holding = {r: set(q) for r, q in changes.items()}
+
+        def queue_of(r: int) -> list[int]:
+            return changes[r] if r in changes else queues[r]
+
+        def pos_of(g: int, t: int) -> int:
+            return changes[g].index(t) if g in changes else self._pos[g][t]
+
         start: dict[int, float] = {}
         finish: dict[int, float] = {}
         ends: dict[int, float] = {}
+        active = dict(starts)  # robot -> the position from which it is recomputed
         t_free: dict[int, float] = {}
         loc: dict[int, int] = {}
         pos: dict[int, int] = {}
         waiting: dict[int, list[int]] = {}
+        expected: dict[int, int] = {}
+        passive: dict[int, list[int]] = {}
         latest: dict[int, float] = {}
+        used: list[tuple[int, int]] = []  # (robot, position) read from the stored plan
+        redo: dict[int, int] = {}
         stack = list(starts)
         for r in stack:
             k = starts[r]
@@ -115,7 +141,7 @@ class Schedule:
                 t_free[r], loc[r] = avail[r], m + r
             else:
                 prev = queue_of(r)[k - 1]
-                t_free[r], loc[r] = finish_old[prev], prev
+                t_free[r], loc[r] = stored_finish[prev], prev
         while stack:
             r = stack.pop()
             q = queue_of(r)
@@ -137,116 +163,114 @@ class Schedule:
             t = q[k]
             a = tf + fn[u][t]
             t_free[r], loc[r], pos[r] = tf, u, k
+            if t not in expected:
+                holders = [g for g in members[t] if g not in changes]
+                holders.extend(g for g in changes if t in holding[g])
+                n_active, late = 0, latest.get(t, -_INF)
+                quiet = []
+                for g in holders:
+                    pg = k if g == r else pos_of(g, t)
+                    if g in active and active[g] <= pg:
+                        n_active += 1
+                        continue
+                    gq = queue_of(g)
+                    prev = gq[pg - 1] if pg else -1
+                    arr = (
+                        stored_finish[prev] + fn[prev][t]
+                        if pg
+                        else avail[g] + fn[m + g][t]
+                    )
+                    late = max(late, arr)
+                    used.append((g, pg))
+                    quiet.append(g)
+                latest[t] = late
+                expected[t] = n_active
+                passive[t] = quiet
             group = waiting.setdefault(t, [])
             group.append(r)
-            if a > latest.get(t, -_INF):
+            if a > latest[t]:
                 latest[t] = a
-            if len(group) == req[t]:
-                s = latest[t]
-                f = s + carry[t]
-                start[t] = s
-                finish[t] = f
-                for g in group:
-                    t_free[g] = f
-                    loc[g] = t
-                    pos[g] += 1
+            if len(group) < expected[t]:
+                continue
+            s = latest[t]
+            f = s + carry[t]
+            start[t] = s
+            finish[t] = f
+            for g in group:
+                t_free[g] = f
+                loc[g] = t
+                pos[g] += 1
+                stack.append(g)
+            del waiting[t]
+            if (
+                abs(s - stored_start[t]) > 1e-12
+                or len(passive[t]) + len(group) != len(members[t])
+                or any(g in changes for g in passive[t])
+            ):
+                for g in passive[t]:
+                    pg = pos_of(g, t)
+                    if g in active:  # already recomputed from later on: run again
+                        redo[g] = min(redo.get(g, active[g]), pg)
+                        continue
+                    active[g] = pg
+                    t_free[g], loc[g], pos[g] = f, t, pg + 1
                     stack.append(g)
-                del waiting[t]
-        if len(ends) != len(starts):
+        for g, pg in used:
+            if g in active and active[g] < pg:
+                redo[g] = min(redo.get(g, active[g]), active[g])
+        if redo:
+            out = dict(active)
+            for g, k in redo.items():
+                out[g] = min(out.get(g, k), k)
+            return out
+        if waiting or len(ends) != len(active):
             return None
-        return start, finish, ends
+        return _Run(start, finish, ends)
 
-    def _affected(self, changes: Mapping[int, list[int]]) -> dict[int, int]:
-        """For each robot a change can reach, the first queue position it can reach.
-
-        A changed queue is affected from its first differing entry; a team task at or
-        after an affected position affects each of its members from that task on.
-        """
-        queues = self.queues
+    def _first_changes(self, changes: Mapping[int, list[int]]) -> dict[int, int]:
         first: dict[int, int] = {}
         for r, new in changes.items():
-            old = queues[r]
+            old = self.queues[r]
             k, top = 0, min(len(old), len(new))
             while k < top and old[k] == new[k]:
                 k += 1
             first[r] = k
-        req = self._req
-        if not any(req[t] > 1 for r, new in changes.items() for t in new[first[r] :]):
-            return first  # no team task downstream of any change: nothing else moves
-        holders: dict[int, list[int]] = {}
-        for r, new in changes.items():
-            for t in new:
-                if self._req[t] > 1:
-                    holders.setdefault(t, []).append(r)
-        todo = list(first)
-        while todo:
-            r = todo.pop()
-            q = changes[r] if r in changes else queues[r]
-            for k in range(first[r], len(q)):
-                t = q[k]
-                if self._req[t] == 1:
-                    continue
-                mem = [g for g in self.members[t] if g not in changes]
-                mem.extend(holders.get(t, ()))
-                for g in mem:
-                    if g == r:
-                        continue
-                    gq = changes[g] if g in changes else queues[g]
-                    kg = gq.index(t) if g in changes else self._pos[g][t]
-                    if kg < first.get(g, _BIG):
-                        first[g] = kg
-                        todo.append(g)
         return first
 
     def _evaluate(
         self, changes: Mapping[int, list[int]]
-    ) -> (
-        tuple[
-            dict[int, int],
-            tuple[dict[int, float], dict[int, float], dict[int, float]],
-            Objectives,
-        ]
-        | None
-    ):
-        firsts = self._affected(changes)
-
-        def queue_of(r: int) -> list[int]:
-            return changes[r] if r in changes else self.queues[r]
-
-        run = self._run(firsts, queue_of)
-        if run is None:
+    ) -> tuple[_Run, Objectives] | None:
+        starts: dict[int, int] = self._first_changes(changes)
+        for _ in range(4 * self.n + 4):
+            out = self._run(starts, changes)
+            if out is None or isinstance(out, _Run):
+                break
+            starts = out
+        else:  # pragma: no cover - the start set only grows, so this cannot loop
+            raise RuntimeError("incremental evaluation did not settle")
+        if out is None:
             return None
-        _, finish, ends = run
-        w, finish_old, end_old = self._w, self.finish, self.end
-        travel = self.travel
-        completion = self.completion
-        for r, k in firsts.items():
-            travel += ends[r] - end_old[r]
-            for t in self.queues[r][k:]:
-                completion -= w[t] * finish_old[t] / self._req[t]
-        for t, f in finish.items():
-            completion += w[t] * f
-        mk = max(finish.values(), default=0.0)
+        w, stored_finish, end_old = self._w, self.finish, self.end
+        travel = self.travel + sum(e - end_old[r] for r, e in out.ends.items())
+        completion = self.completion + sum(
+            w[t] * (f - stored_finish[t]) for t, f in out.finish.items()
+        )
+        mk = 0.0
         for r in range(self.n):
-            if r not in firsts and self.queues[r]:
-                mk = max(mk, end_old[r])
-        for r in firsts:
-            if queue_of(r):
-                mk = max(mk, ends[r])
-        return firsts, run, Objectives(travel, completion, max(mk, 0.0))
+            q = changes[r] if r in changes else self.queues[r]
+            if q:
+                e = out.ends.get(r, end_old[r])
+                if e > mk:
+                    mk = e
+        return out, Objectives(travel, completion, mk)
 
     def evaluate(self, changes: Mapping[int, list[int]]) -> Objectives | None:
         """Objectives if the queues in ``changes`` were replaced; None if it deadlocks.
 
-        The plan itself is unchanged; only the queue suffixes the change can reach
-        are recomputed.
+        The plan itself is unchanged; only what the change reaches is recomputed.
         """
         out = self._evaluate(changes)
-        return None if out is None else out[2]
-
-    def affected(self, changes: Mapping[int, list[int]]) -> list[int]:
-        """The robots whose timelines ``changes`` would recompute."""
-        return sorted(self._affected(changes))
+        return None if out is None else out[1]
 
     def apply(self, changes: Mapping[int, list[int]]) -> Objectives:
         """Replace the queues in ``changes``; :class:`InvalidPlan` on deadlock."""
@@ -255,7 +279,7 @@ class Schedule:
             raise InvalidPlan(
                 "the change orders team tasks so that members wait forever"
             )
-        firsts, (start, finish, ends), objectives = out
+        run, objectives = out
         for r, q in changes.items():
             for t in self.queues[r]:
                 self.members[t].remove(r)
@@ -263,11 +287,11 @@ class Schedule:
             for t in q:
                 self.members[t].append(r)
             self._pos[r] = {t: k for k, t in enumerate(q)}
-        for r in firsts:
-            self.end[r] = ends[r]
-        for t, s in start.items():
+        for r, e in run.ends.items():
+            self.end[r] = e
+        for t, s in run.start.items():
             self.start[t] = s
-            self.finish[t] = finish[t]
+            self.finish[t] = run.finish[t]
         self.travel = objectives.travel_s
         self.completion = objectives.completion_s
         return objectives

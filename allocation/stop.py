@@ -34,7 +34,8 @@ class SearchState:
     since_improvement: int
     best_history: tuple[
         tuple[float, float], ...
-    ] = ()  # (elapsed_s, best) at improvements
+    ] = ()  # (elapsed_s, best) at each new best
+    best_iterations: tuple[tuple[int, float], ...] = ()  # (iteration, best) likewise
 
 
 class StoppingCriterion(Protocol):
@@ -109,6 +110,30 @@ class NetGain:
         if before is None:
             return False
         return (before - state.best) <= self.rate * self.window_s
+
+
+@dataclass(frozen=True)
+class SmallGain:
+    """Stop when the last ``window`` iterations improved the best by less than ``rel``
+    of its value: the search has reached the point of diminishing returns."""
+
+    window: int = 20
+    rel: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if self.window < 1 or not (0 <= self.rel < 1):
+            raise InvalidInput("SmallGain: window must be >= 1 and rel in [0, 1)")
+
+    def __call__(self, state: SearchState) -> bool:
+        if state.iteration < self.window:
+            return False
+        cutoff = state.iteration - self.window
+        before = next(
+            (b for i, b in reversed(state.best_iterations) if i <= cutoff), None
+        )
+        if before is None:
+            return False
+        return (before - state.best) <= self.rel * abs(before)
 
 
 @dataclass(frozen=True)

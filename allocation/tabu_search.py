@@ -37,6 +37,7 @@ from allocation.stop import (
     MaxRuntime,
     NoImprovement,
     SearchState,
+    SmallGain,
     StoppingCriterion,
 )
 
@@ -108,9 +109,13 @@ class SearchResult:
 
 
 def default_stop(time_budget_s: float = 2.0, patience: int = 20) -> StoppingCriterion:
-    """``patience`` iterations without a new best, or the time budget: the first."""
+    """Stop on ``patience`` iterations without a new best, on less than 0.1% gained
+    over the last 20 iterations, or on the time budget, whichever comes first."""
     return FirstOf(
-        NoImprovement(patience), MaxRuntime(time_budget_s), MaxIterations(100_000)
+        NoImprovement(patience),
+        SmallGain(20, 1e-3),
+        MaxRuntime(time_budget_s),
+        MaxIterations(100_000),
     )
 
 
@@ -160,6 +165,7 @@ def tabu_search(
     # a tenure longer than the instance has (task, robot) pairs would forbid every move
     tenure = min(params.tenure, max(1, (m * n) // 4))
     history: list[tuple[float, float]] = [(0.0, seed_obj.of(objective))]
+    by_iteration: list[tuple[int, float]] = [(0, seed_obj.of(objective))]
     it = since = moves = 0
     nb = _Neighbourhood(problem, params.block, rng)
     while m and not stop(
@@ -170,6 +176,7 @@ def tabu_search(
             current,
             since,
             tuple(history),
+            tuple(by_iteration),
         )
     ):
         it += 1
@@ -181,6 +188,7 @@ def tabu_search(
             best,
             params.candidates,
             extra,
+            improving_only=not use_tabu,
         )
         if not applied and use_tabu:  # every move is tabu: take the best one anyway
             applied = nb.step(
@@ -200,6 +208,7 @@ def tabu_search(
             best, best_queues, best_obj = current, [list(q) for q in sched.queues], now
             since = 0
             history.append((time.perf_counter() - t0, best_obj.of(objective)))
+            by_iteration.append((it, best_obj.of(objective)))
         else:
             since += 1
     final = Schedule(problem, best_queues)
@@ -313,7 +322,7 @@ class _Neighbourhood:
             self.tS = self.tG = np.zeros(S)
             self.tL = np.zeros(S)
             self.tWpre, self.tWpost = sW, np.zeros(S)
-        if M > self.block:
+        if self.block < M:
             if self._order.size < self.block:
                 self._order = self.rng.permutation(M)
             rows, self._order = (
@@ -590,8 +599,14 @@ class _Neighbourhood:
         best: float,
         candidates: int,
         extra: int,
+        improving_only: bool = False,
     ) -> list[tuple[int, int, int]]:
-        """Apply one iteration's moves to ``sched`` and return them (empty: none)."""
+        """Apply one iteration's moves to ``sched`` and return them (empty: none).
+
+        With ``improving_only`` (local search) the scan goes on past ``candidates``
+        until an improving move turns up, and stops the search if none does.
+        """
+        now = _score(sched.objectives, objective, self.n)
         self._arrays(sched)
         reloc, r_valid, swap, s_valid, tails, t_valid = self._price(sched, objective)
         R = self.rows
@@ -651,7 +666,9 @@ class _Neighbourhood:
         chosen = None
         evaluated = scanned = 0
         for i in idx:
-            if evaluated >= candidates:
+            if evaluated >= candidates and (
+                not improving_only or (chosen is not None and chosen[0] < now - _EPS)
+            ):
                 break
             scanned += 1
             kind, a, b, is_tabu = decode(int(i))
@@ -671,15 +688,16 @@ class _Neighbourhood:
                 continue
             if chosen is None or v < chosen[0] - _EPS:
                 chosen = (v, changes, tabu_moves)
-        if chosen is None:
+        if chosen is None or (improving_only and chosen[0] >= now - _EPS):
             return []
         value, changes, applied = chosen
-        used = set(sched.affected(changes))
+        used = set(changes)
         sched.apply(changes)
         current = value
         done = 0
+        tries = 0
         for i in idx[scanned:] if extra else ():
-            if done >= extra:
+            if done >= extra or tries >= 2 * extra:
                 break
             kind, a, b, is_tabu = decode(int(i))
             if is_tabu or flat[i] >= current - _EPS:
@@ -692,15 +710,15 @@ class _Neighbourhood:
             if move is None:
                 continue
             changes, tabu_moves = move
-            closure = sched.affected(changes)
-            if used.intersection(closure):
+            if used.intersection(changes):
                 continue
+            tries += 1
             obj = sched.evaluate(changes)
             if obj is None or _score(obj, objective, self.n) >= current - _EPS:
                 continue
             sched.apply(changes)
             current = _score(obj, objective, self.n)
-            used.update(closure)
+            used.update(changes)
             applied = applied + tabu_moves
             done += 1
         return applied

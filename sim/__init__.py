@@ -1,4 +1,4 @@
-"""The simulated warehouse: scenario files, the map grid, shortest paths, travel times."""
+"""The simulated warehouse: scenario files, map grid, shortest paths, travel times."""
 
 from sim.errors import MapError, ScenarioError, SimError
 from sim.generate import generate_scenario

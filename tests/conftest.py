@@ -21,7 +21,7 @@ def random_problem(
     team_share: float = 0.0,
     size: float = 50.0,
 ) -> Problem:
-    """``n`` robots and ``m`` tasks uniformly in a ``size`` square, straight-line travel."""
+    """``n`` robots, ``m`` tasks uniform in a ``size`` square, straight-line travel."""
     robots = [
         Robot(f"r{i}", tuple(rng.uniform(0, size, 2)), float(rng.uniform(0, 3)))
         for i in range(n)

@@ -43,7 +43,7 @@ def test_package_imports_follow_the_layering(package: str) -> None:
 
 
 def test_pure_libraries_need_only_numeric_packages() -> None:
-    """allocation/ and control/ import nothing third-party beyond numpy, scipy and osqp."""
+    """allocation/ and control/ import no third party but numpy, scipy and osqp."""
     allowed_third_party = {"numpy", "scipy", "osqp"}
     import sys
 

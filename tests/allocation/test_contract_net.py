@@ -63,7 +63,7 @@ def test_team_chooses_members_by_arrival_not_only_distance() -> None:
 
 
 def test_every_task_is_served_by_its_team(rng: np.random.Generator) -> None:
-    """Each task ends up in exactly robots_required distinct queues, for each objective."""
+    """Each task is in exactly robots_required distinct queues, for each objective."""
     p = random_problem(rng, 7, 40, team_share=0.3)
     for objective in Objective:
         plan = contract_net(p, objective).plan

@@ -1,4 +1,4 @@
-"""The two-level dispatcher and static allocate(): urgent now, batch later, never steal."""
+"""The two-level dispatcher and allocate(): urgent now, batch later, never steal."""
 
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ def _dispatcher(fleet: list[Robot], **kwargs) -> Dispatcher:
 
 
 def test_urgent_task_is_assigned_at_once(fleet: list[Robot]) -> None:
-    """Priority at or above the threshold is auctioned on submit, to the nearest robot."""
+    """Priority at or above the threshold is auctioned on submit, to the nearest."""
     d = _dispatcher(fleet)
     decision = d.submit(Task("hot", (21.0, 1.0), (25.0, 1.0), priority=80), now=0.0)
     assert decision is not None and decision.level == 1
@@ -97,7 +97,7 @@ def test_team_task_goes_to_enough_robots(fleet: list[Robot]) -> None:
 
 
 def test_offline_robot_releases_its_work(fleet: list[Robot]) -> None:
-    """Taking a robot offline pools what it held; a team waits until enough are online."""
+    """Offline robots pool what they held; a team waits until enough are online."""
     d = _dispatcher(fleet[:2], batch_period_s=1.0)
     d.submit(Task("pair", (5.0, 2.0), (5.0, 8.0), robots_required=2), now=0.0)
     d.tick(0.0)
@@ -131,7 +131,7 @@ def test_bad_calls_are_refused(fleet: list[Robot]) -> None:
 def test_allocate_reports_every_objective(
     method: str, rng: np.random.Generator
 ) -> None:
-    """allocate() returns a valid plan, all three objectives, and CNP's for comparison."""
+    """allocate() returns a valid plan, all three objectives, and CNP's beside."""
     p = random_problem(rng, 5, 20, team_share=0.1)
     res = allocate(p, method, Objective.TRAVEL, time_budget_s=0.2)
     assert res.method in ("cnp", "tabu")

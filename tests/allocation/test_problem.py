@@ -41,7 +41,7 @@ def test_bad_task_fields(kwargs: dict, message: str) -> None:
 
 def test_bad_robot_fields() -> None:
     """A robot needs an id, a finite position and a finite free time."""
-    with pytest.raises(InvalidInput, match="robot.id"):
+    with pytest.raises(InvalidInput, match=r"robot\.id"):
         Robot("", (0.0, 0.0))
     with pytest.raises(InvalidInput, match="position"):
         Robot("r", (math.inf, 0.0))

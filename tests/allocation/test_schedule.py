@@ -75,28 +75,55 @@ def test_invalid_plans_are_refused(
         Schedule(two_robots_three_tasks, queues)
 
 
-def test_incremental_evaluation_matches_full_evaluation(
-    rng: np.random.Generator,
-) -> None:
-    """Over random moves with team tasks, evaluate() equals re-evaluating the plan."""
-    p = random_problem(rng, 6, 30, team_share=0.3)
-    s = Schedule(p, contract_net(p, "travel").schedule.queues)
-    rnd = random.Random(7)
-    checked = deadlocks = 0
-    for _ in range(1500):
-        a, b = rnd.sample(range(6), 2)
-        if not s.queues[a]:
-            continue
-        qa, qb = list(s.queues[a]), list(s.queues[b])
+def _random_change(s: Schedule, rnd: random.Random, n: int) -> dict | None:
+    """A random relocate, intra-queue move, swap or tail exchange, or None."""
+    a, b = rnd.sample(range(n), 2)
+    qa, qb = list(s.queues[a]), list(s.queues[b])
+    kind = rnd.randrange(4)
+    if kind == 0 and qa:
         t = qa.pop(rnd.randrange(len(qa)))
         if t in qb:
-            continue
+            return None
         qb.insert(rnd.randrange(len(qb) + 1), t)
-        changes = {a: qa, b: qb}
+        return {a: qa, b: qb}
+    if kind == 1 and len(qa) > 1:
+        t = qa.pop(rnd.randrange(len(qa)))
+        qa.insert(rnd.randrange(len(qa) + 1), t)
+        return {a: qa}
+    if kind == 2 and qa and qb:
+        i, j = rnd.randrange(len(qa)), rnd.randrange(len(qb))
+        if qa[i] in qb or qb[j] in qa:
+            return None
+        qa[i], qb[j] = qb[j], qa[i]
+        return {a: qa, b: qb}
+    if kind == 3:
+        i, j = rnd.randrange(len(qa) + 1), rnd.randrange(len(qb) + 1)
+        na, nb = qa[:i] + qb[j:], qb[:j] + qa[i:]
+        if len(set(na)) == len(na) and len(set(nb)) == len(nb):
+            return {a: na, b: nb}
+    return None
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_incremental_evaluation_matches_full_evaluation(seed: int) -> None:
+    """Over random moves of every kind with many team tasks, evaluate() equals
+    re-evaluating the whole plan, deadlocks included, and apply() keeps the stored
+    timeline equal to a fresh one."""
+    rng, rnd = np.random.default_rng(seed), random.Random(seed)
+    n = (3, 4, 6, 5)[seed]
+    p = random_problem(
+        rng, n, (8, 15, 25, 20)[seed], team_share=(0.3, 0.6, 0.4, 0.5)[seed]
+    )
+    s = Schedule(p, contract_net(p, "completion").schedule.queues)
+    checked = deadlocks = 0
+    for _ in range(800):
+        changes = _random_change(s, rnd, n)
+        if changes is None:
+            continue
         incremental = s.evaluate(changes)
         try:
             full = Schedule(
-                p, [changes.get(r, s.queues[r]) for r in range(6)]
+                p, [changes.get(r, s.queues[r]) for r in range(n)]
             ).objectives
         except InvalidPlan:
             full = None
@@ -104,16 +131,14 @@ def test_incremental_evaluation_matches_full_evaluation(
         if full is None:
             deadlocks += 1
             continue
-        assert incremental.travel_s == pytest.approx(full.travel_s)
-        assert incremental.completion_s == pytest.approx(full.completion_s)
-        assert incremental.makespan_s == pytest.approx(full.makespan_s)
+        assert incremental.as_dict() == pytest.approx(full.as_dict())
         checked += 1
-        if rnd.random() < 0.5:
+        if rnd.random() < 0.4:
             s.apply(changes)
-            assert s.objectives.as_dict() == pytest.approx(
-                Schedule(p, s.queues).objectives.as_dict()
-            )
-    assert checked > 300 and deadlocks > 0
+            fresh = Schedule(p, s.queues)
+            assert s.start == pytest.approx(fresh.start)
+            assert s.end == pytest.approx(fresh.end)
+    assert checked > 100 and deadlocks > 0
 
 
 def test_evaluate_by_ids(two_robots_three_tasks: Problem) -> None:

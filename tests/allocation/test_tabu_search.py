@@ -95,7 +95,7 @@ def test_every_plan_visited_stays_valid(rng: np.random.Generator) -> None:
 
 
 def test_deterministic_for_a_seed(rng: np.random.Generator) -> None:
-    """Same seed and iteration budget, same plan; also with blocks of the neighbourhood."""
+    """Same seed and iteration budget, same plan, with neighbourhood blocks too."""
     p = random_problem(rng, 8, 60, team_share=0.1)
     params = TabuParams(block=20)
     a = tabu_search(p, "completion", params=params, stop=MaxIterations(40), seed=5)

@@ -21,7 +21,7 @@ def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]
 
 @pytest.mark.parametrize("method", ["cnp", "tabu", "auto"])
 def test_allocate_json(capsys: pytest.CaptureFixture[str], method: str) -> None:
-    """The JSON has the keys scenario-format.md names, and a plan covering every task."""
+    """The JSON has the keys of scenario-format.md and a plan covering every task."""
     code, out, _ = _run(
         capsys,
         "allocate",

@@ -55,7 +55,7 @@ def test_shipped_copies_match_the_shared_examples() -> None:
 
 
 def test_defaults_fill_optional_fields() -> None:
-    """robot_model, priority, robots_required and release_time have documented defaults."""
+    """robot_model, priority, robots_required and release_time have their defaults."""
     sc = parse_scenario(BASE)
     assert sc.robot_model.wheel_radius == 0.165 and sc.robot_model.radius == 0.5
     t = sc.tasks[0]

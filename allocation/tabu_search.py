@@ -394,7 +394,7 @@ class _Neighbourhood:
 
     def _price(
         self, sched: Schedule, objective: Objective
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Approximate objective after each move of the block's entries.
 
         Relocate ``(B, S)``: block entry a into slot s. Swap ``(B, M)``: block entry a
@@ -678,9 +678,12 @@ class _Neighbourhood:
             changes, tabu_moves = move
             obj = sched.evaluate(changes)
             if obj is None:
-                changes = self._repair(sched, changes, tabu_moves)
-                obj = sched.evaluate(changes) if changes is not None else None
-                if obj is None or changes is None:
+                repaired = self._repair(sched, changes, tabu_moves)
+                if repaired is None:
+                    continue
+                changes = repaired
+                obj = sched.evaluate(changes)
+                if obj is None:
                     continue
             evaluated += 1
             v = _score(obj, objective, self.n)

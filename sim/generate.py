@@ -48,7 +48,9 @@ def generate_scenario(
         racks.append([width - 5.0 - rack_len, y0, width - 5.0, y0 + rack_depth])
     spec = {"width": width, "height": height, "resolution": 0.5, "racks": racks}
     radius = 0.5
-    wh = Warehouse(width, height, 0.5, tuple(tuple(r) for r in racks), radius)
+    wh = Warehouse(
+        width, height, 0.5, tuple((r[0], r[1], r[2], r[3]) for r in racks), radius
+    )
     oracle = TravelTimes(wh, 1.0)
 
     def free_spot(x: float, y: float) -> list[float] | None:
@@ -120,4 +122,4 @@ def generate_scenario(
         "robots": robot_list,
         "tasks": task_list,
     }
-    return parse_scenario(doc, doc["name"])
+    return parse_scenario(doc, str(doc["name"]))

@@ -30,7 +30,9 @@ def grid_graph(free: np.ndarray, resolution: float) -> csr_matrix:
     """
     ny, nx = free.shape
     idx = np.arange(nx * ny).reshape(ny, nx)
-    rows, cols, weights = [], [], []
+    rows: list[np.ndarray] = []
+    cols: list[np.ndarray] = []
+    weights: list[np.ndarray] = []
 
     def link(
         a_sl: tuple[slice, slice], b_sl: tuple[slice, slice], ok: np.ndarray, w: float
@@ -105,8 +107,8 @@ class TravelTimes:
         """
         src = np.asarray(sources, dtype=float).reshape(-1, 2)
         tgt = np.asarray(targets, dtype=float).reshape(-1, 2)
-        sc = np.array(self.cells(src), dtype=np.int64)
-        tc = np.array(self.cells(tgt), dtype=np.int64)
+        sc = np.array(self.cells(src.tolist()), dtype=np.int64)
+        tc = np.array(self.cells(tgt.tolist()), dtype=np.int64)
         self._search(sc.tolist())
         out = np.empty((len(sc), len(tc)))
         cx, cy = self.warehouse.cell_centers()

@@ -53,7 +53,7 @@ class Warehouse:
             spec.width,
             spec.height,
             spec.resolution,
-            tuple(tuple(r) for r in spec.racks),
+            tuple((r[0], r[1], r[2], r[3]) for r in spec.racks),
             inflation,
         )
 

@@ -283,9 +283,9 @@ class Dispatcher:
         self._pool.append(task_id)
         return None
 
-    def _auction(self, task: Task, now: float) -> Decision:
-        ids = self.online()
-        robots = [
+    def _free_robots(self, ids: list[str], now: float) -> list[Robot]:
+        """The robots ``ids`` as the allocator sees them, free after started work."""
+        return [
             Robot(
                 rid,
                 self._robots[rid].position,
@@ -293,6 +293,10 @@ class Dispatcher:
             )
             for rid in ids
         ]
+
+    def _auction(self, task: Task, now: float) -> Decision:
+        ids = self.online()
+        robots = self._free_robots(ids, now)
         problem = Problem.build(robots, [task], self.oracle)
         res = contract_net(problem, self.params.objective)
         winners = res.plan.robots_of(task.id)
@@ -359,14 +363,7 @@ class Dispatcher:
     def _queue_ends(self, ids: list[str], now: float) -> dict[str, tuple[Point, float]]:
         """Where and when each robot finishes its queued work (estimated)."""
         queued = sorted({t for rid in ids for t in self._robots[rid].queue})
-        robots = [
-            Robot(
-                rid,
-                self._robots[rid].position,
-                max(now, self._robots[rid].available_at),
-            )
-            for rid in ids
-        ]
+        robots = self._free_robots(ids, now)
         if not queued:
             return {r.id: (r.position, r.available_at) for r in robots}
         tasks = [self._tasks[t] for t in queued]

@@ -1,0 +1,228 @@
+"""The team controller of thesis §2.3.4 (Table 2.2): stages S1 and S2 over the HQP.
+
+S1 forms the shape: one level, the formation task under wheel limits and obstacle and
+separation limits. S2 carries: the same first level, then navigation of the centroid and
+heading in what freedom is left. Priority is wheel limits > obstacle avoidance >
+formation > navigation. S1 gives way to S2 once every inter-distance error is below
+``converge_m``, and S2 falls back to S1 if one jumps above ``jump_m``.
+
+A solved QP every tick does not mean progress: a team held by an obstacle gets one too.
+The controller watches the distance to the goal over a window and reports a stall.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+
+from control.errors import ControlError
+from control.graphs import Formation
+from control.hqp import HQPSolver, Level, LevelResult
+from control.kinematics import DiffDrive, saturate
+from control.limits import Inequality, ObstacleLimit, SeparationLimit, WheelSpeedLimit
+from control.tasks import FormationTask, NavigationTask, TeamState
+
+__all__ = ["ControllerParams", "FormationController", "Stage", "TickReport"]
+
+
+class Stage(StrEnum):
+    """Behaviour states of Table 2.2."""
+
+    S1 = "S1"
+    S2 = "S2"
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Gains (1/s), thresholds (m), safety distances (m, from the control points)."""
+
+    formation_gain: float = 4.0
+    position_gain: float = 0.5
+    heading_gain: float = 0.8
+    max_nav_speed: float = 0.6
+    max_nav_turn: float = 0.3
+    obstacle_safety: float = 0.9
+    obstacle_gain: float = 1.0
+    obstacle_range: float = 3.0
+    separation_safety: float = 1.2
+    separation_gain: float = 1.0
+    converge_m: float = 0.002
+    jump_m: float = 0.02
+    goal_tolerance_m: float = 0.05
+    stall_window_s: float = 5.0
+    stall_progress_m: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name, value in self.__dict__.items():
+            if not (math.isfinite(value) and value > 0):
+                raise ControlError(
+                    f"ControllerParams.{name}: must be a positive number"
+                )
+        if self.jump_m <= self.converge_m:
+            raise ControlError("ControllerParams.jump_m: must exceed converge_m")
+
+
+@dataclass(frozen=True)
+class TickReport:
+    """What one tick did: stage, inter-distance errors per edge (m), heading error
+    (rad), distance to the goal (m), solve time (s), relaxed rows, stall flag."""
+
+    stage: Stage
+    errors: np.ndarray
+    heading_error: float
+    goal_distance: float
+    solve_s: float
+    relaxed: tuple[str, ...]
+    stalled: bool
+    levels: tuple[LevelResult, ...]
+
+    @property
+    def max_error(self) -> float:
+        """Largest inter-distance error (m)."""
+        return float(self.errors.max()) if len(self.errors) else 0.0
+
+
+class FormationController:
+    """Commands ``(n, 2)`` ``[v, omega]`` for one team, tick by tick."""
+
+    def __init__(
+        self,
+        formation: Formation,
+        model: DiffDrive,
+        params: ControllerParams | None = None,
+        solver: HQPSolver | None = None,
+    ) -> None:
+        self.formation = formation
+        self.model = model
+        self.params = params or ControllerParams()
+        p = self.params
+        self.solver = solver or HQPSolver()
+        self.formation_task = FormationTask(formation, p.formation_gain)
+        self.navigation = NavigationTask(
+            formation, p.position_gain, p.heading_gain, p.max_nav_speed, p.max_nav_turn
+        )
+        self.wheels = WheelSpeedLimit(model)
+        self.obstacles = ObstacleLimit(p.obstacle_safety, p.obstacle_gain)
+        self.separation = SeparationLimit(p.separation_safety, p.separation_gain)
+        self.stage = Stage.S1
+        self.time = 0.0
+        self._progress: deque[tuple[float, float]] = deque()
+        self._has_goal = False
+
+    def set_goal(
+        self,
+        x: float,
+        y: float,
+        heading: float | None = None,
+        velocity: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> None:
+        """Where the load's centre should go (m), its heading there (rad, or None to
+        keep it), and the goal's own velocity for a moving waypoint."""
+        self.navigation.set_target(x, y, heading, velocity)
+        self._has_goal = True
+        self._progress.clear()
+
+    def step(
+        self,
+        poses: np.ndarray,
+        dt: float,
+        obstacles: Sequence[np.ndarray] | None = None,
+        others: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> tuple[np.ndarray, TickReport]:
+        """One control tick.
+
+        ``obstacles[i]``: closest points ``(k, 2)`` robot i senses; the team shares
+        them, so every robot avoids what any member sees (the idea of Eq. 2.30).
+        ``others``: positions and velocities ``(k, 2)`` of robots outside the team.
+        """
+        state = TeamState(poses, self.model.offset)
+        n = state.n
+        self.time += dt
+        errors = self.formation_task.errors(state.points)
+        worst = float(errors.max()) if len(errors) else 0.0
+        if self.stage is Stage.S1 and worst < self.params.converge_m and self._has_goal:
+            self.stage = Stage.S2
+        elif self.stage is Stage.S2 and worst > self.params.jump_m:
+            self.stage = Stage.S1
+        limits: list[Inequality] = [self.wheels.inequality(state)]
+        shared = self._shared_obstacles(state, obstacles)
+        if shared is not None:
+            limits.append(shared)
+        if others is not None and len(others[0]):
+            sep = self._separation(state, others)
+            if sep is not None:
+                limits.append(sep)
+        levels = [
+            Level("formation", self.formation_task.equation(state), tuple(limits))
+        ]
+        if self.stage is Stage.S2:
+            levels.append(Level("navigation", self.navigation.equation(state)))
+        result = self.solver.solve(2 * n, levels)
+        if any(lv.status == "failed" for lv in result.levels):
+            commands = np.zeros((n, 2))
+        else:
+            commands = saturate(result.x.reshape(n, 2), self.model)
+        err = self.navigation.error(state.points)
+        distance = float(math.hypot(err[0], err[1]))
+        return commands, TickReport(
+            self.stage,
+            errors,
+            float(err[2]),
+            distance,
+            result.solve_s,
+            result.relaxed,
+            self._stalled(distance),
+            result.levels,
+        )
+
+    def _shared_obstacles(
+        self, state: TeamState, obstacles: Sequence[np.ndarray] | None
+    ) -> Inequality | None:
+        if not obstacles:
+            return None
+        pts = [np.asarray(o, dtype=float).reshape(-1, 2) for o in obstacles]
+        pool = np.vstack(pts) if pts else np.zeros((0, 2))
+        if not len(pool):
+            return None
+        near = []
+        for i in range(state.n):
+            d = np.hypot(*(pool - state.points[i]).T)
+            near.append(pool[d < self.params.obstacle_range])
+        return self.obstacles.inequality(state, near)
+
+    def _separation(
+        self, state: TeamState, others: tuple[np.ndarray, np.ndarray]
+    ) -> Inequality | None:
+        pts = np.asarray(others[0], dtype=float).reshape(-1, 2)
+        vel = np.asarray(others[1], dtype=float).reshape(-1, 2)
+        rows, qs, ws = [], [], []
+        for i in range(state.n):
+            d = np.hypot(*(pts - state.points[i]).T)
+            for k in np.flatnonzero(d < self.params.obstacle_range):
+                rows.append(i)
+                qs.append(pts[k])
+                ws.append(vel[k])
+        if not rows:
+            return None
+        return self.separation.inequality(
+            state, np.array(rows), np.array(qs), np.array(ws)
+        )
+
+    def _stalled(self, distance: float) -> bool:
+        if self.stage is not Stage.S2 or distance < self.params.goal_tolerance_m:
+            self._progress.clear()
+            return False
+        self._progress.append((self.time, distance))
+        cutoff = self.time - self.params.stall_window_s
+        # keep the newest sample at or before the window's start as its reference
+        while len(self._progress) > 1 and self._progress[1][0] <= cutoff:
+            self._progress.popleft()
+        first_t, first_d = self._progress[0]
+        if first_t > cutoff:
+            return False  # not a whole window of S2 yet
+        return first_d - distance < self.params.stall_progress_m

@@ -1,0 +1,131 @@
+"""Differential-drive kinematics about an offset control point (thesis §2.2.1).
+
+Poses are ``(n, 3)`` arrays ``[x, y, theta]`` of the axle centres (m, rad); commands
+``(n, 2)`` arrays ``[v, omega]`` (m/s, rad/s); the stacked command vector ``u`` is
+``[v_1, omega_1, ..., v_n, omega_n]``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from control.errors import ControlError
+
+__all__ = [
+    "DiffDrive",
+    "b_matrix",
+    "commands_for_point_velocities",
+    "integrate",
+    "jx",
+    "offset_points",
+    "saturate",
+    "wheel_speeds",
+]
+
+
+@dataclass(frozen=True)
+class DiffDrive:
+    """A differential-drive robot: wheel radius r and base b (m), offset l (m, Eq. 2.3),
+    wheel speed limit (rad/s)."""
+
+    wheel_radius: float = 0.165
+    wheel_base: float = 0.555
+    offset: float = 0.2
+    max_wheel_speed: float = 6.0
+
+    def __post_init__(self) -> None:
+        for name in ("wheel_radius", "wheel_base", "offset", "max_wheel_speed"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ControlError(f"DiffDrive.{name}: must be a positive number")
+
+    @property
+    def max_speed(self) -> float:
+        """Top linear speed (m/s), both wheels at the limit."""
+        return self.wheel_radius * self.max_wheel_speed
+
+
+def offset_points(poses: np.ndarray, offset: float) -> np.ndarray:
+    """Control points ``p_i = (x + l cos theta, y + l sin theta)`` (Eq. 2.3)."""
+    poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    return np.column_stack([poses[:, 0] + offset * c, poses[:, 1] + offset * s])
+
+
+def b_matrix(theta: float, offset: float) -> np.ndarray:
+    """``B(theta)`` of Eq. 2.4: control-point velocity from ``[v, omega]``."""
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -offset * s], [s, offset * c]])
+
+
+def jx(poses: np.ndarray, offset: float) -> np.ndarray:
+    """Block-diagonal ``J_x`` of Eq. 2.5, ``(2n, 2n)``: ``v = J_x u``."""
+    poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+    n = len(poses)
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    out = np.zeros((2 * n, 2 * n))
+    idx = np.arange(n)
+    out[2 * idx, 2 * idx] = c
+    out[2 * idx, 2 * idx + 1] = -offset * s
+    out[2 * idx + 1, 2 * idx] = s
+    out[2 * idx + 1, 2 * idx + 1] = offset * c
+    return out
+
+
+def wheel_speeds(commands: np.ndarray, model: DiffDrive) -> np.ndarray:
+    """Left and right wheel speeds (rad/s) of Eq. 2.52, ``(n, 2)``."""
+    u = np.asarray(commands, dtype=float).reshape(-1, 2)
+    half = 0.5 * model.wheel_base * u[:, 1]
+    return np.column_stack([u[:, 0] - half, u[:, 0] + half]) / model.wheel_radius
+
+
+def saturate(commands: np.ndarray, model: DiffDrive) -> np.ndarray:
+    """Scale each robot's command down so neither wheel exceeds its limit."""
+    u = np.asarray(commands, dtype=float).reshape(-1, 2)
+    peak = np.abs(wheel_speeds(u, model)).max(axis=1)
+    scale = np.where(
+        peak > model.max_wheel_speed,
+        model.max_wheel_speed / np.maximum(peak, 1e-12),
+        1.0,
+    )
+    return u * scale[:, None]
+
+
+def commands_for_point_velocities(
+    poses: np.ndarray, velocities: np.ndarray, offset: float
+) -> np.ndarray:
+    """``u_i = B(theta_i)^-1 pdot_i``: commands moving the control points as asked."""
+    poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+    vel = np.asarray(velocities, dtype=float).reshape(-1, 2)
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    v = c * vel[:, 0] + s * vel[:, 1]
+    w = (-s * vel[:, 0] + c * vel[:, 1]) / offset
+    return np.column_stack([v, w])
+
+
+def integrate(poses: np.ndarray, commands: np.ndarray, dt: float) -> np.ndarray:
+    """Exact unicycle motion (Eq. 2.2) over ``dt`` seconds at constant commands."""
+    p = np.asarray(poses, dtype=float).reshape(-1, 3)
+    u = np.asarray(commands, dtype=float).reshape(-1, 2)
+    v, w = u[:, 0], u[:, 1]
+    th = p[:, 2]
+    th2 = th + w * dt
+    small = np.abs(w * dt) < 1e-9
+    safe_w = np.where(small, 1.0, w)
+    dx = np.where(
+        small,
+        v * dt * np.cos(th + 0.5 * w * dt),
+        v / safe_w * (np.sin(th2) - np.sin(th)),
+    )
+    dy = np.where(
+        small,
+        v * dt * np.sin(th + 0.5 * w * dt),
+        -v / safe_w * (np.cos(th2) - np.cos(th)),
+    )
+    out = np.column_stack(
+        [p[:, 0] + dx, p[:, 1] + dy, np.arctan2(np.sin(th2), np.cos(th2))]
+    )
+    return out

@@ -1,0 +1,187 @@
+"""Inequality tasks of the HQP: ``C u <= d`` in command space (thesis Eq. 2.48-2.53).
+
+Wheel limits are hard (physics); obstacle and separation limits are soft: when no
+command can satisfy them, the solver relaxes them, lowest priority first, and says so.
+Safety distances are measured from the control points.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from control.kinematics import DiffDrive
+from control.tasks import TeamState
+
+__all__ = [
+    "Inequality",
+    "ObstacleLimit",
+    "SeparationLimit",
+    "TeamObstacleLimit",
+    "WheelSpeedLimit",
+]
+
+
+class Inequality(NamedTuple):
+    """``C u <= d``: ``C`` is ``(rows, 2n)``; ``mask`` marks entries that can be
+    non-zero (None: all); soft rows may be relaxed, higher ``priority`` last."""
+
+    C: np.ndarray
+    d: np.ndarray
+    name: str
+    soft: bool
+    priority: int
+    mask: np.ndarray | None = None
+    row_names: tuple[str, ...] = ()
+
+
+def _robot_mask(robots: np.ndarray, n: int) -> np.ndarray:
+    mask = np.zeros((len(robots), 2 * n), dtype=bool)
+    r = np.arange(len(robots))
+    mask[r, 2 * robots] = True
+    mask[r, 2 * robots + 1] = True
+    return mask
+
+
+class WheelSpeedLimit:
+    """``|omega_l|, |omega_r| <= omega_max`` for every robot (Eq. 2.52-2.53); hard."""
+
+    def __init__(self, model: DiffDrive) -> None:
+        self.model = model
+        r, half = model.wheel_radius, 0.5 * model.wheel_base
+        self.G = np.array([[1, -half], [1, half], [-1, half], [-1, -half]]) / r
+
+    def inequality(self, state: TeamState) -> Inequality:
+        """Block-diagonal ``J_lim u <= omega_lim``."""
+        n = state.n
+        C = np.kron(np.eye(n), self.G)
+        d = np.full(4 * n, self.model.max_wheel_speed)
+        return Inequality(C, d, "wheel limits", False, 3, C != 0)
+
+
+class ObstacleLimit:
+    """Each robot keeps ``safety`` metres from the obstacle points it is given:
+    ``-n^T B_i u_i <= lambda (d - d_s)`` (Eq. 2.49-2.51, individual)."""
+
+    def __init__(self, safety: float, gain: float = 1.0, priority: int = 2) -> None:
+        self.safety = float(safety)
+        self.gain = float(gain)
+        self.priority = priority
+
+    def inequality(
+        self, state: TeamState, obstacles: Sequence[np.ndarray]
+    ) -> Inequality | None:
+        """``obstacles[i]``: points ``(k, 2)`` near robot i (its own and shared)."""
+        robots, pts = [], []
+        for i, obs in enumerate(obstacles):
+            for o in np.asarray(obs, dtype=float).reshape(-1, 2):
+                robots.append(i)
+                pts.append(o)
+        if not pts:
+            return None
+        return _point_rows(
+            state,
+            np.array(robots),
+            np.array(pts),
+            np.zeros((len(pts), 2)),
+            self.safety,
+            self.gain,
+            "obstacle",
+            self.priority,
+        )
+
+
+class SeparationLimit:
+    """Keep ``safety`` metres from robots outside the team, moving at known velocities:
+    ``-n^T B_i u_i <= lambda (d - d_s) - n^T w`` (moving obstacles)."""
+
+    def __init__(self, safety: float, gain: float = 1.0, priority: int = 1) -> None:
+        self.safety = float(safety)
+        self.gain = float(gain)
+        self.priority = priority
+
+    def inequality(
+        self,
+        state: TeamState,
+        robots: np.ndarray,
+        points: np.ndarray,
+        velocities: np.ndarray,
+    ) -> Inequality | None:
+        """Rows for robot ``robots[k]`` against another robot at ``points[k]``."""
+        if len(points) == 0:
+            return None
+        return _point_rows(
+            state,
+            np.asarray(robots, dtype=np.int64),
+            np.asarray(points, dtype=float).reshape(-1, 2),
+            np.asarray(velocities, dtype=float).reshape(-1, 2),
+            self.safety,
+            self.gain,
+            "separation",
+            self.priority,
+        )
+
+
+def _point_rows(
+    state: TeamState,
+    robots: np.ndarray,
+    pts: np.ndarray,
+    vel: np.ndarray,
+    safety: float,
+    gain: float,
+    name: str,
+    priority: int,
+) -> Inequality:
+    n = state.n
+    diff = state.points[robots] - pts
+    dist = np.hypot(diff[:, 0], diff[:, 1])
+    unit = diff / np.maximum(dist, 1e-9)[:, None]
+    th = state.poses[robots, 2]
+    c, s, l_off = np.cos(th), np.sin(th), state.offset
+    # n^T B(theta): [n_x c + n_y s, l (-n_x s + n_y c)]
+    gv = unit[:, 0] * c + unit[:, 1] * s
+    gw = state.offset * (-unit[:, 0] * s + unit[:, 1] * c)
+    del l_off
+    C = np.zeros((len(robots), 2 * n))
+    r = np.arange(len(robots))
+    C[r, 2 * robots] = -gv
+    C[r, 2 * robots + 1] = -gw
+    d = gain * (dist - safety) - np.einsum("ij,ij->i", unit, vel)
+    names = tuple(f"{name} r{int(i)}" for i in robots)
+    return Inequality(C, d, name, True, priority, _robot_mask(robots, n), names)
+
+
+class TeamObstacleLimit:
+    """The team's centroid keeps ``safety`` metres from each point (Eq. 2.49-2.51)."""
+
+    def __init__(self, safety: float, gain: float = 1.0, priority: int = 2) -> None:
+        self.safety = float(safety)
+        self.gain = float(gain)
+        self.priority = priority
+
+    def inequality(self, state: TeamState, points: np.ndarray) -> Inequality | None:
+        """``-(n^T / n) sum_i B_i u_i <= lambda (d - d_s)`` for each point."""
+        pts = np.asarray(points, dtype=float).reshape(-1, 2)
+        if len(pts) == 0:
+            return None
+        n = state.n
+        centre = state.points.mean(axis=0)
+        diff = centre - pts
+        dist = np.hypot(diff[:, 0], diff[:, 1])
+        unit = diff / np.maximum(dist, 1e-9)[:, None]
+        avg = np.zeros((2, 2 * n))
+        avg[0, 0::2] = 1.0 / n
+        avg[1, 1::2] = 1.0 / n
+        C = -(unit @ avg @ state.Jx)
+        d = self.gain * (dist - self.safety)
+        return Inequality(
+            C,
+            d,
+            "team obstacle",
+            True,
+            self.priority,
+            None,
+            tuple("team obstacle" for _ in pts),
+        )

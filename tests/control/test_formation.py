@@ -1,0 +1,118 @@
+"""The S1/S2 controller on a plain kinematic integrator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from control import (
+    ControllerParams,
+    DiffDrive,
+    Formation,
+    FormationController,
+    Stage,
+    offset_points,
+    wheel_speeds,
+)
+from tests.control.conftest import run
+
+
+@pytest.mark.parametrize("graph", ["minimal", "complete"])
+@pytest.mark.parametrize("n", [3, 4, 5, 6])
+def test_s1_converges_from_perturbed_starts(
+    n: int, graph: str, husky: DiffDrive
+) -> None:
+    """From a perturbed shape and random headings every inter-distance error falls
+    below 1 mm in S1."""
+    rng = np.random.default_rng(n)
+    f = Formation.polygon(n, 2.0, graph)
+    poses = np.column_stack(
+        [
+            f.offsets + rng.normal(0, 0.25, f.offsets.shape),
+            rng.uniform(-np.pi, np.pi, n),
+        ]
+    )
+    ctl = FormationController(f, husky)
+    worst = [rep.max_error for *_, rep in run(ctl, poses, 30.0)]
+    assert worst[-1] < 1e-3
+    assert ctl.stage is Stage.S1  # no goal was set: it forms and waits
+
+
+def test_line_of_three_converges(husky: DiffDrive) -> None:
+    """A collinear team is held by line features and converges too."""
+    f = Formation.from_offsets(np.array([[-2.0, 0.0], [0.0, 0.0], [2.0, 0.0]]))
+    rng = np.random.default_rng(3)
+    poses = np.column_stack(
+        [f.offsets + rng.normal(0, 0.3, (3, 2)), rng.uniform(-np.pi, np.pi, 3)]
+    )
+    ctl = FormationController(f, husky)
+    reports = [rep for *_, rep in run(ctl, poses, 30.0)]
+    assert reports[-1].max_error < 1e-3
+
+
+def test_carry_past_obstacles_keeps_everything(husky: DiffDrive) -> None:
+    """Carrying to a goal past sensed obstacles: wheel limits are never exceeded, no
+    control point comes closer than the safety distance, the shape holds (a few mm)
+    and the team reaches the goal pose."""
+    f = Formation.polygon(4, 2.0)
+    rng = np.random.default_rng(0)
+    poses = np.column_stack(
+        [
+            f.offsets + np.array([2.0, 6.0]) + rng.normal(0, 0.1, (4, 2)),
+            rng.uniform(-1, 1, 4),
+        ]
+    )
+    params = ControllerParams()
+    ctl = FormationController(f, husky, params)
+    ctl.set_goal(22.0, 6.5, np.pi / 2)
+    circles = [(8.0, 7.5, 0.4), (13.0, 4.5, 0.5), (17.0, 7.0, 0.5)]
+    carry, closest, last = 0.0, np.inf, None
+    for poses_t, commands, rep in run(ctl, poses, 90.0, circles):
+        assert (
+            np.abs(wheel_speeds(commands, husky)).max() <= husky.max_wheel_speed + 1e-6
+        )
+        pts = offset_points(poses_t, husky.offset)
+        for cx, cy, r in circles:
+            closest = min(closest, float(np.hypot(*(pts - [cx, cy]).T).min() - r))
+        if rep.stage is Stage.S2:
+            carry = max(carry, rep.max_error)
+        last = rep
+    assert closest >= params.obstacle_safety - 1e-3
+    assert carry < 0.01
+    assert last.goal_distance < 0.05 and abs(last.heading_error) < 0.01
+
+
+def test_falls_back_to_s1_when_the_error_jumps(husky: DiffDrive) -> None:
+    """A robot knocked out of place during S2 sends the team back to S1."""
+    f = Formation.polygon(3, 2.0)
+    poses = np.column_stack([f.offsets, np.zeros(3)])
+    ctl = FormationController(f, husky)
+    ctl.set_goal(5.0, 0.0)
+    _, rep = ctl.step(poses, 0.05)
+    assert rep.stage is Stage.S2
+    poses[0, :2] += 0.3
+    _, rep = ctl.step(poses, 0.05)
+    assert rep.stage is Stage.S1
+
+
+def test_stall_is_reported(husky: DiffDrive) -> None:
+    """A team facing a wall of obstacles gets a solved QP every tick but no progress:
+    the controller reports the stall."""
+    f = Formation.polygon(3, 2.0)
+    poses = np.column_stack([f.offsets, np.zeros(3)])
+    ctl = FormationController(f, husky, ControllerParams(stall_window_s=3.0))
+    ctl.set_goal(12.0, 0.0, 0.0)
+    wall = [(4.0, y, 0.4) for y in np.arange(-6.0, 6.5, 0.5)]
+    reports = [rep for *_, rep in run(ctl, poses, 20.0, wall)]
+    assert all(lv.status != "failed" for rep in reports for lv in rep.levels)
+    assert reports[-1].stalled and not reports[10].stalled
+
+
+def test_params_are_validated() -> None:
+    """Non-positive gains and a jump threshold below convergence are refused."""
+    from control import ControlError
+
+    with pytest.raises(ControlError, match="formation_gain"):
+        ControllerParams(formation_gain=0.0)
+    with pytest.raises(ControlError, match="jump_m"):
+        ControllerParams(converge_m=0.05, jump_m=0.01)

@@ -1,0 +1,114 @@
+"""The hierarchical QP: priority, freedom, redundancy, relaxation, workspace reuse."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from control import (
+    DiffDrive,
+    Formation,
+    FormationTask,
+    HQPSolver,
+    Level,
+    NavigationTask,
+    ObstacleLimit,
+    TeamState,
+    WheelSpeedLimit,
+    wheel_speeds,
+)
+
+
+def _team(rng, n: int, graph: str = "minimal"):
+    f = Formation.polygon(n, 2.0, graph)
+    poses = np.column_stack(
+        [f.offsets + rng.normal(0, 0.2, f.offsets.shape), rng.uniform(-np.pi, np.pi, n)]
+    )
+    return f, TeamState(poses, 0.2)
+
+
+@pytest.mark.parametrize("graph", ["minimal", "complete"])
+def test_lower_level_never_worsens_a_higher_one(
+    graph: str, rng, husky: DiffDrive
+) -> None:
+    """Level 2's solution reproduces level 1's formation rows to solver tolerance,
+    with a complete graph's redundant rows frozen only once."""
+    f, st = _team(rng, 5, graph)
+    form = FormationTask(f).equation(st)
+    nav = NavigationTask(f, max_speed=0.5)
+    nav.set_target(10.0, 3.0, 1.0)
+    limits = (WheelSpeedLimit(husky).inequality(st),)
+    solver = HQPSolver()
+    one = solver.solve(10, [Level("formation", form, limits)])
+    two = solver.solve(
+        10, [Level("formation", form, limits), Level("navigation", nav.equation(st))]
+    )
+    assert two.ok
+    assert form.A @ two.x == pytest.approx(form.A @ one.x, abs=1e-4)
+    assert two.levels[1].frozen_rank == 2 * 5 - 3
+    assert np.abs(wheel_speeds(two.x.reshape(5, 2), husky)).max() <= 6.0 + 1e-3
+
+
+def test_level_without_freedom_is_skipped(rng) -> None:
+    """After 2n-3 formation rows and 3 navigation rows nothing is left: a third level
+    is skipped, not sent to the solver."""
+    f, st = _team(rng, 4)
+    nav = NavigationTask(f)
+    nav.set_target(3.0, 3.0, 0.5)
+    levels = [
+        Level("formation", FormationTask(f).equation(st)),
+        Level("navigation", nav.equation(st)),
+        Level("extra", nav.equation(st)),
+    ]
+    res = HQPSolver().solve(8, levels)
+    assert [lv.status for lv in res.levels] == ["solved", "solved", "skipped"]
+    assert res.levels[2].frozen_rank == 8
+
+
+def test_last_level_returns_the_minimum_norm_command(rng) -> None:
+    """With the shape already right, S1 asks for nothing: the command is ~zero, not an
+    arbitrary rigid motion of the team."""
+    f = Formation.polygon(4, 2.0)
+    st = TeamState(np.column_stack([f.offsets, np.zeros(4)]), 0.2)
+    res = HQPSolver().solve(8, [Level("formation", FormationTask(f).equation(st))])
+    assert np.abs(res.x).max() < 1e-4
+
+
+def test_infeasible_obstacle_is_relaxed_and_named(rng, husky: DiffDrive) -> None:
+    """A robot already deep inside the safety distance cannot back off fast enough
+    within its wheel limits: the result names the relaxed row instead of raising."""
+    f, st = _team(rng, 3)
+    obstacle = st.points[1] + np.array([0.05, 0.0])
+    limits = (
+        WheelSpeedLimit(husky).inequality(st),
+        ObstacleLimit(safety=5.0, gain=5.0).inequality(
+            st, [np.zeros((0, 2)), obstacle[None], np.zeros((0, 2))]
+        ),
+    )
+    res = HQPSolver().solve(
+        6, [Level("formation", FormationTask(f).equation(st), limits)]
+    )
+    assert res.levels[0].status == "relaxed"
+    assert res.relaxed == ("obstacle r1",)
+    assert np.abs(wheel_speeds(res.x.reshape(3, 2), husky)).max() <= 6.0 + 1e-3
+
+
+def test_kept_workspace_gives_the_fresh_answer(rng, husky: DiffDrive) -> None:
+    """Warm-started, updated workspaces solve the same problems as fresh ones."""
+    kept, fresh = HQPSolver(), HQPSolver(reuse=False)
+    for _ in range(5):
+        f, st = _team(rng, 4)
+        nav = NavigationTask(f, max_speed=0.5)
+        nav.set_target(5.0, 5.0, 0.0)
+        levels = [
+            Level(
+                "formation",
+                FormationTask(f).equation(st),
+                (WheelSpeedLimit(husky).inequality(st),),
+            ),
+            Level("navigation", nav.equation(st)),
+        ]
+        assert kept.solve(8, levels).x == pytest.approx(
+            fresh.solve(8, levels).x, abs=1e-4
+        )
+    assert len(kept._cache) == 2

@@ -189,11 +189,11 @@ class FormationController:
         pool = np.vstack(pts) if pts else np.zeros((0, 2))
         if not len(pool):
             return None
-        near = []
-        for i in range(state.n):
-            d = np.hypot(*(pool - state.points[i]).T)
-            near.append(pool[d < self.params.obstacle_range])
-        return self.obstacles.inequality(state, near)
+        diff = state.points[:, None, :] - pool[None, :, :]
+        robots, which = np.nonzero(
+            np.hypot(diff[..., 0], diff[..., 1]) < self.params.obstacle_range
+        )
+        return self.obstacles.rows(state, robots, pool[which])
 
     def _separation(
         self, state: TeamState, others: tuple[np.ndarray, np.ndarray]

@@ -79,7 +79,8 @@ class Level(NamedTuple):
 
 @dataclass(frozen=True)
 class LevelResult:
-    """How one level went: status, residual ``||A x - b||``, rank frozen before it."""
+    """How one level went: status, residual ``||A x - b||``, rank frozen before it,
+    and whether OSQP's polish refined the answer (else it is as accurate as ``eps``)."""
 
     name: str
     status: str
@@ -87,6 +88,7 @@ class LevelResult:
     frozen_rank: int
     iterations: int
     relaxed: tuple[str, ...] = ()
+    polished: bool = False
 
 
 @dataclass(frozen=True)
@@ -134,9 +136,14 @@ class HQPSolver:
     slack_weight: float = 1.0
     reuse: bool = True
     _cache: dict[tuple, _Workspace] = field(default_factory=dict, repr=False)
+    _polished: bool = field(default=False, repr=False)
 
     def solve(self, n_vars: int, levels: Sequence[Level]) -> HQPResult:
         """Solve the levels in order (first = highest priority)."""
+        with _quiet():
+            return self._solve(n_vars, levels)
+
+    def _solve(self, n_vars: int, levels: Sequence[Level]) -> HQPResult:
         t0 = time.perf_counter()
         N = n_vars
         E = np.zeros((0, N))
@@ -201,7 +208,11 @@ class HQPSolver:
             inherited.extend((c, c.d) for c in constraints)
             relaxed_all.extend(relaxed)
             residual = float(np.linalg.norm(A @ x - b)) if len(b) else 0.0
-            results.append(LevelResult(level.name, status, residual, rank, it, relaxed))
+            results.append(
+                LevelResult(
+                    level.name, status, residual, rank, it, relaxed, self._polished
+                )
+            )
             if len(b) and not last:
                 E, e = self._freeze(E, A, x)
         return HQPResult(
@@ -330,11 +341,11 @@ class HQPSolver:
             ws.solver.update(q=q, l=lower, u=upper, Px=Px, Ax=data[ws.a_perm])
             if ws.x is not None:
                 ws.solver.warm_start(x=ws.x, y=ws.y)
-        with _quiet():
-            res = ws.solver.solve(raise_error=False)
+        res = ws.solver.solve(raise_error=False)
         status = _STATUS.get(res.info.status_val, "failed")
         if status in ("solved", "inaccurate"):
             ws.x, ws.y = res.x.copy(), res.y.copy()
+            self._polished = int(res.info.status_polish) == 1
             z = res.x
             return (
                 status,

@@ -52,13 +52,16 @@ class WheelSpeedLimit:
         self.model = model
         r, half = model.wheel_radius, 0.5 * model.wheel_base
         self.G = np.array([[1, -half], [1, half], [-1, half], [-1, -half]]) / r
+        self._by_size: dict[int, Inequality] = {}
 
     def inequality(self, state: TeamState) -> Inequality:
-        """Block-diagonal ``J_lim u <= omega_lim``."""
+        """Block-diagonal ``J_lim u <= omega_lim`` (the same for every pose)."""
         n = state.n
-        C = np.kron(np.eye(n), self.G)
-        d = np.full(4 * n, self.model.max_wheel_speed)
-        return Inequality(C, d, "wheel limits", False, 3, C != 0)
+        if n not in self._by_size:
+            C = np.kron(np.eye(n), self.G)
+            d = np.full(4 * n, self.model.max_wheel_speed)
+            self._by_size[n] = Inequality(C, d, "wheel limits", False, 3, C != 0)
+        return self._by_size[n]
 
 
 class ObstacleLimit:
@@ -81,11 +84,19 @@ class ObstacleLimit:
                 pts.append(o)
         if not pts:
             return None
+        return self.rows(state, np.array(robots), np.array(pts))
+
+    def rows(
+        self, state: TeamState, robots: np.ndarray, points: np.ndarray
+    ) -> Inequality | None:
+        """Rows for robot ``robots[k]`` against the obstacle point ``points[k]``."""
+        if len(points) == 0:
+            return None
         return _point_rows(
             state,
-            np.array(robots),
-            np.array(pts),
-            np.zeros((len(pts), 2)),
+            robots,
+            points,
+            np.zeros((len(points), 2)),
             self.safety,
             self.gain,
             "obstacle",

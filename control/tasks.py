@@ -69,6 +69,8 @@ class FormationTask:
         self.formation = formation
         self.gain = float(gain)
         f = formation
+        self._edge_i = np.array([e[0] for e in f.edges], dtype=np.int64)
+        self._edge_j = np.array([e[1] for e in f.edges], dtype=np.int64)
         self._ends: tuple[int, int] | None = None
         self._middle: list[int] = []
         if f.line and f.n > 2:
@@ -144,9 +146,8 @@ class FormationTask:
     def errors(self, points: np.ndarray) -> np.ndarray:
         """``|d_ij - d*_ij|`` over the graph's edges (m), whatever the features are."""
         p = np.asarray(points, dtype=float).reshape(-1, 2)
-        edges = self.formation.edges
-        d = np.array([np.hypot(*(p[j] - p[i])) for i, j in edges])
-        return np.abs(d - self.formation.distances)
+        diff = p[self._edge_j] - p[self._edge_i]
+        return np.abs(np.hypot(diff[:, 0], diff[:, 1]) - self.formation.distances)
 
     def equation(self, state: TeamState) -> Equality:
         """``J_f J_x u = -lambda_f (s - s*)`` (Eq. 2.41)."""

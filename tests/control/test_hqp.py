@@ -112,3 +112,18 @@ def test_kept_workspace_gives_the_fresh_answer(rng, husky: DiffDrive) -> None:
             fresh.solve(8, levels).x, abs=1e-4
         )
     assert len(kept._cache) == 2
+
+
+def test_polish_status_is_reported(rng, husky: DiffDrive) -> None:
+    """With wheel limits active the answer is polished, and the level says so."""
+    f, st = _team(rng, 4)
+    form = FormationTask(f, gain=50.0).equation(
+        st
+    )  # asks for more than the wheels give
+    res = HQPSolver().solve(
+        8, [Level("formation", form, (WheelSpeedLimit(husky).inequality(st),))]
+    )
+    assert res.levels[0].status == "solved" and res.levels[0].polished
+    assert np.abs(wheel_speeds(res.x.reshape(4, 2), husky)).max() == pytest.approx(
+        6.0, abs=1e-6
+    )

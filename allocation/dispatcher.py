@@ -16,7 +16,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
-from allocation.contract_net import Award, contract_net
+from allocation.contract_net import Award, CNPResult, contract_net
 from allocation.cost import Problem, TravelTimeOracle
 from allocation.errors import InfeasibleTask, InvalidInput
 from allocation.problem import Objective, Objectives, Plan, Robot, Task
@@ -57,6 +57,23 @@ class AllocationResult:
     reason: str
 
 
+def _cnp_result(
+    cnp: CNPResult, objective: Objective, compute_s: float, iterations: int, reason: str
+) -> AllocationResult:
+    """CNP's plan as the allocation, with what was spent deciding on it."""
+    return AllocationResult(
+        cnp.plan,
+        objective,
+        cnp.objectives,
+        cnp.objectives,
+        "cnp",
+        compute_s,
+        iterations,
+        cnp.awards,
+        reason,
+    )
+
+
 def allocate(
     problem: Problem,
     method: Method = "auto",
@@ -79,17 +96,7 @@ def allocate(
     cnp = contract_net(problem, objective)
     base = cnp.objectives.of(objective)
     if method == "cnp" or not problem.tasks:
-        return AllocationResult(
-            cnp.plan,
-            objective,
-            cnp.objectives,
-            cnp.objectives,
-            "cnp",
-            cnp.compute_s,
-            0,
-            cnp.awards,
-            "CNP as asked",
-        )
+        return _cnp_result(cnp, objective, cnp.compute_s, 0, "CNP as asked")
     if method == "tabu":
         res = tabu_search(
             problem,
@@ -120,15 +127,11 @@ def allocate(
     gain = base - probe.objectives.of(objective)
     spent = cnp.compute_s + probe.compute_s
     if gain <= probe.compute_s:
-        return AllocationResult(
-            cnp.plan,
+        return _cnp_result(
+            cnp,
             objective,
-            cnp.objectives,
-            cnp.objectives,
-            "cnp",
             spent,
             probe.iterations,
-            cnp.awards,
             f"auto: {probe.iterations} search iterations saved "
             f"{gain:.3f} s for {probe.compute_s * 1e3:.1f} ms of "
             f"compute (Eq. 3.8)",

@@ -1,7 +1,9 @@
-"""The simulated warehouse: scenario files, map grid, shortest paths, travel times."""
+"""The simulated warehouse: scenario files, map grid, shortest paths, travel times,
+obstacle geometry and sensing, and the world step."""
 
 from sim.errors import MapError, ScenarioError, SimError
 from sim.generate import generate_scenario
+from sim.geometry import Box, Circle, shape_of
 from sim.planning import TravelTimes, grid_graph
 from sim.scenario import (
     BoxObstacle,
@@ -16,15 +18,21 @@ from sim.scenario import (
     load_scenario,
     parse_scenario,
 )
+from sim.sensing import sense, share
 from sim.warehouse import Warehouse
+from sim.world import Collisions, Noise, World
 
 __all__ = [
+    "Box",
     "BoxObstacle",
+    "Circle",
     "CircleObstacle",
+    "Collisions",
     "Event",
     "Formation",
     "MapError",
     "MapSpec",
+    "Noise",
     "RobotModel",
     "RobotSpec",
     "Scenario",
@@ -33,8 +41,12 @@ __all__ = [
     "TaskSpec",
     "TravelTimes",
     "Warehouse",
+    "World",
     "generate_scenario",
     "grid_graph",
     "load_scenario",
     "parse_scenario",
+    "sense",
+    "shape_of",
+    "share",
 ]

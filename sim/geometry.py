@@ -1,0 +1,76 @@
+"""Unmapped obstacles as shapes: closest points and clearances, for many points at once.
+
+Circles and rotated boxes (scenario-format.md ``obstacles``); racks are axis-aligned
+boxes. Distances are from a point to the shape's boundary, 0 inside.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.scenario import BoxObstacle, CircleObstacle
+
+__all__ = ["Box", "Circle", "Shape", "shape_of"]
+
+
+@dataclass(frozen=True)
+class Circle:
+    """A disc of ``radius`` m about ``center``."""
+
+    center: tuple[float, float]
+    radius: float
+
+    def closest(self, points: np.ndarray) -> np.ndarray:
+        """Closest boundary-or-inside point to each of ``points`` ``(k, 2)``."""
+        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        c = np.asarray(self.center)
+        d = p - c
+        dist = np.hypot(d[:, 0], d[:, 1])
+        scale = np.where(dist > self.radius, self.radius / np.maximum(dist, 1e-12), 1.0)
+        return c + d * scale[:, None]
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Distance from each point to the disc (0 inside), ``(k,)``."""
+        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        return np.maximum(np.hypot(*(p - np.asarray(self.center)).T) - self.radius, 0.0)
+
+
+@dataclass(frozen=True)
+class Box:
+    """A rectangle ``size = (length, width)`` about ``center``, turned by ``yaw``."""
+
+    center: tuple[float, float]
+    size: tuple[float, float]
+    yaw: float = 0.0
+
+    def _local(self, points: np.ndarray) -> np.ndarray:
+        p = np.asarray(points, dtype=float).reshape(-1, 2) - np.asarray(self.center)
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return np.column_stack([c * p[:, 0] + s * p[:, 1], -s * p[:, 0] + c * p[:, 1]])
+
+    def closest(self, points: np.ndarray) -> np.ndarray:
+        """Closest boundary-or-inside point to each of ``points`` ``(k, 2)``."""
+        q = self._local(points)
+        hx, hy = self.size[0] / 2, self.size[1] / 2
+        q = np.column_stack([np.clip(q[:, 0], -hx, hx), np.clip(q[:, 1], -hy, hy)])
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        world = np.column_stack([c * q[:, 0] - s * q[:, 1], s * q[:, 0] + c * q[:, 1]])
+        return world + np.asarray(self.center)
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Distance from each point to the box (0 inside), ``(k,)``."""
+        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        return np.hypot(*(p - self.closest(p)).T)
+
+
+Shape = Circle | Box
+
+
+def shape_of(spec: CircleObstacle | BoxObstacle) -> Shape:
+    """The shape of a scenario obstacle."""
+    if isinstance(spec, CircleObstacle):
+        return Circle((spec.center[0], spec.center[1]), spec.radius)
+    return Box((spec.center[0], spec.center[1]), (spec.size[0], spec.size[1]), spec.yaw)

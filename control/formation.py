@@ -4,7 +4,9 @@ S1 forms the shape: one level, the formation task under wheel limits and obstacl
 separation limits. S2 carries: the same first level, then navigation of the centroid and
 heading in what freedom is left. Priority is wheel limits > obstacle avoidance >
 formation > navigation. S1 gives way to S2 once every inter-distance error is below
-``converge_m``, and S2 falls back to S1 if one jumps above ``jump_m``.
+``converge_m``, and S2 falls back to S1 if one jumps above ``jump_m``. Entering S2,
+the navigation push ramps up over ``ramp_s``: robots that hold their S1 headings must
+turn to follow the team, and a sudden push would have them turn hard.
 
 A solved QP every tick does not mean progress: a team held by an obstacle gets one too.
 The controller watches the distance to the goal over a window and reports a stall.
@@ -41,7 +43,7 @@ class Stage(StrEnum):
 class ControllerParams:
     """Gains (1/s), thresholds (m), safety distances (m, from the control points)."""
 
-    formation_gain: float = 4.0
+    formation_gain: float = 8.0
     position_gain: float = 0.5
     heading_gain: float = 0.8
     max_nav_speed: float = 0.6
@@ -51,11 +53,12 @@ class ControllerParams:
     obstacle_range: float = 3.0
     separation_safety: float = 1.2
     separation_gain: float = 1.0
-    converge_m: float = 0.002
+    converge_m: float = 0.0005
     jump_m: float = 0.02
     goal_tolerance_m: float = 0.05
     stall_window_s: float = 5.0
     stall_progress_m: float = 0.1
+    ramp_s: float = 3.0
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
@@ -113,6 +116,7 @@ class FormationController:
         self.time = 0.0
         self._progress: deque[tuple[float, float]] = deque()
         self._has_goal = False
+        self._s2_since = 0.0
 
     def set_goal(
         self,
@@ -147,6 +151,7 @@ class FormationController:
         worst = float(errors.max()) if len(errors) else 0.0
         if self.stage is Stage.S1 and worst < self.params.converge_m and self._has_goal:
             self.stage = Stage.S2
+            self._s2_since = self.time
         elif self.stage is Stage.S2 and worst > self.params.jump_m:
             self.stage = Stage.S1
         limits: list[Inequality] = [self.wheels.inequality(state)]
@@ -161,7 +166,10 @@ class FormationController:
             Level("formation", self.formation_task.equation(state), tuple(limits))
         ]
         if self.stage is Stage.S2:
-            levels.append(Level("navigation", self.navigation.equation(state)))
+            nav = self.navigation.equation(state)
+            # ramp the push up: robots that held their S1 headings turn gently to follow
+            ramp = min(1.0, (self.time - self._s2_since) / self.params.ramp_s)
+            levels.append(Level("navigation", nav._replace(b=nav.b * ramp)))
         result = self.solver.solve(2 * n, levels)
         if any(lv.status == "failed" for lv in result.levels):
             commands = np.zeros((n, 2))

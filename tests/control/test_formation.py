@@ -116,3 +116,19 @@ def test_params_are_validated() -> None:
         ControllerParams(formation_gain=0.0)
     with pytest.raises(ControlError, match="jump_m"):
         ControllerParams(converge_m=0.05, jump_m=0.01)
+
+
+def test_navigation_ramps_up_after_s1(husky: DiffDrive) -> None:
+    """Right after S2 begins the team eases off: the centroid's commanded speed grows
+    over ramp_s instead of jumping, so robots holding their S1 headings turn gently."""
+    f = Formation.polygon(4, 2.0)
+    poses = np.column_stack([f.offsets, np.zeros(4)])
+    ctl = FormationController(f, husky, ControllerParams(ramp_s=2.0))
+    ctl.set_goal(20.0, 0.0, 0.0)
+    speeds = []
+    for _ in range(60):
+        commands, rep = ctl.step(poses, 0.05)
+        assert rep.stage is Stage.S2
+        speeds.append(float(np.abs(commands[:, 0]).mean()))
+    assert speeds[0] < 0.1 * speeds[-1]
+    assert speeds[20] < speeds[-1]

@@ -165,8 +165,9 @@ class FormationController:
         levels = [
             Level("formation", self.formation_task.equation(state), tuple(limits))
         ]
+        err = self.navigation.error(state.points)
         if self.stage is Stage.S2:
-            nav = self.navigation.equation(state)
+            nav = self.navigation.equation(state, err)
             # ramp the push up: robots that held their S1 headings turn gently to follow
             ramp = min(1.0, (self.time - self._s2_since) / self.params.ramp_s)
             levels.append(Level("navigation", nav._replace(b=nav.b * ramp)))
@@ -175,7 +176,6 @@ class FormationController:
             commands = np.zeros((n, 2))
         else:
             commands = saturate(result.x.reshape(n, 2), self.model)
-        err = self.navigation.error(state.points)
         distance = float(math.hypot(err[0], err[1]))
         return commands, TickReport(
             self.stage,

@@ -69,6 +69,50 @@ def _quiet() -> Iterator[None]:
         os.close(devnull)
 
 
+_INFTY = 1e30  # OSQP's infinity; bounds are clamped to it before they reach OSQP
+
+
+def _update(
+    solver: osqp.OSQP,
+    q: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    Px: np.ndarray,
+    Ax: np.ndarray,
+) -> None:
+    """New values for a kept workspace. The extension's own calls skip the wrapper's
+    per-call bookkeeping (a quarter of a small solve); the wrapper is the fallback."""
+    raw = getattr(solver, "_solver", None)
+    if raw is not None and hasattr(raw, "update_data_vec"):
+        raw.update_data_vec(q=q, l=lower, u=upper)
+        raw.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
+    else:  # pragma: no cover - other osqp builds
+        solver.update(q=q, l=lower, u=upper, Px=Px, Ax=Ax)
+
+
+def _solve(solver: osqp.OSQP) -> tuple[int, np.ndarray, np.ndarray, int, int]:
+    """Status value, primal and dual solutions, iterations and polish status."""
+    raw = getattr(solver, "_solver", None)
+    if raw is not None and hasattr(raw, "solution") and hasattr(raw, "info"):
+        raw.solve()
+        info, sol = raw.info, raw.solution
+        return (
+            int(info.status_val),
+            sol.x,
+            sol.y,
+            int(info.iter),
+            int(info.status_polish),
+        )
+    res = solver.solve(raise_error=False)  # pragma: no cover - other osqp builds
+    return (
+        int(res.info.status_val),
+        res.x,
+        res.y,
+        int(res.info.iter),
+        int(res.info.status_polish),
+    )
+
+
 class Level(NamedTuple):
     """One priority level: an equality task to minimise (or None) and inequalities."""
 
@@ -277,7 +321,8 @@ class HQPSolver:
         n_slack = sum(len(c.d) for c in soft_rows)
         n_tot = N + n_slack
         # objective: 1/2 z'Pz + q'z with P = A'A + w I (+ slack weights), q = -A'b
-        H = A.T @ A + weight * np.eye(N)
+        H = A.T @ A
+        H.flat[:: N + 1] += weight
         q = np.zeros(n_tot)
         q[:N] = -(A.T @ b) if len(b) else 0.0
         slack_w = (
@@ -299,11 +344,11 @@ class HQPSolver:
         upper[: E.shape[0]] = e
         pos = E.shape[0]
         for _, _, d in blocks:
-            lower[pos : pos + len(d)] = -np.inf
-            upper[pos : pos + len(d)] = d
+            lower[pos : pos + len(d)] = -_INFTY
+            upper[pos : pos + len(d)] = np.minimum(d, _INFTY)
             pos += len(d)
         lower[pos:] = 0.0
-        upper[pos:] = np.inf
+        upper[pos:] = _INFTY
         key = (
             k,
             N,
@@ -338,23 +383,17 @@ class HQPSolver:
                     slack_w,
                 ]
             )
-            ws.solver.update(q=q, l=lower, u=upper, Px=Px, Ax=data[ws.a_perm])
+            _update(ws.solver, q, lower, upper, Px, data[ws.a_perm])
             if ws.x is not None:
                 ws.solver.warm_start(x=ws.x, y=ws.y)
-        res = ws.solver.solve(raise_error=False)
-        status = _STATUS.get(res.info.status_val, "failed")
+        status_val, z, y, iters, polish = _solve(ws.solver)
+        status = _STATUS.get(status_val, "failed")
         if status in ("solved", "inaccurate"):
-            ws.x, ws.y = res.x.copy(), res.y.copy()
-            self._polished = int(res.info.status_polish) == 1
-            z = res.x
-            return (
-                status,
-                z[:N].copy(),
-                int(res.info.iter),
-                (z[N:].copy() if n_slack else None),
-            )
+            ws.x, ws.y = z.copy(), y.copy()
+            self._polished = polish == 1
+            return status, z[:N].copy(), iters, (z[N:].copy() if n_slack else None)
         ws.x = ws.y = None
-        return status, None, int(res.info.iter), None
+        return status, None, iters, None
 
     def _setup(
         self,

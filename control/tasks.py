@@ -149,7 +149,7 @@ class FormationTask:
         diff = p[self._edge_j] - p[self._edge_i]
         return np.abs(np.hypot(diff[:, 0], diff[:, 1]) - self.formation.distances)
 
-    def equation(self, state: TeamState) -> Equality:
+    def equation(self, state: TeamState, error: np.ndarray | None = None) -> Equality:
         """``J_f J_x u = -lambda_f (s - s*)`` (Eq. 2.41)."""
         s, J = self.features(state.points)
         return Equality(J @ state.Jx, -self.gain * (s - self._target), "formation")
@@ -236,12 +236,12 @@ class NavigationTask:
         e[2] = 0.0 if self.hold_heading else float(wrap_angle(e[2]))
         return e
 
-    def equation(self, state: TeamState) -> Equality:
+    def equation(self, state: TeamState, error: np.ndarray | None = None) -> Equality:
         """``J_n J_x u = sdot* - (lambda_p e_p, lambda_theta e_theta)`` (Eq. 2.47);
         the position term is capped at ``max_speed`` (m/s) and the turn at ``max_turn``
         (rad/s), so a far goal does not drive the wheels into their limits."""
         _, J = self.features(state.points)
-        e = self.error(state.points)
+        e = self.error(state.points) if error is None else error
         push = np.array(
             [
                 -self.gain_position * e[0],

@@ -22,7 +22,7 @@ from allocation.errors import InfeasibleTask, InvalidInput
 from allocation.problem import Objective, Objectives, Plan, Robot, Task
 from allocation.schedule import Schedule
 from allocation.stop import FirstOf, MaxIterations, MaxRuntime, NetGain
-from allocation.tabu_search import default_stop, tabu_search
+from allocation.tabu_search import SearchResult, default_stop, tabu_search
 
 _PROBE_ITERATIONS = 10  # the short search whose gain predicts the rest's (Eq. 3.8)
 
@@ -74,6 +74,28 @@ def _cnp_result(
     )
 
 
+def _tabu_result(
+    res: SearchResult,
+    cnp: CNPResult,
+    objective: Objective,
+    compute_s: float,
+    iterations: int,
+    reason: str,
+) -> AllocationResult:
+    """The search's plan as the allocation, with CNP's objectives beside it."""
+    return AllocationResult(
+        res.plan,
+        objective,
+        res.objectives,
+        cnp.objectives,
+        "tabu",
+        compute_s,
+        iterations,
+        cnp.awards,
+        reason,
+    )
+
+
 def allocate(
     problem: Problem,
     method: Method = "auto",
@@ -105,15 +127,12 @@ def allocate(
             stop=default_stop(time_budget_s),
             seed=seed,
         )
-        return AllocationResult(
-            res.plan,
+        return _tabu_result(
+            res,
+            cnp,
             objective,
-            res.objectives,
-            cnp.objectives,
-            "tabu",
             cnp.compute_s + res.compute_s,
             res.iterations,
-            cnp.awards,
             f"Tabu from CNP: {base - res.objectives.of(objective):.1f} s "
             f"better in {res.compute_s * 1e3:.1f} ms",
         )
@@ -142,15 +161,12 @@ def allocate(
     )
     res = tabu_search(problem, objective, probe.schedule.queues, stop=stop, seed=seed)
     total = base - res.objectives.of(objective)
-    return AllocationResult(
-        res.plan,
+    return _tabu_result(
+        res,
+        cnp,
         objective,
-        res.objectives,
-        cnp.objectives,
-        "tabu",
         spent + res.compute_s,
         probe.iterations + res.iterations,
-        cnp.awards,
         f"auto: search saved {total:.1f} s for "
         f"{(probe.compute_s + res.compute_s) * 1e3:.1f} ms (Eq. 3.8)",
     )

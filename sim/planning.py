@@ -18,7 +18,7 @@ from scipy.sparse.csgraph import dijkstra
 from sim.errors import MapError
 from sim.warehouse import Warehouse
 
-__all__ = ["TravelTimes", "grid_graph"]
+__all__ = ["TravelTimes", "grid_graph", "line_is_free", "smooth", "team_warehouse"]
 
 Point = tuple[float, float]
 
@@ -168,3 +168,49 @@ class TravelTimes:
                 out.append(p)
         out.append((float(b[0]), float(b[1])))
         return out
+
+
+def line_is_free(warehouse: Warehouse, a: Sequence[float], b: Sequence[float]) -> bool:
+    """Whether a robot of the warehouse's inflation radius can drive straight from ``a``
+    to ``b``: every point of the segment, sampled at a quarter cell, is clear."""
+    ax, ay, bx, by = float(a[0]), float(a[1]), float(b[0]), float(b[1])
+    length = math.hypot(bx - ax, by - ay)
+    steps = max(1, math.ceil(length / (0.25 * warehouse.resolution)))
+    t = np.linspace(0.0, 1.0, steps + 1)
+    xs, ys = ax + t * (bx - ax), ay + t * (by - ay)
+    return bool(warehouse.clear(xs, ys).all())
+
+
+def smooth(warehouse: Warehouse, path: Sequence[Sequence[float]]) -> list[Point]:
+    """Fewer waypoints for the same route: from each kept waypoint, jump to the farthest
+    later one in straight line of sight (greedy string pulling)."""
+    pts = [(float(p[0]), float(p[1])) for p in path]
+    if len(pts) <= 2:
+        return pts
+    out = [pts[0]]
+    k = 0
+    while k < len(pts) - 1:
+        nxt = k + 1
+        for j in range(len(pts) - 1, k + 1, -1):
+            if line_is_free(warehouse, pts[k], pts[j]):
+                nxt = j
+                break
+        out.append(pts[nxt])
+        k = nxt
+    return out
+
+
+def team_warehouse(
+    warehouse: Warehouse, offsets: np.ndarray, robot_radius: float
+) -> Warehouse:
+    """The map as a team sees it: racks inflated by the formation's footprint, the
+    farthest mounting point from the load's centre plus a robot's radius (a disc that
+    covers the team whatever its heading)."""
+    reach = float(np.hypot(*np.asarray(offsets, dtype=float).reshape(-1, 2).T).max())
+    return Warehouse(
+        warehouse.width,
+        warehouse.height,
+        warehouse.resolution,
+        warehouse.racks,
+        reach + robot_radius,
+    )

@@ -83,6 +83,12 @@ class Warehouse:
         iy, ix = divmod(int(cell), self.nx)
         return ((ix + 0.5) * self.resolution, (iy + 0.5) * self.resolution)
 
+    def clear(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Whether a disc of the inflation radius fits at each point (arrays)."""
+        return self._clearance_ok(
+            np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+        )
+
     def _clearance_ok(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         r = self.inflation
         ok = (x >= r) & (x <= self.width - r) & (y >= r) & (y <= self.height - r)

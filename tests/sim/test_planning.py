@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -87,3 +88,46 @@ def test_speed_must_be_positive(one_aisle_oracle: TravelTimes) -> None:
     for bad in (0.0, -1.0, math.inf):
         with pytest.raises(ValueError, match="speed"):
             TravelTimes(one_aisle_oracle.warehouse, bad)
+
+
+def test_smoothed_path_keeps_clear_and_is_shorter(
+    one_aisle_oracle: TravelTimes,
+) -> None:
+    """String pulling leaves few waypoints, every leg stays clear of the racks, and
+    the route is no longer than the grid path."""
+    from sim.planning import line_is_free, smooth
+
+    wh = one_aisle_oracle.warehouse
+    raw = one_aisle_oracle.path((2.0, 2.0), (2.0, 8.0))
+    short = smooth(wh, raw)
+    assert short[0] == raw[0] and short[-1] == raw[-1]
+    assert len(short) <= 4 < len(raw) or len(short) < len(raw)
+    for a, b in itertools.pairwise(short):
+        assert line_is_free(wh, a, b)
+
+    def length(p: list) -> float:
+        arr = np.array(p)
+        return float(np.hypot(*np.diff(arr, axis=0).T).sum())
+
+    assert length(short) <= length(raw) + 1e-9
+    assert not line_is_free(wh, (2.0, 2.0), (2.0, 8.0))  # straight through the rack
+
+
+def test_team_grid_is_inflated_by_the_footprint() -> None:
+    """A 4-robot square (offsets 1.41 m out) plus 0.5 m robots cannot pass a 3 m gap
+    that a single robot passes."""
+    from sim.planning import team_warehouse
+
+    spec = MapSpec(
+        width=30,
+        height=12,
+        resolution=0.25,
+        racks=[(14.0, 0.0, 16.0, 4.5), (14.0, 7.5, 16.0, 12.0)],
+    )
+    single = Warehouse.from_spec(spec, 0.5)
+    square = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+    team = team_warehouse(single, square, 0.5)
+    assert team.inflation == pytest.approx(np.sqrt(2.0) + 0.5)
+    left, right = (5.0, 6.0), (25.0, 6.0)
+    assert single.reachable(single.cell_of(left), single.cell_of(right))
+    assert not team.reachable(team.cell_of(left), team.cell_of(right))

@@ -15,8 +15,6 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
-import numpy as np
-
 from allocation.cost import Problem
 from allocation.errors import InvalidPlan
 from allocation.problem import Objective, Objectives, Plan
@@ -331,13 +329,6 @@ class Schedule:
                 for r, q in enumerate(self.queues)
             }
         )
-
-    def member_matrix(self) -> np.ndarray:
-        """Boolean ``(m, n)``: whether robot r holds task t."""
-        out = np.zeros((self.m, self.n), dtype=bool)
-        for t, mem in enumerate(self.members):
-            out[t, mem] = True
-        return out
 
 
 def queues_of(problem: Problem, plan: Plan) -> list[list[int]]:

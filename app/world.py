@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from allocation import InfeasibleTask, Problem, Robot, Task
 from sim import MapError, Scenario, TravelTimes, Warehouse
 
-__all__ = ["NOMINAL_SPEED_FACTOR", "World", "build_world", "task_of"]
+__all__ = ["NOMINAL_SPEED_FACTOR", "World", "build_world"]
 
 NOMINAL_SPEED_FACTOR = 0.8
 """Planned cruising speed as a share of the robot's top speed (headroom for turns)."""
@@ -30,18 +30,6 @@ class World:
     def problem(self) -> Problem:
         """The static allocation problem of every task in the scenario."""
         return Problem.build(self.robots, self.tasks, self.oracle)
-
-
-def task_of(
-    spec_id: str,
-    pickup: tuple[float, float],
-    dropoff: tuple[float, float],
-    robots_required: int,
-    priority: int,
-    release_time: float,
-) -> Task:
-    """An allocation task from scenario or API fields."""
-    return Task(spec_id, pickup, dropoff, robots_required, priority, release_time)
 
 
 def build_world(scenario: Scenario) -> World:
@@ -76,7 +64,7 @@ def build_world(scenario: Scenario) -> World:
                 f"fleet has {len(scenario.robots)}",
             )
         tasks.append(
-            task_of(
+            Task(
                 spec.id,
                 spec.pickup,
                 spec.dropoff,

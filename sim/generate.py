@@ -12,7 +12,6 @@ import math
 
 import numpy as np
 
-from sim.planning import TravelTimes
 from sim.scenario import Scenario, parse_scenario
 from sim.warehouse import Warehouse
 
@@ -51,11 +50,10 @@ def generate_scenario(
     wh = Warehouse(
         width, height, 0.5, tuple((r[0], r[1], r[2], r[3]) for r in racks), radius
     )
-    oracle = TravelTimes(wh, 1.0)
 
     def free_spot(x: float, y: float) -> list[float] | None:
         try:
-            oracle.cells([(x, y)])
+            wh.cell_of((x, y))
         except ValueError:
             return None
         return [round(x, 2), round(y, 2)]

@@ -20,6 +20,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -169,7 +170,8 @@ class HQPSolver:
     ``eps``: OSQP's absolute and relative tolerance (1e-3, OSQP's default, lets the
     formation error double). ``reuse``: keep workspaces across calls (False sets OSQP
     up afresh every level, for comparison). ``slack_weight``: cost of a unit of
-    relaxation at priority 0, times 10 per priority step.
+    relaxation at priority 0, times 10 per priority step. ``max_workspaces``: shapes
+    kept (obstacles coming and going make new shapes; the least recently used go).
     """
 
     eps: float = 1e-5
@@ -179,7 +181,10 @@ class HQPSolver:
     rank_tol: float = 1e-7
     slack_weight: float = 1.0
     reuse: bool = True
-    _cache: dict[tuple, _Workspace] = field(default_factory=dict, repr=False)
+    max_workspaces: int = 64
+    _cache: OrderedDict[tuple, _Workspace] = field(
+        default_factory=OrderedDict, repr=False
+    )
     _polished: bool = field(default=False, repr=False)
 
     def solve(self, n_vars: int, levels: Sequence[Level]) -> HQPResult:
@@ -373,7 +378,10 @@ class HQPSolver:
             self._build(ws, H, slack_w, q, data, lower, upper, m, n_tot, N)
             if self.reuse:
                 self._cache[key] = ws
+                if len(self._cache) > self.max_workspaces:
+                    self._cache.popitem(last=False)  # the least recently used shape
         else:
+            self._cache.move_to_end(key)
             Px = np.concatenate(
                 [
                     H[

@@ -127,3 +127,16 @@ def test_polish_status_is_reported(rng, husky: DiffDrive) -> None:
     assert np.abs(wheel_speeds(res.x.reshape(4, 2), husky)).max() == pytest.approx(
         6.0, abs=1e-6
     )
+
+
+def test_workspace_cache_is_bounded(rng, husky: DiffDrive) -> None:
+    """Ever new constraint shapes (obstacles coming and going) do not grow the cache
+    past its bound; the least recently used shape is dropped."""
+    solver = HQPSolver(max_workspaces=3)
+    f, st = _team(rng, 3)
+    form = FormationTask(f).equation(st)
+    for k in range(6):
+        obstacles = [np.full((k % 6 + 1, 2), 50.0), np.zeros((0, 2)), np.zeros((0, 2))]
+        limits = (ObstacleLimit(1.0).inequality(st, obstacles),)
+        assert solver.solve(6, [Level("formation", form, limits)]).ok
+    assert len(solver._cache) == 3

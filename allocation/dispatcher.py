@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 from allocation.contract_net import Award, CNPResult, contract_net
@@ -463,11 +463,25 @@ class Dispatcher:
                     st.position = positions[rid]
 
     def requeue(
-        self, task_id: str, now: float, positions: Mapping[str, Point] | None = None
+        self,
+        task_id: str,
+        now: float,
+        positions: Mapping[str, Point] | None = None,
+        pickup: Point | None = None,
     ) -> Decision | None:
-        """Take a task back from its robots (a member failed) and allocate it again."""
+        """Take a task back from its robots (a member failed) and allocate it again;
+        ``pickup``: where its load now lies, if a team set it down on the way."""
         self.abort(task_id, now, positions)
+        if pickup is not None:
+            self._tasks[task_id] = replace(self._tasks[task_id], pickup=pickup)
         return self._route(task_id, now)
+
+    def task(self, task_id: str) -> Task:
+        """The task as the dispatcher holds it (its pickup moves if its load did)."""
+        try:
+            return self._tasks[task_id]
+        except KeyError:
+            raise InvalidInput(f"task {task_id!r}: unknown") from None
 
     def set_offline(
         self, robot_id: str, now: float, position: Point | None = None

@@ -11,7 +11,7 @@ from pathlib import Path
 import scenarios
 from allocation import AllocationError, Objective, allocate
 from app.world import build_world
-from sim import SimError, load_scenario
+from sim import Noise, SimError, load_scenario
 
 __all__ = ["main"]
 
@@ -80,6 +80,59 @@ def _cmd_allocate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive(value: str) -> float:
+    x = _non_negative(value)
+    if x == 0:
+        raise argparse.ArgumentTypeError(f"{value!r} must be > 0")
+    return x
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from app.simulation import Simulation
+
+    scenario = load_scenario(_scenario_path(args.scenario))
+    noise = Noise(0.01, 0.05) if args.noise else Noise()
+    sim = Simulation(scenario, seed=args.seed, noise=noise)
+    if args.trace is not None:
+        target = Path(args.trace)
+        partial = target.with_name(target.name + ".partial")
+        try:
+            with partial.open("w", newline="") as fh:
+                result = sim.run(args.max_time, trace=fh)
+        except OSError as exc:
+            raise CliError(f"--trace {args.trace}: {exc.strerror or exc}") from None
+        partial.replace(target)
+    else:
+        result = sim.run(args.max_time)
+    m = result.metrics
+    if args.json:
+        json.dump(m, sys.stdout)
+        sys.stdout.write("\n")
+        return 0
+    print(
+        f"{m['scenario']}: {m['tasks_completed']}/{m['tasks_total']} tasks completed, "
+        f"{m['tasks_failed']} failed, in {m['sim_time_s']:.1f} s simulated "
+        f"({m['wall_time_s']:.2f} s wall, {m['real_time_factor']}x real time)"
+    )
+    c = m["collisions"]
+    print(
+        f"  collisions: {c['robot_obstacle']} obstacle, {c['robot_rack']} rack, "
+        f"{c['robot_robot']} robot; deadlocks {m['deadlocks']['detected']} "
+        f"(resolved {m['deadlocks']['resolved']}); replans {m['replans']}"
+    )
+    for f in m["formation"]:
+        err = f["carry_max_interdistance_error_m"]
+        print(
+            f"  team {f['task']} ({f['robots']} robots): S1 in "
+            f"{f['s1_converged_s']} s, carry max error "
+            f"{'-' if err is None else f'{err * 1e3:.2f} mm'}, final heading error "
+            f"{f['final_heading_error_rad']} rad"
+        )
+    for tid, why in m["failures"].items():
+        print(f"  failed {tid}: {why}")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="dispatcher", description="Warehouse task dispatcher for robot fleets."
@@ -103,6 +156,29 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_allocate)
+
+    p = sub.add_parser(
+        "simulate", help="run a scenario headless, as fast as the CPU allows"
+    )
+    p.add_argument("scenario", help="scenario file, or the name of a shipped scenario")
+    p.add_argument(
+        "--max-time",
+        type=_positive,
+        default=3600.0,
+        metavar="S",
+        help="stop after S simulated seconds (default 3600)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of noise and search")
+    p.add_argument(
+        "--noise",
+        action="store_true",
+        help="localisation noise 1 cm and actuation noise 5%%",
+    )
+    p.add_argument(
+        "--trace", metavar="FILE.csv", help="write one row per robot per tick"
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_simulate)
     return parser
 
 

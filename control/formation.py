@@ -117,6 +117,7 @@ class FormationController:
         self._progress: deque[tuple[float, float]] = deque()
         self._has_goal = False
         self._s2_since = 0.0
+        self._last_omega: np.ndarray | None = None
 
     def set_goal(
         self,
@@ -144,7 +145,11 @@ class FormationController:
         them, so every robot avoids what any member sees (the idea of Eq. 2.30).
         ``others``: positions and velocities ``(k, 2)`` of robots outside the team.
         """
-        state = TeamState(poses, self.model.offset)
+        poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+        turn = None
+        if self._last_omega is not None and len(self._last_omega) == len(poses):
+            turn = self._last_omega * dt
+        state = TeamState(poses, self.model.offset, turn)
         n = state.n
         self.time += dt
         errors = self.formation_task.errors(state.points)
@@ -176,6 +181,7 @@ class FormationController:
             commands = np.zeros((n, 2))
         else:
             commands = saturate(result.x.reshape(n, 2), self.model)
+        self._last_omega = commands[:, 1].copy()
         distance = float(math.hypot(err[0], err[1]))
         return commands, TickReport(
             self.stage,

@@ -35,10 +35,18 @@ class Equality(NamedTuple):
 
 @dataclass(frozen=True, eq=False)
 class TeamState:
-    """Robot poses ``(n, 3)`` and offset l; control points and ``J_x`` derived once."""
+    """Robot poses ``(n, 3)`` and offset l; control points and ``J_x`` derived once.
+
+    ``turn``: each robot's expected turn over the coming step (rad, ``omega dt``).
+    Held constant over a step, a command moves the control point by exactly
+    ``sinc(turn/2) dt J(theta + turn/2) u``, so ``J_x`` is taken at the mid-step
+    heading: without that, a robot turning hard drifts off its formation by
+    ``l (omega dt)^2 / 2`` every step.
+    """
 
     poses: np.ndarray
     offset: float
+    turn: np.ndarray | None = None
     points: np.ndarray = field(init=False)
     Jx: np.ndarray = field(init=False)
 
@@ -46,7 +54,14 @@ class TeamState:
         poses = np.asarray(self.poses, dtype=float).reshape(-1, 3)
         object.__setattr__(self, "poses", poses)
         object.__setattr__(self, "points", offset_points(poses, self.offset))
-        object.__setattr__(self, "Jx", jx(poses, self.offset))
+        if self.turn is None:
+            object.__setattr__(self, "Jx", jx(poses, self.offset))
+            return
+        half = np.asarray(self.turn, dtype=float).reshape(-1) / 2
+        mid = poses.copy()
+        mid[:, 2] += half
+        scale = np.repeat(np.sinc(half / np.pi), 2)
+        object.__setattr__(self, "Jx", jx(mid, self.offset) * scale[None, :])
 
     @property
     def n(self) -> int:

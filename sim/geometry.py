@@ -13,7 +13,7 @@ import numpy as np
 
 from sim.scenario import BoxObstacle, CircleObstacle
 
-__all__ = ["Box", "Circle", "Shape", "shape_of"]
+__all__ = ["Box", "Circle", "Shape", "closest_on_rects", "shape_of"]
 
 
 @dataclass(frozen=True)
@@ -74,3 +74,13 @@ def shape_of(spec: CircleObstacle | BoxObstacle) -> Shape:
     if isinstance(spec, CircleObstacle):
         return Circle((spec.center[0], spec.center[1]), spec.radius)
     return Box((spec.center[0], spec.center[1]), (spec.size[0], spec.size[1]), spec.yaw)
+
+
+def closest_on_rects(points: np.ndarray, rects: np.ndarray) -> np.ndarray:
+    """Closest point of every axis-aligned rectangle ``(R, 4)`` (x0, y0, x1, y1) to
+    every point ``(n, 2)``, shape ``(n, R, 2)``: racks, all at once."""
+    p = np.asarray(points, dtype=float).reshape(-1, 2)
+    r = np.asarray(rects, dtype=float).reshape(-1, 4)
+    x = np.clip(p[:, None, 0], r[None, :, 0], r[None, :, 2])
+    y = np.clip(p[:, None, 1], r[None, :, 1], r[None, :, 3])
+    return np.stack([x, y], axis=-1)

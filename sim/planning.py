@@ -18,7 +18,14 @@ from scipy.sparse.csgraph import dijkstra
 from sim.errors import MapError
 from sim.warehouse import Warehouse
 
-__all__ = ["TravelTimes", "grid_graph", "line_is_free", "smooth", "team_warehouse"]
+__all__ = [
+    "Planner",
+    "TravelTimes",
+    "grid_graph",
+    "line_is_free",
+    "smooth",
+    "team_warehouse",
+]
 
 Point = tuple[float, float]
 
@@ -214,3 +221,159 @@ def team_warehouse(
         warehouse.racks,
         reach + robot_radius,
     )
+
+
+class Planner:
+    """Paths on a warehouse grid that also knows what robots have sensed.
+
+    Sensed obstacle points are drawn into the grid, inflated like the racks, so a path
+    planned after a robot has seen a box goes around it. ``blocked(path)`` tells when
+    a path drawn earlier now crosses something; paths are smoothed to waypoints.
+    """
+
+    def __init__(self, warehouse: Warehouse) -> None:
+        self.warehouse = warehouse
+        self.sensed = np.zeros_like(warehouse.free)
+        self.version = 0
+        self._graph: csr_matrix | None = None
+        self._graph_version = -1
+        self._free = warehouse.free
+        self.plans = 0
+
+    @property
+    def free(self) -> np.ndarray:
+        """Cells free of racks and of what has been sensed, ``(ny, nx)``."""
+        return self._free
+
+    def add_points(self, points: np.ndarray, extra: np.ndarray | None = None) -> bool:
+        """Draw sensed obstacle points ``(k, 2)`` into the grid; True if a cell changed.
+
+        ``extra`` marks a private copy instead: the mask with these points blocked.
+        """
+        pts = np.asarray(points, dtype=float).reshape(-1, 2)
+        wh = self.warehouse
+        mask = np.zeros_like(wh.free) if extra is None else extra
+        r = wh.inflation
+        span = math.ceil(r / wh.resolution) + 1
+        for px, py in pts:
+            ix, iy = int(px / wh.resolution), int(py / wh.resolution)
+            x0, x1 = max(0, ix - span), min(wh.nx, ix + span + 1)
+            y0, y1 = max(0, iy - span), min(wh.ny, iy + span + 1)
+            if x0 >= x1 or y0 >= y1:
+                continue
+            cx = (np.arange(x0, x1) + 0.5) * wh.resolution
+            cy = (np.arange(y0, y1) + 0.5) * wh.resolution
+            near = np.hypot(cx[None, :] - px, cy[:, None] - py) <= r
+            mask[y0:y1, x0:x1] |= near
+        if extra is not None:
+            return bool(mask.any())
+        new = mask & ~self.sensed & wh.free
+        if not new.any():
+            return False
+        self.sensed |= mask
+        self._free = wh.free & ~self.sensed
+        self.version += 1
+        return True
+
+    def _graph_for(self, free: np.ndarray) -> csr_matrix:
+        if free is self._free:
+            if self._graph_version != self.version or self._graph is None:
+                self._graph = grid_graph(free, self.warehouse.resolution)
+                self._graph_version = self.version
+            return self._graph
+        return grid_graph(free, self.warehouse.resolution)
+
+    def _cell(self, free: np.ndarray, p: Sequence[float]) -> int | None:
+        """The free cell nearest ``p`` (within a few metres), or None."""
+        wh = self.warehouse
+        ix = min(max(int(p[0] / wh.resolution), 0), wh.nx - 1)
+        iy = min(max(int(p[1] / wh.resolution), 0), wh.ny - 1)
+        if free[iy, ix]:
+            return iy * wh.nx + ix
+        span = max(2, math.ceil(3.0 / wh.resolution))
+        y0, y1 = max(0, iy - span), min(wh.ny, iy + span + 1)
+        x0, x1 = max(0, ix - span), min(wh.nx, ix + span + 1)
+        sub = free[y0:y1, x0:x1]
+        if not sub.any():
+            return None
+        jy, jx = np.nonzero(sub)
+        d = (jy + y0 - iy) ** 2 + (jx + x0 - ix) ** 2
+        k = int(np.argmin(d))
+        return int((jy[k] + y0) * wh.nx + jx[k] + x0)
+
+    def plan(
+        self,
+        a: Sequence[float],
+        b: Sequence[float],
+        avoid: np.ndarray | None = None,
+    ) -> list[Point] | None:
+        """Smoothed waypoints from ``a`` to ``b`` around racks and what was sensed
+        (and ``avoid``, points to keep clear of just for this path); None if the way
+        is shut. The ends are the points themselves, so a robot standing in an
+        inflated margin still gets a path out."""
+        free = self._free
+        if avoid is not None and len(avoid):
+            extra = np.zeros_like(free)
+            self.add_points(avoid, extra)
+            free = free & ~extra
+        ca, cb = self._cell(free, a), self._cell(free, b)
+        if ca is None or cb is None:
+            return None
+        self.plans += 1
+        start = (float(a[0]), float(a[1]))
+        end = (float(b[0]), float(b[1]))
+        if ca == cb:
+            return [start, end]
+        graph = self._graph_for(free)
+        dist, pred, _ = dijkstra(
+            graph, directed=False, indices=ca, return_predecessors=True, min_only=True
+        )
+        if not math.isfinite(dist[cb]):
+            return None
+        cells = [cb]
+        while cells[-1] != ca:
+            cells.append(int(pred[cells[-1]]))
+        cells.reverse()
+        pts = [start] + [self.warehouse.center_of(c) for c in cells] + [end]
+        return self._smooth(free, pts)
+
+    def _line_free(self, free: np.ndarray, a: Point, b: Point) -> bool:
+        wh = self.warehouse
+        length = math.hypot(b[0] - a[0], b[1] - a[1])
+        steps = max(1, math.ceil(length / (0.25 * wh.resolution)))
+        t = np.linspace(0.0, 1.0, steps + 1)
+        xs, ys = a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])
+        ix = np.clip((xs / wh.resolution).astype(np.int64), 0, wh.nx - 1)
+        iy = np.clip((ys / wh.resolution).astype(np.int64), 0, wh.ny - 1)
+        return bool(free[iy, ix].all())
+
+    def _smooth(self, free: np.ndarray, pts: list[Point]) -> list[Point]:
+        """String pulling over the grid cells; the ends join the first and last kept
+        cells straight when that line is free, else through their cell centres."""
+        cells = pts[1:-1]
+        out = [cells[0]]
+        k = 0
+        while k < len(cells) - 1:
+            nxt = k + 1
+            for j in range(len(cells) - 1, k + 1, -1):
+                if self._line_free(free, cells[k], cells[j]):
+                    nxt = j
+                    break
+            out.append(cells[nxt])
+            k = nxt
+        if len(out) > 1 and self._line_free(free, pts[0], out[1]):
+            out = out[1:]
+        if len(out) > 1 and self._line_free(free, out[-2], pts[-1]):
+            out = out[:-1]
+        return [pts[0], *out, pts[-1]]
+
+    def blocked(self, path: Sequence[Point], start: int = 0) -> bool:
+        """Whether the path from waypoint ``start`` on crosses a blocked cell (its
+        first and last legs excepted, which may start or end in a margin)."""
+        pts = list(path)[start:]
+        if len(pts) < 3:
+            return False
+        return any(
+            not self._line_free(self._free, pts[k], pts[k + 1])
+            for k in range(1, len(pts) - 2)
+        )

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from control import DiffDrive, integrate, offset_points, saturate
-from sim.geometry import Box, Shape, shape_of
+from sim.geometry import Box, Shape, closest_on_rects, shape_of
 from sim.scenario import Scenario
 
 __all__ = ["Collisions", "Noise", "World"]
@@ -73,6 +73,7 @@ class World:
             Box(((x0 + x1) / 2, (y0 + y1) / 2), (x1 - x0, y1 - y0))
             for x0, y0, x1, y1 in self.scenario.map.racks
         ]
+        self.rack_rects = np.array(self.scenario.map.racks, dtype=float).reshape(-1, 4)
         self.time = 0.0
         self.collisions = Collisions()
         self._rng = np.random.default_rng(self.seed)
@@ -115,7 +116,8 @@ class World:
             self.collisions.robot_obstacle += int((touch & ~self._touch_obstacle).sum())
             self._touch_obstacle = touch
         if self.racks:
-            d = np.column_stack([s.distance(centres) for s in self.racks])
+            near = closest_on_rects(centres, self.rack_rects)
+            d = np.hypot(*(centres[:, None, :] - near).transpose(2, 0, 1))
             touch = d < r
             self.collisions.robot_rack += int((touch & ~self._touch_rack).sum())
             self._touch_rack = touch

@@ -1,0 +1,183 @@
+"""Driving one robot: follow waypoints, keep clear of obstacles and other robots, stay
+within wheel limits.
+
+The robot's control point ``p`` (offset ahead of the axle, thesis Eq. 2.3) moves as
+``pdot = B(theta) u``, which is invertible, so the command is chosen in ``pdot`` space:
+the velocity closest to the wanted one subject to half-planes, one per obstacle point
+or robot (``n^T pdot >= -gain (d - d_s)``, the inequality tasks of Eq. 2.48-2.51 for one
+robot) and four for the wheel limits (Eq. 2.53). A QP in two unknowns has its optimum on
+at most two active constraints, so it is solved exactly by trying them all.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from control import DiffDrive
+
+__all__ = ["DriveParams", "closest_velocity", "drive_command", "lookahead_point"]
+
+
+@dataclass(frozen=True)
+class DriveParams:
+    """Cruise speed (m/s), gains, lookahead (m) and safety distances (m) measured from
+    the control point: to obstacle and rack surfaces, and to other robots' centres."""
+
+    cruise_speed: float = 0.8
+    turn_gain: float = 2.0
+    stop_gain: float = 1.0
+    lookahead_m: float = 0.8
+    obstacle_safety: float = 0.9
+    rack_safety: float = 0.8
+    robot_safety: float = 1.45
+    avoid_gain: float = 1.0
+
+
+def closest_velocity(
+    wanted: np.ndarray, normals: np.ndarray, bounds: np.ndarray
+) -> np.ndarray | None:
+    """``argmin |x - wanted|`` over ``normals @ x >= bounds`` in 2-D, or None if empty.
+
+    The optimum is ``wanted`` itself, its projection on one constraint's line, or the
+    meeting point of two lines; every candidate is tried and the best feasible kept.
+    """
+    x0 = np.asarray(wanted, dtype=float)
+    a = np.asarray(normals, dtype=float).reshape(-1, 2)
+    b = np.asarray(bounds, dtype=float).ravel()
+    if not len(a) or (a @ x0 >= b - 1e-12).all():
+        return x0
+    norm2 = np.einsum("ij,ij->i", a, a)
+    cands = [x0 + ((b - a @ x0) / norm2)[:, None] * a]
+    i, j = np.triu_indices(len(a), 1)
+    det = a[i, 0] * a[j, 1] - a[i, 1] * a[j, 0]
+    ok = np.abs(det) > 1e-12
+    if ok.any():
+        i, j, det = i[ok], j[ok], det[ok]
+        x = (b[i] * a[j, 1] - b[j] * a[i, 1]) / det
+        y = (a[i, 0] * b[j] - a[j, 0] * b[i]) / det
+        cands.append(np.column_stack([x, y]))
+    c = np.vstack(cands)
+    feasible = (c @ a.T >= b[None, :] - 1e-9).all(axis=1)
+    if not feasible.any():
+        return None
+    c = c[feasible]
+    return c[np.argmin(np.hypot(c[:, 0] - x0[0], c[:, 1] - x0[1]))]
+
+
+def _wheel_rows(theta: float, model: DiffDrive) -> tuple[np.ndarray, np.ndarray]:
+    """Half-planes on ``pdot`` equivalent to ``|v +- omega b/2| <= r w_max``."""
+    c, s = math.cos(theta), math.sin(theta)
+    # v = [c, s] . pdot, omega = [-s, c] . pdot / l
+    v_row = np.array([c, s])
+    w_row = np.array([-s, c]) / model.offset
+    half = model.wheel_base / 2
+    limit = model.wheel_radius * model.max_wheel_speed
+    rows: list[np.ndarray] = []
+    for sign in (1.0, -1.0):
+        wheel = v_row + sign * half * w_row
+        rows.extend((-wheel, wheel))
+    return np.array(rows), np.full(4, -limit)
+
+
+def lookahead_point(
+    path: np.ndarray, point: np.ndarray, segment: int, lookahead: float
+) -> tuple[np.ndarray, int]:
+    """The point ``lookahead`` metres on along ``path`` past the projection of
+    ``point`` on segment ``segment``; also the segment reached (it never goes back)."""
+    n = len(path)
+    if n == 1:
+        return path[0], 0
+    seg = min(segment, n - 2)
+    # move on while the next waypoint is nearer than the lookahead
+    while seg < n - 2 and np.hypot(*(point - path[seg + 1])) < lookahead:
+        seg += 1
+    a, b = path[seg], path[seg + 1]
+    d = b - a
+    length = float(np.hypot(*d))
+    t = 0.0 if length < 1e-9 else float(np.clip((point - a) @ d / length**2, 0, 1))
+    remaining = lookahead
+    pos = a + t * d
+    k = seg
+    while True:
+        end = path[k + 1]
+        left = float(np.hypot(*(end - pos)))
+        if left >= remaining or k + 1 == n - 1:
+            if left < 1e-9:
+                return end.copy(), seg
+            return pos + (end - pos) * min(1.0, remaining / left), seg
+        remaining -= left
+        pos = end
+        k += 1
+
+
+def drive_command(
+    pose: np.ndarray,
+    target: np.ndarray | None,
+    final: bool,
+    model: DiffDrive,
+    params: DriveParams,
+    obstacles: np.ndarray,
+    racks: np.ndarray,
+    robots: np.ndarray,
+) -> np.ndarray:
+    """``[v, omega]`` for one robot heading for ``target`` (None: hold still).
+
+    ``final``: the target is the goal, so slow down onto it. ``obstacles`` and
+    ``racks`` are surface points ``(k, 2)`` near the robot, ``robots`` the centres of
+    robots near it. Constraints it is already inside of ask it only not to go deeper,
+    so a command always exists (at worst standing still).
+    """
+    x, y, theta = float(pose[0]), float(pose[1]), float(pose[2])
+    c, s = math.cos(theta), math.sin(theta)
+    p = np.array([x + model.offset * c, y + model.offset * s])
+    wanted = np.zeros(2)
+    if target is not None:
+        d = np.asarray(target, dtype=float) - p
+        dist = float(np.hypot(*d))
+        if dist > 1e-6:
+            alpha = math.atan2(d[1], d[0]) - theta
+            alpha = math.atan2(math.sin(alpha), math.cos(alpha))
+            speed = params.cruise_speed
+            if final:
+                speed = min(speed, params.stop_gain * dist)
+            v = speed * max(0.0, math.cos(alpha))
+            omega = params.turn_gain * alpha
+            if final and dist < 0.3:
+                # close in as a point: the offset point can move sideways
+                wanted = d * min(1.0, params.stop_gain)
+            else:
+                wanted = np.array(
+                    [v * c - model.offset * omega * s, v * s + model.offset * omega * c]
+                )
+    normals, bounds = [], []
+    for pts, safety in (
+        (obstacles, params.obstacle_safety),
+        (racks, params.rack_safety),
+        (robots, params.robot_safety),
+    ):
+        pts = np.asarray(pts, dtype=float).reshape(-1, 2)
+        if not len(pts):
+            continue
+        diff = p - pts
+        dist = np.hypot(diff[:, 0], diff[:, 1])
+        n = diff / np.maximum(dist, 1e-9)[:, None]
+        normals.append(n)
+        bounds.append(-params.avoid_gain * (dist - safety))
+    wa, wb = _wheel_rows(theta, model)
+    a = np.vstack([*normals, wa]) if normals else wa
+    b = np.concatenate([*bounds, wb]) if bounds else wb
+    pdot = closest_velocity(wanted, a, b)
+    if pdot is None:
+        # inside some margins already: ask only not to go deeper
+        k = len(b) - 4
+        relaxed = b.copy()
+        relaxed[:k] = np.minimum(relaxed[:k], 0.0)
+        pdot = closest_velocity(wanted, a, relaxed)
+        if pdot is None:
+            pdot = np.zeros(2)
+    v = c * pdot[0] + s * pdot[1]
+    omega = (-s * pdot[0] + c * pdot[1]) / model.offset
+    return np.array([v, omega])

@@ -204,7 +204,7 @@ class Simulation:
             if formation is not None and formation.offsets is not None:
                 offsets = tuple((float(x), float(y)) for x, y in formation.offsets)
             heading = self._pickup_heading.get(tid)
-            self.executor.assign(
+            events = self.executor.assign(
                 Job(
                     tid,
                     tuple(holders),
@@ -221,6 +221,8 @@ class Simulation:
                     heading,
                 )
             )
+            for ev in events:
+                self._report(ev)
 
     def _estimate(self, task: Task, positions: dict[str, tuple[float, float]]) -> float:
         """What the oracle says the task takes from here: the last member's arrival

@@ -17,14 +17,14 @@ updated, warm-started); OSQP's types never leave this module.
 
 from __future__ import annotations
 
-import os
 import sys
+import threading
 import time
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import osqp
@@ -47,27 +47,41 @@ _STATUS = {
 }
 
 
+_local = threading.local()
+
+
+class _Gate:
+    """sys.stdout as it was, except that writes from a thread inside ``_quiet`` are
+    dropped: OSQP prints on polish, through Python's stdout, even with verbose off."""
+
+    def __init__(self, stream: Any) -> None:
+        self._stream = stream
+
+    def write(self, text: str) -> int:
+        if getattr(_local, "quiet", False):
+            return len(text)
+        return int(self._stream.write(text))
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._stream, name)
+
+
 @contextmanager
 def _quiet() -> Iterator[None]:
-    """Silence fd 1: OSQP's C code prints on polish even with verbose off."""
+    """Drop what this thread prints meanwhile; other threads' output passes."""
+    installed = None
+    if not isinstance(sys.stdout, _Gate):
+        installed = sys.stdout = _Gate(sys.stdout)
+    depth = getattr(_local, "depth", 0)
+    _local.depth = depth + 1
+    _local.quiet = True
     try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):
-        fd = 1
-    try:
-        sys.stdout.flush()
-        saved = os.dup(fd)
-    except OSError:  # no usable stdout at all: nothing to protect
-        yield
-        return
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, fd)
         yield
     finally:
-        os.dup2(saved, fd)
-        os.close(saved)
-        os.close(devnull)
+        _local.depth = depth
+        _local.quiet = depth > 0
+        if installed is not None and sys.stdout is installed:
+            sys.stdout = installed._stream
 
 
 _INFTY = 1e30  # OSQP's infinity; bounds are clamped to it before they reach OSQP

@@ -295,8 +295,8 @@ class Executor:
         except KeyError:
             raise KeyError(f"robot: unknown id {robot_id!r}") from None
 
-    def assign(self, job: Job) -> None:
-        """Start ``job`` now: its robots must be online and free."""
+    def assign(self, job: Job) -> list[ExecEvent]:
+        """Start ``job`` now (its robots must be online and free); its first event."""
         if job.task in self.tasks:
             raise ValueError(f"task {job.task!r}: already running")
         robots = [self._robot(rid) for rid in job.robots]
@@ -319,7 +319,7 @@ class Executor:
             self._assign_slots(t)
             t.record = FormationRecord(job.task, len(members))
             self.records.append(t.record)
-        self._emit("phase", t, t.phase.value)
+        return [self._take(self._emit("phase", t, t.phase.value))]
 
     def abort(self, task_id: str, reason: str = "canceled") -> ExecEvent | None:
         """Stop a running task where it stands; a carrying team sets its load down.
@@ -330,7 +330,7 @@ class Executor:
         t = self.tasks.get(task_id)
         if t is None:
             return None
-        return self._release(t, reason)
+        return self._take(self._release(t, reason))
 
     def set_offline(self, robot_id: str) -> list[ExecEvent]:
         """The robot stops where it is; what it was doing is handed back or fails."""
@@ -357,6 +357,8 @@ class Executor:
                 )
             else:
                 out.append(self._release(t, f"robot {r.id} went offline"))
+        for ev in out:
+            self._take(ev)
         return out
 
     def set_online(self, robot_id: str) -> ExecEvent:
@@ -364,7 +366,12 @@ class Executor:
         r = self._robot(robot_id)
         r.online = True
         self._clear_motion(r)
-        return self._emit("online", None, "", robots=(r.id,))
+        return self._take(self._emit("online", None, "", robots=(r.id,)))
+
+    def _take(self, ev: ExecEvent) -> ExecEvent:
+        """An event returned to the caller at once, so not again by the next step."""
+        self._events = [e for e in self._events if e is not ev]
+        return ev
 
     # -- one tick ----------------------------------------------------------------
 
@@ -496,7 +503,10 @@ class Executor:
                 and r.path_version != self.planner.version
             ):
                 r.path_version = self.planner.version
-                if self.planner.blocked([tuple(p) for p in r.path], r.seg):
+                here = offset_points(
+                    self.estimate[r.index : r.index + 1], self.model.offset
+                )[0]
+                if self.planner.blocked(r.path, r.seg, (here[0], here[1])):
                     self.replans += 1
                     self._route(r, (float(r.goal[0]), float(r.goal[1])))
                     self._emit_robot("replanned", r, "sensed obstacle on the path")
@@ -509,7 +519,8 @@ class Executor:
                 if t.planner.version == t.path_version:
                     continue
                 t.path_version = t.planner.version
-                if t.planner.blocked([tuple(p) for p in t.path], t.seg):
+                c = offset_points(self.estimate[t.members], self.model.offset).mean(0)
+                if t.planner.blocked(t.path, t.seg, (c[0], c[1])):
                     self.replans += 1
                     self._plan_team(t)
                     self._emit("replanned", t, "sensed obstacle on the team's path")

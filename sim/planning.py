@@ -8,6 +8,7 @@ path between two points comes from the same search as its travel time.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 
@@ -367,13 +368,33 @@ class Planner:
             out = out[:-1]
         return [pts[0], *out, pts[-1]]
 
-    def blocked(self, path: Sequence[Point], start: int = 0) -> bool:
-        """Whether the path from waypoint ``start`` on crosses a blocked cell (its
-        first and last legs excepted, which may start or end in a margin)."""
-        pts = list(path)[start:]
-        if len(pts) < 3:
+    def blocked(
+        self,
+        path: Sequence[Sequence[float]] | np.ndarray,
+        start: int = 0,
+        here: Point | None = None,
+    ) -> bool:
+        """Whether the path from waypoint ``start`` on (from ``here``, if given)
+        crosses a blocked cell. Samples within a cell and a half of its two ends are
+        not checked: a robot may stand, or a goal lie, in an inflated margin."""
+        pts = [(float(p[0]), float(p[1])) for p in list(path)[start:]]
+        if here is not None:
+            pts = [(float(here[0]), float(here[1])), *pts[1:]]
+        if len(pts) < 2:
             return False
-        return any(
-            not self._line_free(self._free, pts[k], pts[k + 1])
-            for k in range(1, len(pts) - 2)
+        wh = self.warehouse
+        step = 0.25 * wh.resolution
+        xs, ys = [], []
+        for a, b in itertools.pairwise(pts):
+            n = max(1, math.ceil(math.hypot(b[0] - a[0], b[1] - a[1]) / step))
+            t = np.linspace(0.0, 1.0, n + 1)
+            xs.append(a[0] + t * (b[0] - a[0]))
+            ys.append(a[1] + t * (b[1] - a[1]))
+        x, y = np.concatenate(xs), np.concatenate(ys)
+        skip = 1.5 * wh.resolution
+        far = (np.hypot(x - pts[0][0], y - pts[0][1]) > skip) & (
+            np.hypot(x - pts[-1][0], y - pts[-1][1]) > skip
         )
+        ix = np.clip((x / wh.resolution).astype(np.int64), 0, wh.nx - 1)
+        iy = np.clip((y / wh.resolution).astype(np.int64), 0, wh.ny - 1)
+        return bool((far & ~self._free[iy, ix]).any())

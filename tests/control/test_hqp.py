@@ -140,3 +140,42 @@ def test_workspace_cache_is_bounded(rng, husky: DiffDrive) -> None:
         limits = (ObstacleLimit(1.0).inequality(st, obstacles),)
         assert solver.solve(6, [Level("formation", form, limits)]).ok
     assert len(solver._cache) == 3
+
+
+def test_osqp_polish_chatter_is_dropped_but_other_threads_still_print(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """OSQP prints on polish through Python's stdout; the solver drops that, and
+    only that: a thread printing while a solve runs is not silenced."""
+    import threading
+
+    from control.hqp import _quiet
+
+    ready, done = threading.Event(), threading.Event()
+
+    def other() -> None:
+        ready.wait()
+        print("from another thread")
+        done.set()
+
+    worker = threading.Thread(target=other)
+    worker.start()
+    with _quiet():
+        print("inside a solve")
+        ready.set()
+        done.wait(5)
+    worker.join()
+    import osqp
+    from scipy import sparse
+
+    eye = sparse.csc_matrix(np.eye(2))
+    model = osqp.OSQP()
+    model.setup(eye, -np.ones(2), eye, -10 * np.ones(2), 10 * np.ones(2), verbose=False)
+    with _quiet():
+        model.solve(
+            raise_error=False
+        )  # no active set: OSQP says "Polishing not needed"
+    out = capsys.readouterr().out
+    assert "from another thread" in out
+    assert "inside a solve" not in out
+    assert "Polishing" not in out

@@ -1,0 +1,214 @@
+"""The executor on its own: jobs in, motion and events out, no dispatcher."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from sim import World, parse_scenario
+from sim.executor import ExecEvent, Executor, Job, Phase, RobotState
+
+
+def _scenario(
+    robots: list[tuple[str, list[float]]],
+    racks: list[list[float]] | None = None,
+    obstacles: list[dict[str, Any]] | None = None,
+    width: float = 30.0,
+    height: float = 20.0,
+) -> Any:
+    return parse_scenario(
+        {
+            "name": "test",
+            "map": {
+                "width": width,
+                "height": height,
+                "resolution": 0.25,
+                "racks": racks or [],
+            },
+            "obstacles": obstacles or [],
+            "robots": [{"id": rid, "pose": pose} for rid, pose in robots],
+        }
+    )
+
+
+def _run(ex: Executor, max_time: float, until: str | None = None) -> list[ExecEvent]:
+    events: list[ExecEvent] = []
+    while ex.time < max_time:
+        events.extend(ex.step())
+        if until and any(e.kind == until for e in events):
+            break
+    return events
+
+
+def test_single_robot_picks_and_drops() -> None:
+    """to_pickup, then carrying, then completed; it ends at the dropoff."""
+    world = World(_scenario([("a", [2.0, 2.0, 0.0])]))
+    ex = Executor(world)
+    events = ex.assign(Job("t", ("a",), (10.0, 2.0), (10.0, 12.0)))
+    assert ex.robot_state("a") is RobotState.BUSY
+    events += _run(ex, 120, until="completed")
+    phases = [e.detail for e in events if e.kind == "phase"]
+    assert phases == ["to_pickup", "carrying"]
+    assert events[-1].kind == "completed"
+    point = world.points[0]
+    assert np.hypot(point[0] - 10.0, point[1] - 12.0) < 0.15
+    assert ex.robot_state("a") is RobotState.IDLE
+    assert world.collisions.as_dict() == {
+        "robot_obstacle": 0,
+        "robot_rack": 0,
+        "robot_robot": 0,
+    }
+
+
+def test_single_robot_goes_around_a_box_it_senses() -> None:
+    """A box on the straight line: sensed on the way, drawn in, the path replanned."""
+    box = {"type": "box", "center": [12.0, 5.0], "size": [2.0, 2.0], "yaw": 0.3}
+    world = World(_scenario([("a", [2.0, 5.0, 0.0])], obstacles=[box]))
+    ex = Executor(world)
+    ex.assign(Job("t", ("a",), (4.0, 5.0), (22.0, 5.0)))
+    events = _run(ex, 150, until="completed")
+    assert events[-1].kind == "completed"
+    assert ex.sensed_obstacles == {0}
+    assert ex.replans >= 1
+    assert world.collisions.robot_obstacle == 0
+
+
+def _team_world(
+    obstacles: list[dict[str, Any]] | None = None, racks: Any = None
+) -> World:
+    robots = [
+        ("a", [3.0, 8.0, 0.0]),
+        ("b", [3.0, 11.0, 0.5]),
+        ("c", [5.5, 9.5, -0.5]),
+    ]
+    return World(_scenario(robots, racks=racks, obstacles=obstacles))
+
+
+def test_team_passes_an_obstacle_it_only_senses_on_the_way() -> None:
+    """The team's planner does not know the box until a member senses it; it then
+    replans and carries around it, keeping its shape, touching nothing."""
+    box = {"type": "box", "center": [15.0, 10.0], "size": [1.5, 1.5], "yaw": 0.0}
+    world = _team_world(obstacles=[box])
+    ex = Executor(world)
+    events = ex.assign(Job("carry", ("a", "b", "c"), (4.0, 9.5), (26.0, 10.0), 0.0))
+    events += _run(ex, 300, until="completed")
+    assert events[-1].kind == "completed", [e for e in events if e.kind != "phase"]
+    phases = [e.detail for e in events if e.kind == "phase"]
+    assert phases == ["gathering", "forming", "carrying"]
+    assert any(e.kind == "replanned" for e in events)
+    assert sum(world.collisions.as_dict().values()) == 0
+    rec = ex.records[0]
+    assert rec.completed
+    assert rec.carry_max_interdistance_error_m < 0.005
+    assert rec.final_heading_error_rad is not None
+    assert rec.final_heading_error_rad < 0.01
+
+
+def test_team_routed_around_a_rack_row_not_into_it() -> None:
+    """A rack row stands between pickup and dropoff with a gap at one end: the team
+    path goes through the gap, which its footprint fits."""
+    racks = [[10.0, 0.0, 11.0, 14.0]]
+    world = _team_world(racks=racks)
+    ex = Executor(world)
+    ex.assign(Job("carry", ("a", "b", "c"), (4.0, 9.5), (20.0, 5.0)))
+    ys = []
+    events: list[ExecEvent] = []
+    while ex.time < 300 and not any(e.kind in ("completed", "failed") for e in events):
+        events.extend(ex.step())
+        if ex.phase("carry") is Phase.CARRYING:
+            centre = world.points.mean(axis=0)
+            if 9.0 < centre[0] < 12.0:
+                ys.append(centre[1])
+    assert events[-1].kind == "completed"
+    assert world.collisions.robot_rack == 0
+    # it crossed the row's line above the row's end, through the gap
+    assert ys and min(ys) > 14.0
+
+
+def test_parked_robot_moves_aside() -> None:
+    """An idle robot standing on another's path drives clear of it."""
+    world = World(_scenario([("a", [2.0, 10.0, 0.0]), ("idle", [12.0, 10.0, 1.0])]))
+    ex = Executor(world)
+    ex.assign(Job("t", ("a",), (4.0, 10.0), (22.0, 10.0)))
+    moved = False
+    events: list[ExecEvent] = []
+    while ex.time < 150 and not any(e.kind == "completed" for e in events):
+        events.extend(ex.step())
+        moved |= ex.robot_state("idle") is RobotState.ASIDE
+    assert moved
+    assert events[-1].kind == "completed"
+    assert world.collisions.robot_robot == 0
+
+
+def test_head_on_in_an_aisle_is_a_deadlock_and_is_resolved() -> None:
+    """Two robots meet head-on in an aisle too narrow to pass: detected, one yields
+    (replans the long way round), both arrive, nothing touches."""
+    racks = [[6.0, 0.0, 24.0, 8.0], [6.0, 10.4, 24.0, 13.0]]
+    world = World(
+        _scenario(
+            [("a", [3.0, 9.2, 0.0]), ("b", [27.0, 9.2, np.pi])],
+            racks=racks,
+            height=20.0,
+        )
+    )
+    ex = Executor(world)
+    ex.assign(Job("ab", ("a",), (4.0, 9.2), (26.0, 9.2)))
+    ex.assign(Job("ba", ("b",), (26.5, 9.2), (3.0, 9.2)))
+    events: list[ExecEvent] = []
+    while ex.time < 400 and len([e for e in events if e.kind == "completed"]) < 2:
+        events.extend(ex.step())
+    done = {e.task for e in events if e.kind == "completed"}
+    assert done == {"ab", "ba"}
+    assert ex.deadlocks >= 1
+    assert ex.deadlocks_resolved >= 1
+    assert sum(world.collisions.as_dict().values()) == 0
+
+
+def test_offline_member_hands_the_team_task_back_with_the_load_where_it_is() -> None:
+    """A member going offline mid-carry stops the team; the load is set down at the
+    team's centre and the task released with that pickup."""
+    world = _team_world()
+    ex = Executor(world)
+    ex.assign(Job("carry", ("a", "b", "c"), (4.0, 9.5), (26.0, 10.0)))
+    while ex.phase("carry") is not Phase.CARRYING or ex.time < 20:
+        ex.step()
+        assert ex.time < 200
+    events = ex.set_offline("b")
+    released = [e for e in events if e.kind == "released"]
+    assert len(released) == 1 and released[0].pickup is not None
+    assert released[0].pickup[0] > 6.0  # it had carried the load some way
+    assert ex.robot_state("a") is RobotState.IDLE
+    assert ex.robot_state("b") is RobotState.OFFLINE
+    assert ex.phase("carry") is None
+    pose = world.poses.copy()
+    for _ in range(20):
+        ex.step()
+    assert np.allclose(world.poses[1], pose[1])  # the offline robot does not move
+
+
+def test_offline_while_carrying_alone_fails_with_reason() -> None:
+    """A single robot's load is on its back: the task fails, saying where it is."""
+    world = World(_scenario([("a", [2.0, 2.0, 0.0])]))
+    ex = Executor(world)
+    ex.assign(Job("t", ("a",), (4.0, 2.0), (25.0, 2.0)))
+    while ex.phase("t") is not Phase.CARRYING:
+        ex.step()
+        assert ex.time < 60
+    events = ex.set_offline("a")
+    failed = [e for e in events if e.kind == "failed"]
+    assert failed and "offline while carrying" in failed[0].detail
+    assert ex.phase("t") is None
+
+
+def test_assign_refuses_busy_or_offline_robots() -> None:
+    """A job for a robot that is not free is an error naming it."""
+    world = World(_scenario([("a", [2.0, 2.0, 0.0]), ("b", [2.0, 6.0, 0.0])]))
+    ex = Executor(world)
+    ex.assign(Job("t", ("a",), (4.0, 2.0), (25.0, 2.0)))
+    with pytest.raises(ValueError, match="'a' is not free"):
+        ex.assign(Job("u", ("a",), (4.0, 2.0), (25.0, 2.0)))
+    ex.set_offline("b")
+    with pytest.raises(ValueError, match="'b' is not free"):
+        ex.assign(Job("v", ("b",), (4.0, 2.0), (25.0, 2.0)))

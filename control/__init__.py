@@ -28,6 +28,7 @@ from control.kinematics import (
 )
 from control.limits import (
     Inequality,
+    MemberSeparation,
     ObstacleLimit,
     SeparationLimit,
     TeamObstacleLimit,
@@ -51,6 +52,7 @@ __all__ = [
     "InvalidShape",
     "Level",
     "LevelResult",
+    "MemberSeparation",
     "NavigationTask",
     "ObstacleLimit",
     "SeparationLimit",

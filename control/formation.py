@@ -26,7 +26,13 @@ from control.errors import ControlError
 from control.graphs import Formation
 from control.hqp import HQPSolver, Level, LevelResult
 from control.kinematics import DiffDrive, saturate
-from control.limits import Inequality, ObstacleLimit, SeparationLimit, WheelSpeedLimit
+from control.limits import (
+    Inequality,
+    MemberSeparation,
+    ObstacleLimit,
+    SeparationLimit,
+    WheelSpeedLimit,
+)
 from control.tasks import FormationTask, NavigationTask, TeamState
 
 __all__ = ["ControllerParams", "FormationController", "Stage", "TickReport"]
@@ -112,6 +118,18 @@ class FormationController:
         self.wheels = WheelSpeedLimit(model)
         self.obstacles = ObstacleLimit(p.obstacle_safety, p.obstacle_gain)
         self.separation = SeparationLimit(p.separation_safety, p.separation_gain)
+        # members closer than their shape allows are kept apart; never more than
+        # the shape itself asks, or forming it would be infeasible
+        apart = min(p.separation_safety, 0.9 * float(formation.distances.min()))
+        closest = float(
+            min(
+                np.hypot(*(formation.offsets[i] - formation.offsets[j]))
+                for i in range(formation.n)
+                for j in range(i + 1, formation.n)
+            )
+        )
+        apart = min(apart, 0.9 * closest)
+        self.members = MemberSeparation(apart, p.separation_gain, reach=apart + 0.5)
         self.stage = Stage.S1
         self.time = 0.0
         self._progress: deque[tuple[float, float]] = deque()
@@ -160,6 +178,9 @@ class FormationController:
         elif self.stage is Stage.S2 and worst > self.params.jump_m:
             self.stage = Stage.S1
         limits: list[Inequality] = [self.wheels.inequality(state)]
+        apart = self.members.inequality(state)
+        if apart is not None:
+            limits.append(apart)
         shared = self._shared_obstacles(state, obstacles)
         if shared is not None:
             limits.append(shared)

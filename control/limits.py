@@ -17,6 +17,7 @@ from control.tasks import TeamState
 
 __all__ = [
     "Inequality",
+    "MemberSeparation",
     "ObstacleLimit",
     "SeparationLimit",
     "TeamObstacleLimit",
@@ -162,6 +163,53 @@ def _point_rows(
     d = gain * (dist - safety) - np.einsum("ij,ij->i", unit, vel)
     names = tuple(f"{name} r{int(i)}" for i in robots)
     return Inequality(C, d, name, True, priority, _robot_mask(robots, n), names)
+
+
+class MemberSeparation:
+    """Members keep ``safety`` metres apart while the shape forms (S1 may start far
+    from it, and the formation task alone would let two cross):
+    ``-n_ij^T (B_i u_i - B_j u_j) <= lambda (d_ij - d_s)`` for pairs closer than
+    ``reach``."""
+
+    def __init__(
+        self, safety: float, gain: float = 1.0, reach: float = 3.0, priority: int = 2
+    ) -> None:
+        self.safety = float(safety)
+        self.gain = float(gain)
+        self.reach = float(reach)
+        self.priority = priority
+
+    def inequality(self, state: TeamState) -> Inequality | None:
+        """Rows for every pair of members within ``reach``; None if none is."""
+        p = state.points
+        i, j = np.triu_indices(state.n, 1)
+        diff = p[i] - p[j]
+        dist = np.hypot(diff[:, 0], diff[:, 1])
+        near = dist < self.reach
+        if not near.any():
+            return None
+        i, j, diff, dist = i[near], j[near], diff[near], dist[near]
+        unit = diff / np.maximum(dist, 1e-9)[:, None]
+        n2 = 2 * state.n
+        rows = np.arange(len(i))
+        vi = np.zeros((len(i), n2))
+        Jx = state.Jx
+        # n^T (pdot_i - pdot_j) with pdot = Jx u
+        vi += unit[:, :1] * Jx[2 * i] + unit[:, 1:] * Jx[2 * i + 1]
+        vi -= unit[:, :1] * Jx[2 * j] + unit[:, 1:] * Jx[2 * j + 1]
+        mask = np.zeros((len(i), n2), dtype=bool)
+        for a in (2 * i, 2 * i + 1, 2 * j, 2 * j + 1):
+            mask[rows, a] = True
+        names = tuple(f"member separation r{a}-r{b}" for a, b in zip(i, j, strict=True))
+        return Inequality(
+            -vi,
+            self.gain * (dist - self.safety),
+            "member separation",
+            True,
+            self.priority,
+            mask,
+            names,
+        )
 
 
 class TeamObstacleLimit:

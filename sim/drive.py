@@ -34,6 +34,7 @@ class DriveParams:
     rack_safety: float = 0.8
     robot_safety: float = 1.45
     avoid_gain: float = 1.0
+    keep_right: float = 0.3
 
 
 def closest_velocity(
@@ -152,6 +153,18 @@ def drive_command(
                 wanted = np.array(
                     [v * c - model.offset * omega * s, v * s + model.offset * omega * c]
                 )
+    others = np.asarray(robots, dtype=float).reshape(-1, 2)
+    if target is not None and params.keep_right > 0 and len(others):
+        # traffic rule: pass robots ahead on their left, so two meeting head-on
+        # both swerve right instead of mirroring each other into a standstill
+        rel = others - p
+        ahead = rel[:, 0] * c + rel[:, 1] * s
+        lateral = rel[:, 0] * s - rel[:, 1] * c
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        near = (ahead > 0) & (np.abs(lateral) < 1.5) & (dist < 3.0)
+        if near.any():
+            push = params.keep_right * float((1.0 - dist[near] / 3.0).max())
+            wanted = wanted + push * np.array([s, -c])
     normals, bounds = [], []
     for pts, safety in (
         (obstacles, params.obstacle_safety),

@@ -171,6 +171,7 @@ class ExecutorParams:
     stuck_window_s: float = 4.0
     stuck_progress_m: float = 0.15
     give_up_s: float = 120.0
+    task_timeout_s: float = 1800.0
     team_lookahead_m: float = 1.5
     drop_m: float = 0.01
     drop_heading_rad: float = 0.004
@@ -195,6 +196,7 @@ class _Robot:
     backoff_until: float = -1.0
     backoff_dir: np.ndarray | None = None
     deadlock_open: bool = False
+    blocked_since: float | None = None
 
 
 @dataclass
@@ -479,11 +481,13 @@ class Executor:
         return pl
 
     def _route(self, r: _Robot, goal: Point, avoid: np.ndarray | None = None) -> bool:
-        """Plan ``r``'s path to ``goal``; False (and a straight line) if none."""
-        start = offset_points(self.estimate[r.index : r.index + 1], self.model.offset)[
-            0
-        ]
-        path = self.planner.plan(start, goal, avoid)
+        """Plan ``r``'s path to ``goal`` (around the robots at ``avoid``); False (and
+        a straight line) if there is none."""
+        pose = self.estimate[r.index]
+        start = offset_points(pose[None, :], self.model.offset)[0]
+        path = self.planner.plan(
+            start, goal, avoid, self.params.drive.robot_safety + 0.1
+        )
         r.goal = np.array(goal, dtype=float)
         r.progress.clear()
         r.seg = 0
@@ -535,6 +539,7 @@ class Executor:
         r.stuck = False
         r.backoff_until = -1.0
         r.deadlock_open = False
+        r.blocked_since = None
 
     def _neighbours(self) -> np.ndarray:
         c = self.estimate[:, :2]
@@ -611,9 +616,13 @@ class Executor:
             r.stuck = False
             return
         moving = d0 - rem >= self.params.stuck_progress_m
-        if moving and r.deadlock_open:
-            r.deadlock_open = False
-            self.deadlocks_resolved += 1
+        if moving:
+            r.blocked_since = None
+            if r.deadlock_open:
+                r.deadlock_open = False
+                self.deadlocks_resolved += 1
+        elif r.blocked_since is None:
+            r.blocked_since = t0
         r.stuck = not moving
 
     def _unstick(self, r: _Robot, p: np.ndarray, nearby: np.ndarray) -> None:
@@ -904,8 +913,12 @@ class Executor:
         for t in list(self.tasks.values()):
             if len(t.members) > 1 and t.phase in (Phase.FORMING, Phase.CARRYING):
                 self._team_progress(t)
-            elif self.time - t.started > 2 * self.params.give_up_s + 600:
-                self._finish(t, "failed", "did not finish within the time allowed")
+            elif self.time - t.started > self.params.task_timeout_s:
+                self._finish(
+                    t,
+                    "failed",
+                    f"not done {self.params.task_timeout_s:g} s after it started",
+                )
 
     def _single_progress(
         self, t: _Task, r: _Robot, p: np.ndarray, nearby: np.ndarray
@@ -925,12 +938,15 @@ class Executor:
     def _stuck_check(
         self, t: _Task, r: _Robot, p: np.ndarray, goal: Point, nearby: np.ndarray
     ) -> None:
-        if self.time - t.started > self.params.give_up_s and r.deadlock_open:
+        if (
+            r.blocked_since is not None
+            and self.time - r.blocked_since > self.params.give_up_s
+        ):
             self._finish(
                 t,
                 "failed",
-                f"robot {r.id} blocked at ({p[0]:.1f}, {p[1]:.1f}) on its way to "
-                f"({goal[0]:g}, {goal[1]:g})",
+                f"robot {r.id} blocked at ({p[0]:.1f}, {p[1]:.1f}) for "
+                f"{self.params.give_up_s:g} s on its way to ({goal[0]:g}, {goal[1]:g})",
             )
             return
         self._unstick(r, p, nearby)

@@ -246,15 +246,21 @@ class Planner:
         """Cells free of racks and of what has been sensed, ``(ny, nx)``."""
         return self._free
 
-    def add_points(self, points: np.ndarray, extra: np.ndarray | None = None) -> bool:
+    def add_points(
+        self,
+        points: np.ndarray,
+        extra: np.ndarray | None = None,
+        radius: float | None = None,
+    ) -> bool:
         """Draw sensed obstacle points ``(k, 2)`` into the grid; True if a cell changed.
 
-        ``extra`` marks a private copy instead: the mask with these points blocked.
+        ``extra`` marks a private copy instead: the mask with these points blocked,
+        each ``radius`` metres round (default: the grid's inflation).
         """
         pts = np.asarray(points, dtype=float).reshape(-1, 2)
         wh = self.warehouse
         mask = np.zeros_like(wh.free) if extra is None else extra
-        r = wh.inflation
+        r = wh.inflation if radius is None else float(radius)
         span = math.ceil(r / wh.resolution) + 1
         for px, py in pts:
             ix, iy = int(px / wh.resolution), int(py / wh.resolution)
@@ -307,15 +313,17 @@ class Planner:
         a: Sequence[float],
         b: Sequence[float],
         avoid: np.ndarray | None = None,
+        avoid_radius: float | None = None,
     ) -> list[Point] | None:
         """Smoothed waypoints from ``a`` to ``b`` around racks and what was sensed
-        (and ``avoid``, points to keep clear of just for this path); None if the way
+        (and ``avoid``, points to keep ``avoid_radius`` clear of just for this path,
+        such as robots in the way); None if the way
         is shut. The ends are the points themselves, so a robot standing in an
         inflated margin still gets a path out."""
         free = self._free
         if avoid is not None and len(avoid):
             extra = np.zeros_like(free)
-            self.add_points(avoid, extra)
+            self.add_points(avoid, extra, avoid_radius)
             free = free & ~extra
         ca, cb = self._cell(free, a), self._cell(free, b)
         if ca is None or cb is None:
@@ -366,6 +374,8 @@ class Planner:
             out = out[1:]
         if len(out) > 1 and self._line_free(free, out[-2], pts[-1]):
             out = out[:-1]
+        if len(out) == 1 and self._line_free(free, pts[0], pts[-1]):
+            out = []
         return [pts[0], *out, pts[-1]]
 
     def blocked(

@@ -132,3 +132,33 @@ def test_navigation_ramps_up_after_s1(husky: DiffDrive) -> None:
         speeds.append(float(np.abs(commands[:, 0]).mean()))
     assert speeds[0] < 0.1 * speeds[-1]
     assert speeds[20] < speeds[-1]
+
+
+def _closest_centres(ctl: FormationController, poses: np.ndarray) -> float:
+    closest = np.inf
+    for p, _, _ in run(ctl, poses, 30.0):
+        c = p[:, :2]
+        d = np.hypot(*(c[:, None] - c[None]).transpose(2, 0, 1))
+        np.fill_diagonal(d, np.inf)
+        closest = min(closest, float(d.min()))
+    return closest
+
+
+def test_members_keep_apart_while_the_shape_forms(husky: DiffDrive) -> None:
+    """From scattered starts (1.3 m apart at least) S1 alone drives two members
+    through each other; with member separation their axle centres stay more than two
+    radii (1 m) apart and the shape still forms."""
+    rng = np.random.default_rng(17)
+    poses = np.column_stack(
+        [rng.uniform(-2.5, 2.5, (4, 2)), rng.uniform(-np.pi, np.pi, 4)]
+    )
+    f = Formation.polygon(4, 2.0)
+    params = ControllerParams(separation_safety=1.45)
+    bare = FormationController(f, husky, params)
+    bare.members.reach = 0.0  # what S1 did before members kept apart
+    assert _closest_centres(bare, poses) < 1.0
+    ctl = FormationController(f, husky, params)
+    assert _closest_centres(ctl, poses) > 1.0
+    errors = ctl.formation_task.errors(offset_points(poses, husky.offset))
+    final = [rep for *_, rep in run(ctl, poses, 30.0)][-1]
+    assert final.max_error < 1e-3 < errors.max()

@@ -131,3 +131,29 @@ def test_team_grid_is_inflated_by_the_footprint() -> None:
     left, right = (5.0, 6.0), (25.0, 6.0)
     assert single.reachable(single.cell_of(left), single.cell_of(right))
     assert not team.reachable(team.cell_of(left), team.cell_of(right))
+
+
+def test_planner_draws_sensed_points_and_routes_around_them() -> None:
+    """A wall of sensed points across the straight line: the path goes around it,
+    ``blocked`` flags the old straight path, and the drawing is counted once."""
+    from sim.planning import Planner
+
+    wh = Warehouse(20.0, 10.0, 0.25, (), 0.6)
+    planner = Planner(wh)
+    straight = planner.plan((2.0, 5.0), (18.0, 5.0))
+    assert straight is not None and len(straight) == 2
+    wall = np.column_stack([np.full(25, 10.0), np.linspace(2.0, 8.0, 25)])
+    assert planner.add_points(wall)
+    assert not planner.add_points(wall)  # nothing new
+    assert planner.blocked(straight)
+    around = planner.plan((2.0, 5.0), (18.0, 5.0))
+    assert around is not None and not planner.blocked(around)
+    ys = [p[1] for p in around]
+    assert max(ys) > 8.0 or min(ys) < 2.0
+    # shut the gaps too: no way through
+    planner.add_points(
+        np.column_stack(
+            [np.full(9, 10.0), np.r_[np.linspace(0, 2, 5), np.linspace(8, 10, 4)]]
+        )
+    )
+    assert planner.plan((2.0, 5.0), (18.0, 5.0)) is None

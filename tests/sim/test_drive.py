@@ -1,0 +1,107 @@
+"""Single-robot driving: the exact 2-D QP, lookahead, and the command's guarantees."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from control import DiffDrive, wheel_speeds
+from sim.drive import DriveParams, closest_velocity, drive_command, lookahead_point
+
+HUSKY = DiffDrive(0.165, 0.555, 0.2, 6.0)
+
+
+def test_closest_velocity_matches_a_brute_force_search(
+    rng: np.random.Generator,
+) -> None:
+    """Against a dense grid of feasible points, for random half-plane sets."""
+    g = np.linspace(-2, 2, 401)
+    grid = np.array(np.meshgrid(g, g)).reshape(2, -1).T
+    checked = 0
+    for _ in range(60):
+        m = int(rng.integers(1, 6))
+        a = rng.normal(size=(m, 2))
+        b = rng.uniform(-1.0, 0.3, m)
+        want = rng.uniform(-1.5, 1.5, 2)
+        x = closest_velocity(want, a, b)
+        ok = (grid @ a.T >= b - 1e-12).all(axis=1)
+        if not ok.any():
+            continue
+        checked += 1
+        assert x is not None
+        assert (a @ x >= b - 1e-7).all()
+        best = np.hypot(*(grid[ok] - want).T).min()
+        assert np.hypot(*(x - want)) <= best + 1e-9
+    assert checked > 30
+
+
+def test_closest_velocity_reports_an_empty_set() -> None:
+    assert (
+        closest_velocity(np.ones(2), np.array([[1.0, 0], [-1, 0]]), np.array([1, 0.0]))
+        is None
+    )
+
+
+def test_lookahead_moves_along_the_path_and_stops_at_its_end() -> None:
+    path = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0]])
+    p, seg = lookahead_point(path, np.array([1.0, 0.2]), 0, 1.0)
+    assert seg == 0 and p == pytest.approx([2.0, 0.0])
+    p, seg = lookahead_point(path, np.array([3.8, 0.0]), seg, 1.0)
+    assert seg == 1 and p[0] == pytest.approx(4.0) and 0.0 < p[1] <= 1.0
+    p, _ = lookahead_point(path, np.array([4.0, 3.9]), 1, 1.0)
+    assert p == pytest.approx([4.0, 4.0])
+
+
+@pytest.mark.parametrize("theta", [0.0, 1.0, 2.5, -2.0])
+def test_command_respects_wheel_limits_and_keeps_off_an_obstacle(theta: float) -> None:
+    """Headed straight at a box point 1 m ahead: the command never closes on it
+    faster than the avoidance rate, and no wheel exceeds its limit."""
+    params = DriveParams()
+    pose = np.array([0.0, 0.0, theta])
+    p = np.array([0.2 * math.cos(theta), 0.2 * math.sin(theta)])
+    obstacle = p + 1.0 * np.array([math.cos(theta), math.sin(theta)])
+    u = drive_command(
+        pose,
+        obstacle * 5,
+        False,
+        HUSKY,
+        params,
+        obstacle[None],
+        np.zeros((0, 2)),
+        np.zeros((0, 2)),
+    )
+    assert np.abs(wheel_speeds(u[None], HUSKY)).max() <= HUSKY.max_wheel_speed + 1e-9
+    c, s = math.cos(theta), math.sin(theta)
+    pdot = np.array([u[0] * c - 0.2 * u[1] * s, u[0] * s + 0.2 * u[1] * c])
+    n = (p - obstacle) / np.hypot(*(p - obstacle))
+    assert n @ pdot >= -params.avoid_gain * (1.0 - params.obstacle_safety) - 1e-9
+
+
+def test_robots_meeting_head_on_each_swerve_right() -> None:
+    """The traffic rule: with a robot straight ahead, the command turns right."""
+    params = DriveParams()
+    pose = np.array([0.0, 0.0, 0.0])
+    u = drive_command(
+        pose,
+        np.array([5.0, 0.0]),
+        False,
+        HUSKY,
+        params,
+        np.zeros((0, 2)),
+        np.zeros((0, 2)),
+        np.array([[2.6, 0.0]]),
+    )
+    assert u[1] < 0  # clockwise: to the right
+    calm = drive_command(
+        pose,
+        np.array([5.0, 0.0]),
+        False,
+        HUSKY,
+        params,
+        np.zeros((0, 2)),
+        np.zeros((0, 2)),
+        np.zeros((0, 2)),
+    )
+    assert calm[1] == pytest.approx(0.0, abs=1e-9)

@@ -83,6 +83,7 @@ def test_same_seed_same_metrics() -> None:
             noise=Noise(0.01, 0.05),
         )
         m = sim.run(120).metrics
+        m["allocation"].pop("compute_s")  # a wall-clock figure
         return {k: v for k, v in m.items() if k not in _MOVING_KEYS}
 
     a, b, c = run(3), run(3), run(4)

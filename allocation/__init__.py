@@ -12,6 +12,7 @@ from allocation.dispatcher import (
     Dispatcher,
     DispatcherParams,
     Method,
+    Quote,
     allocate,
 )
 from allocation.errors import AllocationError, InfeasibleTask, InvalidInput, InvalidPlan
@@ -58,6 +59,7 @@ __all__ = [
     "Objectives",
     "Plan",
     "Problem",
+    "Quote",
     "Robot",
     "Schedule",
     "SearchResult",

@@ -32,6 +32,7 @@ __all__ = [
     "Dispatcher",
     "DispatcherParams",
     "Method",
+    "Quote",
     "allocate",
 ]
 
@@ -196,6 +197,17 @@ class DispatcherParams:
 
 
 @dataclass(frozen=True)
+class Quote:
+    """What a task would take: its robots, when it would start and finish (s, the
+    caller's clock), and the robot-seconds of travel it would cost."""
+
+    robots: tuple[str, ...]
+    start: float
+    finish: float
+    travel: float
+
+
+@dataclass(frozen=True)
 class Decision:
     """One allocation decision: level, method, what went where, its cost, and why."""
 
@@ -334,6 +346,68 @@ class Dispatcher:
             f"urgent: priority {task.priority} >= "
             f"{self.params.urgent_threshold}, auctioned at once",
         )
+
+    def assign(self, task: Task, now: float, robots: Sequence[str]) -> Decision:
+        """Book ``task`` on the named robots (the client chose them), after their
+        started work: before queued work if urgent, else after it."""
+        if task.id in self._tasks:
+            raise InvalidInput(f"task {task.id!r}: already submitted")
+        ids = list(dict.fromkeys(robots))
+        if len(ids) != task.robots_required:
+            raise InvalidInput(
+                f"assign_to: names {len(ids)} robots but the task needs "
+                f"{task.robots_required}"
+            )
+        for rid in ids:
+            if not self._state(rid).online:
+                raise InvalidInput(f"assign_to: robot {rid!r} is offline")
+        self._tasks[task.id] = task
+        urgent = task.priority >= self.params.urgent_threshold
+        for rid in ids:
+            q = self._robots[rid].queue
+            if urgent:
+                q.insert(0, task.id)
+            else:
+                q.append(task.id)
+        self._holders[task.id] = ids
+        return Decision(
+            0,
+            now,
+            "assigned",
+            {task.id: tuple(ids)},
+            Objectives(0.0, 0.0, 0.0),
+            Objectives(0.0, 0.0, 0.0),
+            0.0,
+            (),
+            "assign_to: the client named the robots",
+        )
+
+    def quote(self, task: Task, now: float) -> Quote:
+        """Who would take ``task`` now and when it would finish, booking nothing:
+        the auction of level 1 run from the ends of the robots' queues."""
+        ids = self.online()
+        if task.robots_required > len(ids):
+            raise InfeasibleTask(
+                task.id,
+                f"needs {task.robots_required} robots but {len(ids)} are online",
+            )
+        ends = self._queue_ends(ids, now)
+        robots = [Robot(rid, ends[rid][0], ends[rid][1]) for rid in ids]
+        problem = Problem.build(robots, [task], self.oracle)
+        res = contract_net(problem, self.params.objective)
+        winners = res.plan.robots_of(task.id)
+        carry = float(self.oracle.times([task.pickup], [task.dropoff])[0, 0])
+        arrive = self.oracle.times([ends[r][0] for r in winners], [task.pickup])[:, 0]
+        start = max(
+            float(ends[r][1]) + float(a) for r, a in zip(winners, arrive, strict=True)
+        )
+        travel = float(arrive.sum()) + carry * len(winners)
+        return Quote(tuple(winners), start, start + carry, travel)
+
+    def forget(self, task_id: str) -> None:
+        """Drop an ended task (no robot holds it) from memory."""
+        if task_id not in self._holders and task_id not in self._pool:
+            self._tasks.pop(task_id, None)
 
     def tick(self, now: float) -> Decision | None:
         """Run the level-2 batch if its period has passed and the pool holds work."""

@@ -11,21 +11,24 @@ from __future__ import annotations
 import csv
 import time
 from collections import Counter
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 
-from allocation import Decision, Dispatcher, DispatcherParams, Task
+from allocation import Decision, Dispatcher, DispatcherParams, InvalidInput, Task
 from app.world import World as Fleet
-from app.world import build_world
-from sim import Noise, Scenario
+from app.world import build_world, task_of
+from sim import Noise, Scenario, TaskSpec
 from sim.executor import ExecEvent, Executor, ExecutorParams, Job
 from sim.world import World
 
-__all__ = ["Simulation", "SimulationResult", "TaskRecord"]
+__all__ = ["FINAL", "Simulation", "SimulationResult", "TaskRecord"]
+
+FINAL = ("completed", "failed", "canceled")
+"""Statuses a task never leaves."""
 
 
 @dataclass
@@ -40,6 +43,7 @@ class TaskRecord:
     estimated_s: float | None = None
     reason: str = ""
     attempts: int = 0
+    phase: str | None = None
     phases: list[tuple[float, str]] = field(default_factory=list)
 
     @property
@@ -69,8 +73,18 @@ class Simulation:
         dt: float = 0.05,
         dispatcher: DispatcherParams | None = None,
         executor: ExecutorParams | None = None,
+        retry_budget: int = 0,
+        poses: Mapping[str, tuple[float, float, float]] | None = None,
     ) -> None:
+        if poses:
+            robots = [
+                r.model_copy(update={"pose": list(poses[r.id])}) if r.id in poses else r
+                for r in scenario.robots
+            ]
+            scenario = scenario.model_copy(update={"robots": robots})
         self.scenario = scenario
+        self.retry_budget = retry_budget
+        self.listener: Callable[[TaskRecord, str, str], None] | None = None
         self.fleet: Fleet = build_world(scenario)
         noise = noise or Noise()
         self.world = World(scenario, dt, noise, seed)
@@ -121,10 +135,86 @@ class Simulation:
         wall = time.perf_counter() - wall0
         if not self.finished():
             for rec in self.records.values():
-                if rec.status not in ("completed", "failed"):
-                    rec.status = "unfinished"
+                if rec.status not in FINAL:
                     rec.reason = f"still {rec.status} at the time limit"
+                    rec.status = "unfinished"
         return SimulationResult(self.metrics(wall), self.records)
+
+    # -- what the service asks ---------------------------------------------------
+
+    def validate(self, spec: TaskSpec) -> Task:
+        """The task as the allocator takes it, or :class:`MapError` /
+        :class:`InfeasibleTask` naming what is wrong (nothing is booked)."""
+        return task_of(self.fleet, spec)
+
+    def add_task(
+        self, spec: TaskSpec, assign_to: Sequence[str] | None = None
+    ) -> TaskRecord:
+        """Take a task now (its release time is ignored): urgent ones are auctioned
+        at once, others wait for the batch; ``assign_to`` books named robots."""
+        if spec.id in self.records:
+            raise InvalidInput(f"task {spec.id!r}: already submitted")
+        task = replace(self.validate(spec), release_time=self.time)
+        self.specs[spec.id] = spec
+        self._tasks[spec.id] = task
+        rec = self.records[spec.id] = TaskRecord(spec.id)
+        if assign_to:
+            self._set(rec, "queued", "")
+            decision = self.dispatcher.assign(task, self.time, tuple(assign_to))
+            self._decided(decision)
+        else:
+            self._submit(task, self.time)
+        return rec
+
+    def cancel(self, task_id: str, reason: str = "canceled") -> TaskRecord:
+        """Stop a task in whatever state it is; a carrying team sets its load down.
+        Raises :class:`InvalidInput` for an unknown or finished task."""
+        rec = self.records.get(task_id)
+        if rec is None:
+            raise InvalidInput(f"task {task_id!r}: unknown")
+        if rec.status in FINAL:
+            raise InvalidInput(f"task {task_id!r}: already {rec.status}")
+        ev = self.executor.abort(task_id, reason)
+        robots = ev.robots if ev is not None else rec.robots
+        self.dispatcher.abort(task_id, self.time, self._positions(robots))
+        rec.ended_at = self.time
+        rec.reason = reason
+        self._done.add(task_id)
+        self._set(rec, "canceled", reason)
+        return rec
+
+    def set_online(self, robot_id: str, online: bool) -> None:
+        """Maintenance: take a robot out of service (what it held is reallocated)
+        or return it."""
+        self._fault(robot_id, "online" if online else "offline", self.time)
+
+    def quote(self, spec: TaskSpec) -> dict[str, Any]:
+        """What the task would cost and when it would finish, booking nothing."""
+        task = replace(self.validate(spec), release_time=self.time)
+        q = self.dispatcher.quote(task, self.time)
+        return {
+            "robots": list(q.robots),
+            "start_s": q.start,
+            "finish_s": q.finish,
+            "duration_s": q.finish - self.time,
+            "travel_s": q.travel,
+        }
+
+    def forget(self, task_id: str) -> None:
+        """Drop a finished task's record (the service keeps its history in the DB)."""
+        rec = self.records.get(task_id)
+        if rec is not None and rec.status in FINAL:
+            del self.records[task_id]
+            self._done.discard(task_id)
+            self.specs.pop(task_id, None)
+            self._tasks.pop(task_id, None)
+            self._pickup_heading.pop(task_id, None)
+            self.dispatcher.forget(task_id)
+
+    def _set(self, rec: TaskRecord, status: str, detail: str) -> None:
+        rec.status = status
+        if self.listener is not None:
+            self.listener(rec, status, detail)
 
     def tick(self) -> None:
         """One control tick: releases, faults, allocation, starts, motion, reports."""
@@ -146,7 +236,7 @@ class Simulation:
 
     def _submit(self, task: Task, now: float) -> None:
         rec = self.records[task.id]
-        rec.status = "queued"
+        self._set(rec, "queued", "")
         t0 = time.perf_counter()
         decision = self.dispatcher.submit(task, now)
         self.timers["allocation"] += time.perf_counter() - t0
@@ -157,8 +247,8 @@ class Simulation:
         self.decisions.append(decision)
         for tid, robots in decision.assignments.items():
             rec = self.records[tid]
-            rec.status = "assigned"
             rec.robots = tuple(robots)
+            self._set(rec, "assigned", decision.reason)
 
     def _fault(self, robot: str, kind: str, now: float) -> None:
         if kind == "offline":
@@ -170,7 +260,7 @@ class Simulation:
             self.timers["allocation"] += time.perf_counter() - t0
             for tid, rec in self.records.items():
                 if rec.status == "assigned" and not self.dispatcher.robots_of(tid):
-                    rec.status = "queued"
+                    self._set(rec, "queued", f"robot {robot} went offline")
         else:
             self.executor.set_online(robot)
             self.dispatcher.set_online(robot, now, self.executor.position(robot))
@@ -194,11 +284,11 @@ class Simulation:
             self.dispatcher.start(tid, now, positions)
             spec = self.specs[tid]
             rec = self.records[tid]
-            rec.status = "in_progress"
             rec.robots = tuple(holders)
             rec.started_at = now
             rec.attempts += 1
             rec.estimated_s = self._estimate(task, positions)
+            self._set(rec, "in_progress", "")
             formation = spec.formation
             offsets = None
             if formation is not None and formation.offsets is not None:
@@ -239,21 +329,40 @@ class Simulation:
         now = ev.time
         if ev.kind == "phase":
             rec.phases.append((now, ev.detail))
+            rec.phase = ev.detail
+            if self.listener is not None:
+                self.listener(rec, "phase", ev.detail)
         elif ev.kind == "completed":
-            rec.status = "completed"
             rec.ended_at = now
+            rec.phase = None
             self._done.add(ev.task)
             self.dispatcher.finish(ev.task, now)
-        elif ev.kind == "failed":
-            rec.status = "failed"
-            rec.ended_at = now
-            rec.reason = ev.detail
-            self._done.add(ev.task)
-            self.dispatcher.abort(ev.task, now, self._positions(ev.robots))
-        elif ev.kind == "released":
-            rec.status = "queued"
+            self._set(rec, "completed", "")
+            if self.dispatcher.pool:
+                self._batch_now(now)  # the freed robots take pooled work at once
+        elif ev.kind == "failed" and ev.retry and rec.attempts <= self.retry_budget:
             rec.reason = ev.detail
             rec.started_at = None
+            rec.phase = None
+            self._set(rec, "queued", f"retrying: {ev.detail}")
+            self._pickup_heading[ev.task] = ev.pickup_heading
+            decision = self.dispatcher.requeue(
+                ev.task, now, self._positions(ev.robots), ev.pickup
+            )
+            if decision is not None:
+                self._decided(decision)
+        elif ev.kind == "failed":
+            rec.ended_at = now
+            rec.reason = ev.detail
+            rec.phase = None
+            self._done.add(ev.task)
+            self.dispatcher.abort(ev.task, now, self._positions(ev.robots))
+            self._set(rec, "failed", ev.detail)
+        elif ev.kind == "released":
+            rec.reason = ev.detail
+            rec.started_at = None
+            rec.phase = None
+            self._set(rec, "queued", ev.detail)
             self._pickup_heading[ev.task] = ev.pickup_heading
             t0 = time.perf_counter()
             decision = self.dispatcher.requeue(
@@ -262,6 +371,13 @@ class Simulation:
             self.timers["allocation"] += time.perf_counter() - t0
             if decision is not None:
                 self._decided(decision)
+
+    def _batch_now(self, now: float) -> None:
+        t0 = time.perf_counter()
+        decision = self.dispatcher.batch(now)
+        self.timers["allocation"] += time.perf_counter() - t0
+        if decision is not None:
+            self._decided(decision)
 
     def _positions(self, robots: tuple[str, ...]) -> dict[str, tuple[float, float]]:
         return {r: self.executor.position(r) for r in robots}
@@ -275,7 +391,6 @@ class Simulation:
             need = self._tasks[tid].robots_required
             if need > online:
                 rec = self.records[tid]
-                rec.status = "failed"
                 rec.ended_at = self.time
                 rec.reason = (
                     f"needs {need} robots but only {online} are online and none "
@@ -283,6 +398,7 @@ class Simulation:
                 )
                 self._done.add(tid)
                 self.dispatcher.abort(tid, self.time)
+                self._set(rec, "failed", rec.reason)
 
     # -- output ------------------------------------------------------------------
 

@@ -9,9 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from allocation import InfeasibleTask, Problem, Robot, Task
-from sim import MapError, Scenario, TravelTimes, Warehouse
+from sim import MapError, Scenario, TaskSpec, TravelTimes, Warehouse
 
-__all__ = ["NOMINAL_SPEED_FACTOR", "World", "build_world"]
+__all__ = ["NOMINAL_SPEED_FACTOR", "World", "build_world", "task_of"]
 
 NOMINAL_SPEED_FACTOR = 0.8
 """Planned cruising speed as a share of the robot's top speed (headroom for turns)."""
@@ -38,40 +38,43 @@ def build_world(scenario: Scenario) -> World:
     model = scenario.robot_model
     warehouse = Warehouse.from_spec(scenario.map, model.radius)
     oracle = TravelTimes(warehouse, model.max_speed * NOMINAL_SPEED_FACTOR)
-    robot_cells = []
     for r in scenario.robots:
-        xy = (r.pose[0], r.pose[1])
-        robot_cells.append(warehouse.cell_of(xy, f"robot {r.id} pose"))
-    components = {int(warehouse.component[c]) for c in robot_cells}
-    tasks = []
-    for spec in scenario.tasks:
-        pick = warehouse.cell_of(spec.pickup, f"task {spec.id} pickup")
-        drop = warehouse.cell_of(spec.dropoff, f"task {spec.id} dropoff")
-        if int(warehouse.component[pick]) not in components:
-            raise MapError(
-                spec.pickup, "cannot be reached by any robot", f"task {spec.id} pickup"
-            )
-        if not warehouse.reachable(pick, drop):
-            raise MapError(
-                spec.dropoff,
-                "cannot be reached from the task's pickup",
-                f"task {spec.id} dropoff",
-            )
-        if spec.robots_required > len(scenario.robots):
-            raise InfeasibleTask(
-                spec.id,
-                f"needs {spec.robots_required} robots but the "
-                f"fleet has {len(scenario.robots)}",
-            )
-        tasks.append(
-            Task(
-                spec.id,
-                spec.pickup,
-                spec.dropoff,
-                spec.robots_required,
-                spec.priority,
-                spec.release_time,
-            )
-        )
+        warehouse.cell_of((r.pose[0], r.pose[1]), f"robot {r.id} pose")
     robots = tuple(Robot(r.id, (r.pose[0], r.pose[1])) for r in scenario.robots)
-    return World(scenario, warehouse, oracle, robots, tuple(tasks))
+    world = World(scenario, warehouse, oracle, robots, ())
+    tasks = tuple(task_of(world, spec) for spec in scenario.tasks)
+    return World(scenario, warehouse, oracle, robots, tasks)
+
+
+def task_of(world: World, spec: TaskSpec, what: str | None = None) -> Task:
+    """``spec`` as the allocator takes it, once its points are free and reachable
+    and the fleet is big enough; :class:`MapError` or :class:`InfeasibleTask`
+    otherwise. Reads the map only, so any thread may call it."""
+    warehouse = world.warehouse
+    name = what or f"task {spec.id}"
+    robot_cells = [warehouse.cell_of(r.position) for r in world.robots]
+    components = {int(warehouse.component[c]) for c in robot_cells}
+    pick = warehouse.cell_of(spec.pickup, f"{name} pickup")
+    drop = warehouse.cell_of(spec.dropoff, f"{name} dropoff")
+    if int(warehouse.component[pick]) not in components:
+        raise MapError(spec.pickup, "cannot be reached by any robot", f"{name} pickup")
+    if not warehouse.reachable(pick, drop):
+        raise MapError(
+            spec.dropoff,
+            "cannot be reached from the task's pickup",
+            f"{name} dropoff",
+        )
+    if spec.robots_required > len(world.robots):
+        raise InfeasibleTask(
+            spec.id,
+            f"needs {spec.robots_required} robots but the fleet has "
+            f"{len(world.robots)}",
+        )
+    return Task(
+        spec.id,
+        spec.pickup,
+        spec.dropoff,
+        spec.robots_required,
+        spec.priority,
+        spec.release_time,
+    )

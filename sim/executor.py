@@ -115,6 +115,7 @@ class ExecEvent:
     detail: str = ""
     pickup: Point | None = None
     pickup_heading: float | None = None
+    retry: bool = False
 
 
 @dataclass
@@ -918,6 +919,7 @@ class Executor:
                     t,
                     "failed",
                     f"not done {self.params.task_timeout_s:g} s after it started",
+                    retry=True,
                 )
 
     def _single_progress(
@@ -947,6 +949,7 @@ class Executor:
                 "failed",
                 f"robot {r.id} blocked at ({p[0]:.1f}, {p[1]:.1f}) for "
                 f"{self.params.give_up_s:g} s on its way to ({goal[0]:g}, {goal[1]:g})",
+                retry=True,
             )
             return
         self._unstick(r, p, nearby)
@@ -1008,6 +1011,7 @@ class Executor:
                 "failed",
                 f"team stalled at ({c[0]:.1f}, {c[1]:.1f}) for "
                 f"{self.params.give_up_s:g} s; no way to the dropoff",
+                retry=True,
             )
 
     def _true_heading_error(self, t: _Task) -> float | None:
@@ -1020,20 +1024,37 @@ class Executor:
 
     # -- endings -----------------------------------------------------------------
 
-    def _finish(self, t: _Task, kind: str, detail: str) -> ExecEvent:
+    def _finish(
+        self, t: _Task, kind: str, detail: str, retry: bool = False
+    ) -> ExecEvent:
+        where = self._load_at(t)
         del self.tasks[t.job.task]
         for m in t.members:
             r = self.robots[m]
             r.task = None
             self._clear_motion(r)
-        return self._emit(kind, t, detail)
+        ev = self._emit(kind, t, detail)
+        if retry:
+            # a retry starts from where the load is now
+            ev = replace(ev, retry=True, pickup=where[0], pickup_heading=where[1])
+            self._events[-1] = ev
+        return ev
+
+    def _load_at(self, t: _Task) -> tuple[Point, float | None]:
+        """Where a task's load lies: at its pickup until lifted, then with its
+        robots (a team's centre, a single robot's own position)."""
+        if len(t.members) == 1 and t.phase is Phase.CARRYING:
+            return self.position(self.robots[t.members[0]].id), None
+        if t.lifted:
+            c = offset_points(self.estimate[t.members], self.model.offset).mean(axis=0)
+            return (float(c[0]), float(c[1])), t.load_heading
+        return t.job.pickup, t.job.pickup_heading
 
     def _release(self, t: _Task, reason: str) -> ExecEvent:
         """Hand a task back; a lifted load is set down where the team stands."""
-        pickup, heading = t.job.pickup, t.job.pickup_heading
-        if t.lifted:
-            c = offset_points(self.estimate[t.members], self.model.offset).mean(axis=0)
-            pickup, heading = (float(c[0]), float(c[1])), t.load_heading
+        pickup, heading = self._load_at(t)
+        if len(t.members) == 1:
+            pickup, heading = t.job.pickup, t.job.pickup_heading
         del self.tasks[t.job.task]
         for m in t.members:
             r = self.robots[m]

@@ -25,10 +25,15 @@ def generate_scenario(
     seed: int = 0,
     max_team: int = 4,
     name: str | None = None,
+    release_span_s: float = 0.0,
+    cross_aisle_m: float = 0.0,
 ) -> Scenario:
     """A warehouse with ``robots`` robots and ``tasks`` tasks, ``team_share`` of teams.
 
-    Team tasks need 2 to ``max_team`` robots (never more than the fleet).
+    Team tasks need 2 to ``max_team`` robots (never more than the fleet). Tasks are
+    posted at random times over ``release_span_s`` seconds (0: all at the start).
+    ``cross_aisle_m`` > 0 splits every rack in two with an aisle that wide, as
+    real layouts do, so traffic is not funnelled through the aisles' ends.
     """
     if robots < 1 or tasks < 0:
         raise ValueError("need at least one robot and a non-negative number of tasks")
@@ -43,8 +48,13 @@ def generate_scenario(
     racks = []
     for k in range(rows):
         y0 = dock_band + aisle / 2 + k * (rack_depth + aisle)
-        racks.append([5.0, y0, 5.0 + rack_len, y0 + rack_depth])
-        racks.append([width - 5.0 - rack_len, y0, width - 5.0, y0 + rack_depth])
+        for x0 in (5.0, width - 5.0 - rack_len):
+            if cross_aisle_m > 0:
+                half = (rack_len - cross_aisle_m) / 2
+                racks.append([x0, y0, x0 + half, y0 + rack_depth])
+                racks.append([x0 + rack_len - half, y0, x0 + rack_len, y0 + rack_depth])
+            else:
+                racks.append([x0, y0, x0 + rack_len, y0 + rack_depth])
     spec = {"width": width, "height": height, "resolution": 0.5, "racks": racks}
     radius = 0.5
     wh = Warehouse(
@@ -80,7 +90,10 @@ def generate_scenario(
     team_ids = (
         set(rng.choice(tasks, size=n_teams, replace=False).tolist()) if tasks else set()
     )
-    task_list = []
+    task_list: list[dict[str, object]] = []
+    releases = (
+        np.sort(rng.uniform(0.0, release_span_s, tasks)) if release_span_s > 0 else None
+    )
     for j in range(tasks):
         if j in team_ids and robots >= 2:
             a, b = rng.choice(len(floor), size=2, replace=False)
@@ -106,6 +119,9 @@ def generate_scenario(
                 "priority": int(rng.choice([20, 50, 50, 50, 90])),
             }
         )
+    if releases is not None:
+        for j, t in enumerate(task_list):
+            t["release_time"] = round(float(releases[j]), 2)
     starts = rng.choice(len(faces), size=min(robots, len(faces)), replace=False)
     robot_list = [
         {"id": f"r{i}", "pose": [*faces[int(s)], 0.0]} for i, s in enumerate(starts)

@@ -7,6 +7,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import scenarios
 from allocation import AllocationError, Objective, allocate
@@ -133,6 +134,75 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _settings(args: argparse.Namespace) -> Any:
+    from pydantic import ValidationError
+
+    from app.settings import Settings
+
+    overrides = {
+        k: v
+        for k, v in {
+            "scenario": getattr(args, "scenario", None),
+            "speed": getattr(args, "speed", None),
+            "host": getattr(args, "host", None),
+            "port": getattr(args, "port", None),
+            "dashboard_port": getattr(args, "dashboard_port", None),
+            "database_url": getattr(args, "database", None),
+        }.items()
+        if v is not None
+    }
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(x) for x in first["loc"]) or "settings"
+        raise CliError(f"{where}: {first['msg']}") from None
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import secrets
+
+    import uvicorn
+
+    from app.api import create_app
+    from app.settings import ApiKey, hash_key
+
+    settings = _settings(args)
+    if not settings.keys():
+        key = secrets.token_urlsafe(32)
+        settings.api_keys = [ApiKey(sha256=hash_key(key), role="operator")]
+        print(
+            "No API key configured (DISPATCHER_API_KEY); generated one for this run, "
+            "shown only now:"
+        )
+        print(f"  {key}")
+    app = create_app(settings)
+    base = f"http://{settings.host}:{settings.port}"
+    print(f"API:  {base}/v1   docs: {base}/docs   health: {base}/healthz")
+    sys.stdout.flush()
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+    return 0
+
+
+def _cmd_db(args: argparse.Namespace) -> int:
+    from app.migrate import upgrade
+
+    settings = _settings(args)
+    upgrade(settings.database_url)
+    print(f"database {_redact(settings.database_url)}: at the latest schema")
+    return 0
+
+
+def _redact(url: str) -> str:
+    """A database URL without its password."""
+    head, at, tail = url.rpartition("@")
+    if not at or "://" not in head:
+        return url
+    scheme, _, cred = head.partition("://")
+    user = cred.split(":", 1)[0]
+    return f"{scheme}://{user}:***@{tail}"
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="dispatcher", description="Warehouse task dispatcher for robot fleets."
@@ -179,6 +249,23 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("serve", help="run the service: API, simulation (and dashboard)")
+    p.add_argument("--scenario", help="map and fleet (default warehouse-demo)")
+    p.add_argument(
+        "--speed", type=_non_negative, help="simulation speed (1 = real time)"
+    )
+    p.add_argument("--host", help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="API port (default 8000)")
+    p.add_argument("--dashboard-port", type=int, help="dashboard port (default 8080)")
+    p.add_argument("--database", metavar="URL", help="database URL (default SQLite)")
+    p.set_defaults(func=_cmd_serve)
+
+    p = sub.add_parser("db", help="database schema")
+    dbsub = p.add_subparsers(dest="db_command", required=True)
+    up = dbsub.add_parser("upgrade", help="apply the migrations")
+    up.add_argument("--database", metavar="URL", help="database URL")
+    up.set_defaults(func=_cmd_db)
     return parser
 
 
@@ -189,6 +276,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args))
     except (CliError, SimError, AllocationError) as exc:
         print(f"dispatcher {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:
+        from sqlalchemy.exc import SQLAlchemyError
+
+        if not isinstance(exc, SQLAlchemyError):
+            raise
+        print(
+            f"dispatcher {args.command}: database error: {str(exc).splitlines()[0]}",
+            file=sys.stderr,
+        )
         return 2
 
 

@@ -344,11 +344,11 @@ class Simulation:
             rec.reason = ev.detail
             rec.started_at = None
             rec.phase = None
-            self._set(rec, "queued", f"retrying: {ev.detail}")
             self._pickup_heading[ev.task] = ev.pickup_heading
             decision = self.dispatcher.requeue(
                 ev.task, now, self._positions(ev.robots), ev.pickup
             )
+            self._set(rec, "queued", f"retrying: {ev.detail}")
             if decision is not None:
                 self._decided(decision)
         elif ev.kind == "failed":
@@ -362,13 +362,13 @@ class Simulation:
             rec.reason = ev.detail
             rec.started_at = None
             rec.phase = None
-            self._set(rec, "queued", ev.detail)
             self._pickup_heading[ev.task] = ev.pickup_heading
             t0 = time.perf_counter()
             decision = self.dispatcher.requeue(
                 ev.task, now, self._positions(ev.robots), ev.pickup
             )
             self.timers["allocation"] += time.perf_counter() - t0
+            self._set(rec, "queued", ev.detail)
             if decision is not None:
                 self._decided(decision)
 

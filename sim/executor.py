@@ -219,6 +219,9 @@ class _Task:
     record: FormationRecord | None = None
     stage: str = ""
     stall_since: float | None = None
+    still: bool = False
+    last_replan: float = -math.inf
+    progress: deque[tuple[float, float]] = field(default_factory=deque)
     last_report: TickReport | None = None
     load_heading: float = 0.0
 
@@ -879,14 +882,37 @@ class Executor:
             rec.carry_sq_sum += float((err**2).mean()) if len(err) else 0.0
             rec.carry_samples += 1
             t.load_heading = float(ctl.navigation.pose(pts)[2])
-        if rep.stalled:
-            if t.stall_since is None:
-                t.stall_since = self.time
-                if t.phase is Phase.CARRYING:
-                    self.replans += 1
-                    self._plan_team(t)
-        else:
+        if t.lifted:
+            self._team_watch(t, centre, rep)
+
+    def _team_watch(self, t: _Task, centre: np.ndarray, rep: TickReport) -> None:
+        """Progress of a carrying team along its path (and onto its heading at the
+        end): replan when it stops gaining, note since when it has not."""
+        assert t.path is not None
+        rest = t.path[t.seg + 1 :]
+        rem = float(np.hypot(*(centre - rest[0]))) if len(rest) else 0.0
+        if len(rest) > 1:
+            rem += float(np.hypot(*np.diff(rest, axis=0).T).sum())
+        if t.final:
+            rem = rep.goal_distance + abs(rep.heading_error)
+        t.progress.append((self.time, rem))
+        cutoff = self.time - self.params.controller.stall_window_s
+        while len(t.progress) > 1 and t.progress[1][0] <= cutoff:
+            t.progress.popleft()
+        t0, d0 = t.progress[0]
+        if t0 > cutoff:
+            t.still = False
+            return
+        t.still = d0 - rem < 0.02
+        if not t.still:
             t.stall_since = None
+            return
+        if t.stall_since is None:
+            t.stall_since = t0
+        if not t.final and self.time - t.last_replan > 10.0:
+            t.last_replan = self.time
+            self.replans += 1
+            self._plan_team(t)
 
     # -- after the world moved ---------------------------------------------------
 
@@ -994,23 +1020,37 @@ class Executor:
                 or abs(rep.heading_error) < self.params.drop_heading_rad
             )
             close = rep.goal_distance < self.params.drop_m
-            settled = rep.stalled and rep.goal_distance < 0.1
+            settled = t.still and rep.goal_distance < 0.1
             if (close and heading_ok) or settled:
                 assert t.record is not None
                 t.record.final_heading_error_rad = self._true_heading_error(t)
                 t.record.completed = True
                 self._finish(t, "completed", "")
                 return
+        c = offset_points(self.estimate[t.members], self.model.offset).mean(axis=0)
         if (
             t.stall_since is not None
             and self.time - t.stall_since > self.params.give_up_s
         ):
-            c = offset_points(self.estimate[t.members], self.model.offset).mean(axis=0)
             self._finish(
                 t,
                 "failed",
-                f"team stalled at ({c[0]:.1f}, {c[1]:.1f}) for "
-                f"{self.params.give_up_s:g} s; no way to the dropoff",
+                f"team stalled at ({c[0]:.1f}, {c[1]:.1f}), "
+                f"{rep.goal_distance:.2f} m from the dropoff, for "
+                f"{self.params.give_up_s:g} s",
+                retry=True,
+            )
+        elif (
+            t.phase is Phase.FORMING
+            and t.record is not None
+            and t.record.assembled_at is not None
+            and self.time - t.record.assembled_at > self.params.give_up_s
+        ):
+            self._finish(
+                t,
+                "failed",
+                f"team could not form its shape at ({c[0]:.1f}, {c[1]:.1f}) in "
+                f"{self.params.give_up_s:g} s",
                 retry=True,
             )
 

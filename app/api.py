@@ -1,0 +1,768 @@
+"""The REST API: ``create_app(settings)`` builds the database, the runtime and the
+routes; nothing connects at import.
+
+Every ``/v1`` route needs ``Authorization: Bearer <key>``; read-only keys may not
+write. A task is committed before 201 is answered, then handed to the runtime.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import hmac
+import json
+import logging
+import uuid
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request, Response
+from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse, StreamingResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from sqlalchemy import String, cast, func, select
+from sqlalchemy.exc import IntegrityError
+
+import scenarios
+from allocation import DispatcherParams, InfeasibleTask, InvalidInput
+from app.db import (
+    DecisionRow,
+    EventRow,
+    IdempotencyRow,
+    TaskLabelRow,
+    TaskRow,
+    create_engine_for,
+    now_utc,
+    session_factory,
+)
+from app.metrics import ServiceMetrics
+from app.migrate import upgrade
+from app.runtime import Runtime
+from app.schemas import (
+    AllocationOut,
+    DecisionOut,
+    EstimateOut,
+    EventOut,
+    FleetOut,
+    Point,
+    RobotOut,
+    TaskIn,
+    TaskOut,
+    TaskPage,
+    TeamOut,
+)
+from app.settings import Role, Settings, hash_key
+from app.simulation import FINAL
+from sim import MapError, Scenario, SimError, TaskSpec, load_scenario
+
+__all__ = ["create_app", "load_service_scenario"]
+
+log = logging.getLogger("dispatcher.api")
+
+
+def load_service_scenario(name_or_path: str) -> Scenario:
+    """A shipped scenario by name, or a scenario file."""
+    p = Path(name_or_path)
+    if not p.exists() and name_or_path in scenarios.names():
+        p = scenarios.path(name_or_path)
+    return load_scenario(p)
+
+
+def _error(status: int, loc: list[str], msg: str, kind: str) -> JSONResponse:
+    return JSONResponse(
+        {"detail": [{"loc": loc, "msg": msg, "type": kind}]}, status_code=status
+    )
+
+
+class _BodyLimit:
+    """413 for bodies over ``limit`` bytes, declared or streamed."""
+
+    def __init__(self, app: Any, limit: int) -> None:
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope.get("headers") or [])
+        declared = headers.get(b"content-length")
+        too_big = _error(
+            413,
+            ["body"],
+            f"request body over {self.limit} bytes",
+            "body_too_large",
+        )
+        if declared is not None and declared.isdigit() and int(declared) > self.limit:
+            await too_big(scope, receive, send)
+            return
+        seen = 0
+
+        async def limited() -> Any:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    raise _TooBig
+            return message
+
+        try:
+            await self.app(scope, limited, send)
+        except _TooBig:
+            await too_big(scope, receive, send)
+
+
+class _TooBig(Exception):
+    pass
+
+
+def _task_out(row: TaskRow) -> TaskOut:
+    return TaskOut(
+        id=row.id,
+        status=row.status,  # type: ignore[arg-type]
+        phase=row.phase,  # type: ignore[arg-type]
+        pickup=Point(x=row.pickup_x, y=row.pickup_y),
+        dropoff=Point(x=row.dropoff_x, y=row.dropoff_y),
+        dropoff_heading=row.dropoff_heading,
+        robots_required=row.robots_required,
+        priority=row.priority,
+        formation=row.formation,
+        assign_to=row.assign_to,
+        labels=row.labels or {},
+        robots=row.robots or [],
+        reason=row.reason or "",
+        attempts=row.attempts or 0,
+        created_at=row.created_at,
+        assigned_at=row.assigned_at,
+        started_at=row.started_at,
+        finished_at=row.finished_at,
+        estimated_duration_s=row.estimated_s,
+        actual_duration_s=row.actual_s,
+    )
+
+
+def _spec(task_id: str, body: TaskIn) -> TaskSpec:
+    return TaskSpec.model_validate(
+        {
+            "id": task_id,
+            "pickup": [body.pickup.x, body.pickup.y],
+            "dropoff": [body.dropoff.x, body.dropoff.y],
+            "dropoff_heading": body.dropoff_heading,
+            "robots_required": body.robots_required,
+            "priority": body.priority,
+            "formation": body.formation.model_dump(exclude_none=True)
+            if body.formation
+            else None,
+        }
+    )
+
+
+def _geometry_error(exc: Exception) -> HTTPException:
+    """A map or fleet problem as 422 naming the field."""
+    if isinstance(exc, MapError):
+        field = "dropoff" if "dropoff" in exc.what else "pickup"
+        msg = f"{field} ({exc.point[0]:g}, {exc.point[1]:g}) {exc.reason}"
+        return HTTPException(
+            422, [{"loc": ["body", field], "msg": msg, "type": "value_error.map"}]
+        )
+    if isinstance(exc, InfeasibleTask):
+        return HTTPException(
+            422,
+            [
+                {
+                    "loc": ["body", "robots_required"],
+                    "msg": exc.reason,
+                    "type": "value_error.fleet",
+                }
+            ],
+        )
+    return HTTPException(
+        422, [{"loc": ["body"], "msg": str(exc), "type": "value_error"}]
+    )
+
+
+def create_app(
+    settings: Settings | None = None,
+    threaded: bool = True,
+    scenario: Scenario | None = None,
+) -> FastAPI:
+    """The service: migrations applied, runtime built (started with the app unless
+    ``threaded`` is False: then tests drive it with ``app.state.runtime.advance``)."""
+    settings = settings or Settings()
+    upgrade(settings.database_url)
+    engine = create_engine_for(settings.database_url)
+    sessions = session_factory(engine)
+    scenario = scenario or load_service_scenario(settings.scenario)
+    metrics = ServiceMetrics()
+    runtime = Runtime(
+        scenario,
+        engine,
+        DispatcherParams(
+            urgent_threshold=settings.urgent_threshold,
+            batch_period_s=settings.batch_period_s,
+            method=settings.method,
+            time_budget_s=settings.time_budget_s,
+        ),
+        settings.control_rate_hz,
+        settings.speed,
+        settings.retry_budget,
+        threaded=threaded,
+        event_retention=settings.event_retention,
+        metrics=metrics,
+    )
+    metrics.bind(
+        lambda: float(runtime.snapshot.pool),
+        lambda: _count_states(runtime),
+        lambda: runtime.tick_s[-1] if runtime.tick_s else 0.0,
+    )
+    app_keys = settings.keys()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        runtime.start()
+        try:
+            yield
+        finally:
+            runtime.stop()
+            engine.dispose()
+
+    app = FastAPI(
+        title="Warehouse dispatcher",
+        version="0.1.0",
+        description=(
+            "Pick-and-drop tasks for a robot fleet: allocation by Contract-Net and "
+            "Tabu search, team carries in rigid formation. Every /v1 route needs "
+            "`Authorization: Bearer <key>`."
+        ),
+        lifespan=lifespan,
+    )
+    app.state.runtime = runtime
+    app.state.settings = settings
+    app.state.engine = engine
+    app.state.metrics = metrics
+    app.state.keys = app_keys
+    app.state.rates = {}
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST"],
+            allow_headers=["Authorization", "Content-Type", "Idempotency-Key"],
+        )
+    app.add_middleware(_BodyLimit, limit=settings.max_body_bytes)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = [
+            {
+                "loc": list(e.get("loc", ())),
+                "msg": e.get("msg", ""),
+                "type": e.get("type", ""),
+            }
+            for e in exc.errors()
+        ]
+        return JSONResponse({"detail": errors}, status_code=422)
+
+    # -- tasks ---------------------------------------------------------------
+
+    def _validate(spec: TaskSpec, body: TaskIn) -> None:
+        try:
+            runtime.sim.validate(spec)
+        except (SimError, InfeasibleTask) as exc:
+            raise _geometry_error(exc) from None
+        if body.assign_to:
+            snap = runtime.snapshot
+            for rid in body.assign_to:
+                robot = snap.robot(rid)
+                if robot is None:
+                    raise HTTPException(
+                        422,
+                        [
+                            {
+                                "loc": ["body", "assign_to"],
+                                "msg": f"unknown robot {rid!r}",
+                                "type": "value_error.robot",
+                            }
+                        ],
+                    )
+                if not robot.online:
+                    raise HTTPException(
+                        422,
+                        [
+                            {
+                                "loc": ["body", "assign_to"],
+                                "msg": f"robot {rid!r} is offline",
+                                "type": "value_error.robot",
+                            }
+                        ],
+                    )
+
+    @app.post("/v1/tasks", status_code=201, response_model=TaskOut, tags=["tasks"])
+    def create_task(
+        body: TaskIn,
+        response: Response,
+        _: Writer,
+        idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+    ) -> TaskOut:
+        """Accept a task; it is stored before the answer. The same
+        ``Idempotency-Key`` with the same body returns the same task."""
+        digest = hashlib.sha256(
+            json.dumps(body.model_dump(mode="json"), sort_keys=True).encode()
+        ).hexdigest()
+        if idempotency_key is not None:
+            existing = _replay(idempotency_key, digest)
+            if existing is not None:
+                response.headers["Idempotent-Replayed"] = "true"
+                return existing
+        task_id = "t-" + uuid.uuid4().hex[:16]
+        spec = _spec(task_id, body)
+        _validate(spec, body)
+        at = now_utc()
+        row = TaskRow(
+            id=task_id,
+            status="queued",
+            phase=None,
+            pickup_x=body.pickup.x,
+            pickup_y=body.pickup.y,
+            dropoff_x=body.dropoff.x,
+            dropoff_y=body.dropoff.y,
+            dropoff_heading=body.dropoff_heading,
+            robots_required=body.robots_required,
+            priority=body.priority,
+            formation=body.formation.model_dump(exclude_none=True)
+            if body.formation
+            else None,
+            assign_to=body.assign_to,
+            labels=dict(body.labels),
+            robots=[],
+            reason="",
+            attempts=0,
+            created_at=at,
+        )
+        try:
+            with sessions.begin() as s:
+                s.add(row)
+                s.flush()
+                for k, v in body.labels.items():
+                    s.add(TaskLabelRow(task_seq=row.seq, key=k, value=v))
+                if idempotency_key is not None:
+                    s.add(
+                        IdempotencyRow(
+                            key=idempotency_key,
+                            request_hash=digest,
+                            task_id=task_id,
+                            created_at=at,
+                        )
+                    )
+                s.add(
+                    EventRow(
+                        at=at,
+                        sim_time=runtime.snapshot.time,
+                        kind="created",
+                        task_id=task_id,
+                        robot_id=None,
+                        data={"priority": body.priority},
+                    )
+                )
+        except IntegrityError:
+            # the same key raced us: answer with the task the other request made
+            if idempotency_key is not None:
+                existing = _replay(idempotency_key, digest)
+                if existing is not None:
+                    response.headers["Idempotent-Replayed"] = "true"
+                    return existing
+            raise
+        metrics.tasks_created.inc()
+        assign = tuple(body.assign_to) if body.assign_to else None
+        runtime.post(lambda sim: _admit(sim, spec, assign))
+        return _task_out(row)
+
+    def _admit(sim: Any, spec: TaskSpec, assign: tuple[str, ...] | None) -> None:
+        try:
+            sim.add_task(spec, assign)
+        except (InvalidInput, SimError, InfeasibleTask) as exc:
+            # the fleet changed between the check and now (a robot went offline)
+            rec_fail(spec.id, str(exc))
+
+    def rec_fail(task_id: str, reason: str) -> None:
+        with sessions.begin() as s:
+            row = s.scalar(select(TaskRow).where(TaskRow.id == task_id))
+            if row is not None and row.status not in FINAL:
+                row.status, row.reason, row.finished_at = "failed", reason, now_utc()
+                s.add(
+                    EventRow(
+                        at=now_utc(),
+                        sim_time=runtime.snapshot.time,
+                        kind="failed",
+                        task_id=task_id,
+                        robot_id=None,
+                        data={"detail": reason, "status": "failed"},
+                    )
+                )
+
+    def _replay(key: str, digest: str) -> TaskOut | None:
+        with sessions() as s:
+            idem = s.get(IdempotencyRow, key)
+            if idem is None:
+                return None
+            if idem.request_hash != digest:
+                raise HTTPException(
+                    409,
+                    "Idempotency-Key was used before with a different body",
+                )
+            row = s.scalar(select(TaskRow).where(TaskRow.id == idem.task_id))
+            return _task_out(row) if row is not None else None
+
+    def _row(s: Any, task_id: str) -> TaskRow:
+        row = s.scalar(select(TaskRow).where(TaskRow.id == task_id))
+        if row is None:
+            raise HTTPException(404, f"no task {task_id!r}")
+        return row  # type: ignore[no-any-return]
+
+    @app.get("/v1/tasks", response_model=TaskPage, tags=["tasks"])
+    def list_tasks(
+        _: Reader,
+        status: Annotated[str | None, Query(max_length=16)] = None,
+        robot: Annotated[str | None, Query(max_length=64)] = None,
+        label: Annotated[
+            str | None, Query(max_length=321, description="key:value")
+        ] = None,
+        cursor: Annotated[str | None, Query(max_length=20)] = None,
+        limit: Annotated[int, Query(ge=1)] = 50,
+    ) -> TaskPage:
+        """Tasks, oldest first, filtered by status, robot or label."""
+        if limit > settings.max_page_size:
+            raise HTTPException(
+                422,
+                [
+                    {
+                        "loc": ["query", "limit"],
+                        "msg": f"at most {settings.max_page_size}",
+                        "type": "value_error",
+                    }
+                ],
+            )
+        q = select(TaskRow).order_by(TaskRow.seq).limit(limit + 1)
+        if status is not None:
+            q = q.where(TaskRow.status == status)
+        if robot is not None:
+            q = q.where(cast(TaskRow.robots, String).like(f'%"{robot}"%'))
+        if label is not None:
+            key, sep, value = label.partition(":")
+            if not sep:
+                raise HTTPException(
+                    422,
+                    [
+                        {
+                            "loc": ["query", "label"],
+                            "msg": "must be key:value",
+                            "type": "value_error",
+                        }
+                    ],
+                )
+            q = q.join(TaskLabelRow, TaskLabelRow.task_seq == TaskRow.seq).where(
+                TaskLabelRow.key == key, TaskLabelRow.value == value
+            )
+        if cursor is not None:
+            if not cursor.isdigit():
+                raise HTTPException(
+                    422,
+                    [
+                        {
+                            "loc": ["query", "cursor"],
+                            "msg": "not a cursor this API gave",
+                            "type": "value_error",
+                        }
+                    ],
+                )
+            q = q.where(TaskRow.seq > int(cursor))
+        with sessions() as s:
+            rows = list(s.scalars(q).all())
+        more = len(rows) > limit
+        rows = rows[:limit]
+        return TaskPage(
+            items=[_task_out(r) for r in rows],
+            next_cursor=str(rows[-1].seq) if more and rows else None,
+        )
+
+    @app.get("/v1/tasks/{task_id}", response_model=TaskOut, tags=["tasks"])
+    def get_task(task_id: str, _: Reader) -> TaskOut:
+        """One task: status and phase, robots, timestamps, durations."""
+        with sessions() as s:
+            return _task_out(_row(s, task_id))
+
+    @app.get(
+        "/v1/tasks/{task_id}/events", response_model=list[EventOut], tags=["tasks"]
+    )
+    def task_events(task_id: str, _: Reader) -> list[EventOut]:
+        """Every recorded change of the task, oldest first."""
+        with sessions() as s:
+            _row(s, task_id)
+            rows = s.scalars(
+                select(EventRow)
+                .where(EventRow.task_id == task_id)
+                .order_by(EventRow.id)
+            ).all()
+            return [EventOut.model_validate(r, from_attributes=True) for r in rows]
+
+    @app.get(
+        "/v1/tasks/{task_id}/allocation", response_model=AllocationOut, tags=["tasks"]
+    )
+    def task_allocation(task_id: str, _: Reader) -> AllocationOut:
+        """The allocation decisions about the task: method, bids, costs, why."""
+        with sessions() as s:
+            _row(s, task_id)
+            rows = s.scalars(
+                select(DecisionRow)
+                .where(DecisionRow.task_id == task_id)
+                .order_by(DecisionRow.id)
+            ).all()
+            return AllocationOut(
+                task_id=task_id,
+                decisions=[
+                    DecisionOut.model_validate(r, from_attributes=True) for r in rows
+                ],
+            )
+
+    @app.post("/v1/tasks/{task_id}/cancel", response_model=TaskOut, tags=["tasks"])
+    def cancel_task(task_id: str, _: Writer) -> TaskOut:
+        """Cancel a task that has not ended; a carrying team sets the load down."""
+        with sessions() as s:
+            row = _row(s, task_id)
+            if row.status in FINAL:
+                raise HTTPException(409, f"task {task_id!r} is already {row.status}")
+
+        def cancel(sim: Any) -> None:
+            sim.cancel(task_id, "canceled by request")
+
+        try:
+            runtime.call(cancel)
+        except InvalidInput as exc:
+            raise HTTPException(409, str(exc)) from None
+        with sessions() as s:
+            return _task_out(_row(s, task_id))
+
+    @app.post("/v1/estimates", response_model=EstimateOut, tags=["tasks"])
+    def estimate(body: TaskIn, _: Reader) -> EstimateOut:
+        """What the task would cost and when it would finish, without booking it."""
+        spec = _spec("estimate", body)
+        _validate(spec, body)
+        try:
+            q = runtime.call(lambda sim: (sim.time, sim.quote(spec)))
+        except (InfeasibleTask, SimError) as exc:
+            raise _geometry_error(exc) from None
+        now, quote = q
+        return EstimateOut(
+            robots=quote["robots"],
+            start_in_s=max(0.0, quote["start_s"] - now),
+            duration_s=quote["finish_s"] - quote["start_s"],
+            finish_in_s=max(0.0, quote["finish_s"] - now),
+            travel_s=quote["travel_s"],
+        )
+
+    # -- robots, teams, fleet -------------------------------------------------
+
+    def _robot_out(rid: str) -> RobotOut:
+        robot = runtime.snapshot.robot(rid)
+        if robot is None:
+            raise HTTPException(404, f"no robot {rid!r}")
+        return RobotOut(
+            id=robot.id,
+            x=robot.x,
+            y=robot.y,
+            theta=robot.theta,
+            state=robot.state,
+            online=robot.online,
+            task=robot.task,
+            queue=list(robot.queue),
+            stage=robot.stage,
+        )
+
+    @app.get("/v1/robots", response_model=list[RobotOut], tags=["robots"])
+    def robots(_: Reader) -> list[RobotOut]:
+        """Every robot: pose, state, task, queue."""
+        return [_robot_out(r.id) for r in runtime.snapshot.robots]
+
+    @app.get("/v1/robots/{robot_id}", response_model=RobotOut, tags=["robots"])
+    def robot(robot_id: str, _: Reader) -> RobotOut:
+        """One robot."""
+        return _robot_out(robot_id)
+
+    def _maintenance(robot_id: str, online: bool) -> RobotOut:
+        _robot_out(robot_id)
+        runtime.call(lambda sim: sim.set_online(robot_id, online))
+        return _robot_out(robot_id)
+
+    @app.post("/v1/robots/{robot_id}/offline", response_model=RobotOut, tags=["robots"])
+    def offline(robot_id: str, _: Writer) -> RobotOut:
+        """Take a robot out of service; what it held is reallocated."""
+        return _maintenance(robot_id, False)
+
+    @app.post("/v1/robots/{robot_id}/online", response_model=RobotOut, tags=["robots"])
+    def online(robot_id: str, _: Writer) -> RobotOut:
+        """Return a robot to service."""
+        return _maintenance(robot_id, True)
+
+    @app.get("/v1/teams", response_model=list[TeamOut], tags=["robots"])
+    def teams(_: Reader) -> list[TeamOut]:
+        """Teams carrying or forming now."""
+        return [
+            TeamOut(
+                task=t.task,
+                robots=list(t.robots),
+                edges=list(t.edges),
+                stage=t.stage,
+                max_interdistance_error_m=max(t.errors) if t.errors else None,
+                heading_error_rad=t.heading_error,
+            )
+            for t in runtime.snapshot.teams
+        ]
+
+    @app.get("/v1/fleet", response_model=FleetOut, tags=["robots"])
+    def fleet(_: Reader) -> FleetOut:
+        """Robots by state, tasks by status, queue depth, the last allocation."""
+        snap = runtime.snapshot
+        with sessions() as s:
+            counts = dict(
+                s.execute(
+                    select(TaskRow.status, func.count()).group_by(TaskRow.status)
+                ).all()
+            )
+        return FleetOut(
+            sim_time_s=snap.time,
+            robots_by_state=_count_states(runtime),
+            tasks_by_status={k: int(v) for k, v in counts.items()},
+            queue_depth=snap.pool,
+            teams=len(snap.teams),
+            allocation=snap.allocation,
+        )
+
+    @app.get("/v1/events", tags=["events"])
+    async def events(
+        request: Request,
+        _: Reader,
+        last_event_id: Annotated[str | None, Header()] = None,
+        after: Annotated[int | None, Query(ge=0)] = None,
+        follow: bool = True,
+    ) -> StreamingResponse:
+        """Server-sent events of task, robot and team changes. Resume with
+        ``Last-Event-ID`` (or ``after``); ``follow=false`` sends what is stored and
+        ends."""
+        start = after if after is not None else 0
+        if last_event_id is not None and last_event_id.isdigit():
+            start = int(last_event_id)
+
+        async def stream() -> AsyncIterator[bytes]:
+            last = start
+            while True:
+                rows = await asyncio.to_thread(_events_after, last)
+                for r in rows:
+                    last = r.id
+                    payload = {
+                        "kind": r.kind,
+                        "task_id": r.task_id,
+                        "robot_id": r.robot_id,
+                        "sim_time": r.sim_time,
+                        "data": r.data,
+                    }
+                    yield (
+                        f"id: {r.id}\nevent: {r.kind}\ndata: {json.dumps(payload)}\n\n"
+                    ).encode()
+                if not follow and len(rows) < 500:
+                    return
+                if await request.is_disconnected():
+                    return
+                if len(rows) < 500:
+                    await asyncio.sleep(0.25)
+
+        return StreamingResponse(stream(), media_type="text/event-stream")
+
+    def _events_after(last: int) -> list[EventRow]:
+        with sessions() as s:
+            return list(
+                s.scalars(
+                    select(EventRow)
+                    .where(EventRow.id > last)
+                    .order_by(EventRow.id)
+                    .limit(500)
+                ).all()
+            )
+
+    @app.get("/healthz", tags=["ops"])
+    def healthz() -> dict[str, Any]:
+        """Liveness: the runtime's clock and tick count."""
+        snap = runtime.snapshot
+        return {"status": "ok", "sim_time_s": snap.time, "ticks": snap.tick}
+
+    @app.get("/metrics", tags=["ops"])
+    def prometheus() -> Response:
+        """Prometheus text format."""
+        metrics.refresh()
+        return Response(
+            generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST
+        )
+
+    return app
+
+
+def _caller(
+    request: Request, authorization: Annotated[str | None, Header()] = None
+) -> Role:
+    """The role of the bearer key; 401 without a valid one. Every key is compared
+    (in constant time), so timing does not tell which key nearly matched."""
+    if authorization is None or not authorization.startswith("Bearer "):
+        raise HTTPException(
+            401,
+            "missing bearer key: send Authorization: Bearer <key>",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    digest = hash_key(authorization[len("Bearer ") :].strip())
+    role: Role | None = None
+    for known, r in request.app.state.keys:
+        if hmac.compare_digest(known, digest) and role is None:
+            role = r
+    if role is None:
+        raise HTTPException(401, "unknown key", headers={"WWW-Authenticate": "Bearer"})
+    limit = request.app.state.settings.rate_limit_per_s
+    if limit > 0:
+        _rate_limit(request.app.state.rates, digest, limit)
+    return role
+
+
+def _writer(role: Annotated[Role, Depends(_caller)]) -> Role:
+    """An operator key: read-only keys get 403 on writes."""
+    if role != "operator":
+        raise HTTPException(403, "this key is read-only")
+    return role
+
+
+Reader = Annotated[Role, Depends(_caller)]
+Writer = Annotated[Role, Depends(_writer)]
+
+
+def _count_states(runtime: Runtime) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for r in runtime.snapshot.robots:
+        counts[r.state] = counts.get(r.state, 0) + 1
+    return counts
+
+
+def _rate_limit(
+    rates: dict[str, tuple[float, float]], digest: str, per_s: float
+) -> None:
+    """A token bucket per key: ``per_s`` requests a second, bursts of that many."""
+    import time as _t
+
+    now = _t.monotonic()
+    tokens, last = rates.get(digest, (per_s, now))
+    tokens = min(per_s, tokens + (now - last) * per_s)
+    if tokens < 1.0:
+        rates[digest] = (tokens, now)
+        raise HTTPException(
+            429, "too many requests for this key", headers={"Retry-After": "1"}
+        )
+    rates[digest] = (tokens - 1.0, now)

@@ -1,0 +1,77 @@
+"""Prometheus metrics of the service: queue depth, allocation latency, task
+durations, robot utilisation (scraped at ``/metrics``)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+__all__ = ["ServiceMetrics"]
+
+
+class ServiceMetrics:
+    """One registry per app, so two apps in one process (tests) do not clash."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        self.allocation_latency = Histogram(
+            "dispatcher_allocation_seconds",
+            "Compute time of each allocation decision.",
+            ["level"],
+            buckets=(0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5),
+            registry=self.registry,
+        )
+        self.task_duration = Histogram(
+            "dispatcher_task_duration_seconds",
+            "Simulated seconds from a task's start to its end.",
+            ["status"],
+            buckets=(10, 30, 60, 120, 300, 600, 1200, 3600),
+            registry=self.registry,
+        )
+        self.tasks_created = Counter(
+            "dispatcher_tasks_created_total",
+            "Tasks accepted by POST /v1/tasks.",
+            registry=self.registry,
+        )
+        self.queue_depth = Gauge(
+            "dispatcher_queue_depth",
+            "Tasks waiting for the next batch.",
+            registry=self.registry,
+        )
+        self.robots = Gauge(
+            "dispatcher_robots", "Robots by state.", ["state"], registry=self.registry
+        )
+        self.utilisation = Gauge(
+            "dispatcher_robot_utilisation",
+            "Share of online robots that hold a task.",
+            registry=self.registry,
+        )
+        self.tick = Gauge(
+            "dispatcher_tick_seconds",
+            "Wall time of the last control tick.",
+            registry=self.registry,
+        )
+
+    def bind(
+        self,
+        queue_depth: Callable[[], float],
+        robots: Callable[[], dict[str, int]],
+        tick: Callable[[], float],
+    ) -> None:
+        """Gauges read at scrape time from the runtime's latest snapshot."""
+        self.queue_depth.set_function(queue_depth)
+        self.tick.set_function(tick)
+        self._robots = robots
+
+        def util() -> float:
+            counts = robots()
+            online = sum(v for k, v in counts.items() if k != "offline")
+            return counts.get("busy", 0) / online if online else 0.0
+
+        self.utilisation.set_function(util)
+
+    def refresh(self) -> None:
+        """Set the per-state robot gauges (before a scrape)."""
+        for state, n in self._robots().items():
+            self.robots.labels(state=state).set(n)

@@ -1,0 +1,570 @@
+"""The runtime: one thread owns the world, the dispatcher and the executor.
+
+Handlers never touch them: they post commands (callables run in the runtime thread
+between ticks) and read the latest :class:`Snapshot`. Each tick's changes (task
+statuses and phases, robot states, allocation decisions) are written to the database
+in one transaction. In deterministic mode there is no thread: ``advance`` runs ticks
+in the caller's thread, and commands run at once, for tests.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+from sqlalchemy import delete, func, select, update
+from sqlalchemy.engine import Engine
+
+from allocation import Decision, DispatcherParams, InvalidInput
+from app.db import (
+    DecisionRow,
+    EventRow,
+    RobotRow,
+    TaskRow,
+    now_utc,
+    session_factory,
+)
+from app.metrics import ServiceMetrics
+from app.simulation import FINAL, Simulation, TaskRecord
+from sim import Scenario, TaskSpec
+
+__all__ = ["Runtime", "Snapshot", "spec_of_row"]
+
+log = logging.getLogger("dispatcher.runtime")
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class RobotView:
+    """A robot as a snapshot shows it."""
+
+    id: str
+    x: float
+    y: float
+    theta: float
+    state: str
+    online: bool
+    task: str | None
+    queue: tuple[str, ...]
+    stage: str
+
+
+@dataclass(frozen=True)
+class TeamView:
+    """A running team: its task, members in slot order, shape edges, stage."""
+
+    task: str
+    robots: tuple[str, ...]
+    edges: tuple[tuple[int, int], ...]
+    stage: str
+    errors: tuple[float, ...] = ()
+    heading_error: float | None = None
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """What the runtime looked like after a tick (immutable; replaced each tick)."""
+
+    time: float
+    tick: int
+    robots: tuple[RobotView, ...]
+    teams: tuple[TeamView, ...]
+    tasks_by_status: dict[str, int]
+    pool: int
+    paths: dict[str, tuple[tuple[float, float], ...]] = field(default_factory=dict)
+    open_tasks: tuple[
+        tuple[str, str, tuple[float, float], tuple[float, float]], ...
+    ] = ()
+    sensed_obstacles: frozenset[int] = frozenset()
+    allocation: dict[str, Any] = field(default_factory=dict)
+
+    def robot(self, robot_id: str) -> RobotView | None:
+        """One robot, or None."""
+        return next((r for r in self.robots if r.id == robot_id), None)
+
+
+def spec_of_row(row: TaskRow) -> TaskSpec:
+    """The scenario-format task of a stored row (where its load now lies)."""
+    pickup = (
+        (row.load_x, row.load_y)
+        if row.load_x is not None and row.load_y is not None
+        else (row.pickup_x, row.pickup_y)
+    )
+    return TaskSpec.model_validate(
+        {
+            "id": row.id,
+            "pickup": list(pickup),
+            "dropoff": [row.dropoff_x, row.dropoff_y],
+            "dropoff_heading": row.dropoff_heading,
+            "robots_required": row.robots_required,
+            "priority": row.priority,
+            "formation": row.formation,
+        }
+    )
+
+
+class Runtime:
+    """Owns a :class:`Simulation` and keeps the database in step with it."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        engine: Engine,
+        params: DispatcherParams | None = None,
+        control_rate_hz: float = 20.0,
+        speed: float = 1.0,
+        retry_budget: int = 2,
+        threaded: bool = True,
+        event_retention: int = 100_000,
+        on_tick: Callable[[Snapshot], None] | None = None,
+        metrics: ServiceMetrics | None = None,
+    ) -> None:
+        self.engine = engine
+        self.metrics = metrics
+        self.sessions = session_factory(engine)
+        self.speed = float(speed)
+        self.dt = 1.0 / control_rate_hz
+        self.threaded = threaded
+        self.event_retention = event_retention
+        self.on_tick = on_tick
+        poses, offline = self._stored_robots()
+        # the service takes its tasks from the API, not from the scenario file
+        scenario = scenario.model_copy(update={"tasks": [], "events": []})
+        self.sim = Simulation(
+            scenario,
+            dt=self.dt,
+            dispatcher=params,
+            retry_budget=retry_budget,
+            poses=poses,
+        )
+        self.sim.listener = self._changed
+        self._pending: list[tuple[str, dict[str, Any]]] = []
+        self._decisions_seen = 0
+        self._robot_states: dict[str, tuple[str, str | None]] = {}
+        self._commands: queue.Queue[tuple[Callable[[Simulation], Any], Future[Any]]] = (
+            queue.Queue()
+        )
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._last_pose_save = -math.inf
+        self._last_prune = 0.0
+        self.tick_s: list[float] = []
+        self.alloc_latency: list[float] = []
+        self.ticks = 0
+        self.paused = False
+        for rid in offline:
+            self.sim.set_online(rid, False)
+        self._recover()
+        self.snapshot = self._snapshot()
+        self._flush()
+
+    # -- start-up ----------------------------------------------------------------
+
+    def _stored_robots(self) -> tuple[dict[str, tuple[float, float, float]], list[str]]:
+        with self.sessions() as s:
+            rows = s.scalars(select(RobotRow)).all()
+        poses = {r.id: (r.x, r.y, r.theta) for r in rows}
+        offline = [r.id for r in rows if not r.online]
+        return poses, offline
+
+    def _recover(self) -> None:
+        """Every accepted task that had not ended is requeued, in arrival order."""
+        with self.sessions() as s:
+            rows = s.scalars(
+                select(TaskRow)
+                .where(TaskRow.status.not_in(FINAL))
+                .order_by(TaskRow.seq)
+            ).all()
+        for row in rows:
+            spec = spec_of_row(row)
+            try:
+                self.sim.add_task(spec, row.assign_to or None)
+            except Exception as exc:  # the fleet changed under it: fail, say why
+                self._pending.append(
+                    ("task", {"id": row.id, "status": "failed", "reason": str(exc)})
+                )
+                continue
+            self._event("requeued", row.id, None, {"reason": "service restarted"})
+
+    # -- the thread --------------------------------------------------------------
+
+    def start(self) -> None:
+        """Run ticks in a background thread at the control rate times the speed."""
+        if not self.threaded or self._thread is not None:
+            return
+        self._thread = threading.Thread(target=self._loop, name="runtime", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the thread after its current tick and store the robots' poses."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+        with self._lock:
+            self._save_robots(force=True)
+            self._flush()
+
+    def _loop(self) -> None:
+        next_at = time.perf_counter()
+        while not self._stop.is_set():
+            self._run_commands()
+            if self.paused or self.speed <= 0:
+                self._stop.wait(0.05)
+                next_at = time.perf_counter()
+                continue
+            try:
+                self._tick()
+            except Exception:  # keep the service up; the tick is logged and skipped
+                log.exception("runtime tick failed")
+            next_at += self.dt / self.speed
+            delay = next_at - time.perf_counter()
+            if delay > 0:
+                self._stop.wait(delay)
+            elif delay < -1.0:
+                next_at = time.perf_counter()  # fell behind: do not try to catch up
+
+    def _run_commands(self) -> None:
+        while True:
+            try:
+                fn, fut = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            if fut.set_running_or_notify_cancel():
+                try:
+                    with self._lock:
+                        result = fn(self.sim)
+                        self._flush()
+                    fut.set_result(result)
+                except BaseException as exc:
+                    fut.set_exception(exc)
+
+    def post(self, fn: Callable[[Simulation], Any]) -> None:
+        """Run ``fn(sim)`` in the runtime before its next tick, without waiting (at
+        once in deterministic mode). Failures are logged."""
+        if not self.threaded or self._thread is None:
+            try:
+                self.call(fn)
+            except Exception:
+                log.exception("runtime command failed")
+            return
+        fut: Future[Any] = Future()
+        fut.add_done_callback(_log_failure)
+        self._commands.put((fn, fut))
+
+    def call(self, fn: Callable[[Simulation], T], timeout: float = 10.0) -> T:
+        """Run ``fn(sim)`` in the runtime (at once in deterministic mode) and return
+        its result; its exceptions are raised here."""
+        if not self.threaded or self._thread is None:
+            with self._lock:
+                result = fn(self.sim)
+                self._flush()
+                self.snapshot = self._snapshot()
+            return result
+        fut: Future[T] = Future()
+        self._commands.put((fn, fut))
+        return fut.result(timeout)
+
+    def advance(self, seconds: float) -> None:
+        """Deterministic mode: run ``seconds`` of simulated time now."""
+        steps = max(1, round(seconds / self.dt))
+        for _ in range(steps):
+            self._tick()
+
+    def _tick(self) -> None:
+        t0 = time.perf_counter()
+        with self._lock:
+            self.sim.tick()
+            self.ticks += 1
+            self._robot_changes()
+            self._save_robots()
+            self._flush()
+            self.snapshot = self._snapshot()
+            if self.sim.time - self._last_prune > 60.0:
+                self._last_prune = self.sim.time
+                self._prune()
+        self.tick_s.append(time.perf_counter() - t0)
+        if len(self.tick_s) > 10_000:
+            del self.tick_s[:5_000]
+        if self.on_tick is not None:
+            try:
+                self.on_tick(self.snapshot)
+            except Exception:
+                log.exception("on_tick hook failed")
+
+    # -- what changed ------------------------------------------------------------
+
+    def _changed(self, rec: TaskRecord, kind: str, detail: str) -> None:
+        data: dict[str, Any] = {
+            "id": rec.id,
+            "status": rec.status,
+            "phase": rec.phase,
+            "robots": list(rec.robots),
+            "reason": rec.reason,
+            "attempts": rec.attempts,
+            "estimated_s": rec.estimated_s,
+            "kind": kind,
+        }
+        if rec.status in FINAL and rec.actual_s is not None:
+            data["actual_s"] = rec.actual_s
+            if self.metrics is not None:
+                self.metrics.task_duration.labels(status=rec.status).observe(
+                    rec.actual_s
+                )
+        if kind == "queued":
+            with contextlib.suppress(InvalidInput):  # not handed over yet
+                data["load"] = self.sim.dispatcher.task(rec.id).pickup
+        self._pending.append(("task", data))
+        self._event(kind, rec.id, None, {"detail": detail, "status": rec.status})
+        if rec.status in FINAL:
+            self._pending.append(("forget", {"id": rec.id}))
+
+    def _event(
+        self, kind: str, task: str | None, robot: str | None, data: dict[str, Any]
+    ) -> None:
+        self._pending.append(
+            (
+                "event",
+                {
+                    "kind": kind,
+                    "task_id": task,
+                    "robot_id": robot,
+                    "data": data,
+                    "sim_time": self.sim.time,
+                },
+            )
+        )
+
+    def _robot_changes(self) -> None:
+        ex = self.sim.executor
+        for rid in self.sim.world.ids:
+            now = (ex.robot_state(rid).value, ex.task_of(rid))
+            if self._robot_states.get(rid) != now:
+                self._robot_states[rid] = now
+                self._event("robot", None, rid, {"state": now[0], "task": now[1]})
+
+    def _save_robots(self, force: bool = False) -> None:
+        """Poses go to the database once a simulated second (and on stop)."""
+        if not force and self.sim.time - self._last_pose_save < 1.0:
+            return
+        self._last_pose_save = self.sim.time
+        poses = self.sim.world.poses
+        ex = self.sim.executor
+        rows = []
+        for k, rid in enumerate(self.sim.world.ids):
+            rows.append(
+                {
+                    "id": rid,
+                    "x": float(poses[k, 0]),
+                    "y": float(poses[k, 1]),
+                    "theta": float(poses[k, 2]),
+                    "state": ex.robot_state(rid).value,
+                    "online": ex.robot_state(rid).value != "offline",
+                    "task_id": ex.task_of(rid),
+                }
+            )
+        self._pending.append(("robots", {"rows": rows}))
+
+    def _flush(self) -> None:
+        """Write what changed since the last flush, in one transaction."""
+        decisions = self.sim.decisions[self._decisions_seen :]
+        self._decisions_seen = len(self.sim.decisions)
+        if len(self.sim.decisions) > 1000:
+            del self.sim.decisions[:500]
+            self._decisions_seen = len(self.sim.decisions)
+        if not self._pending and not decisions:
+            return
+        pending, self._pending = self._pending, []
+        at = now_utc()
+        forget: list[str] = []
+        with self.sessions.begin() as s:
+            for d in decisions:
+                self.alloc_latency.append(d.compute_s)
+                if self.metrics is not None:
+                    self.metrics.allocation_latency.labels(level=str(d.level)).observe(
+                        d.compute_s
+                    )
+                for row in _decision_rows(d, at):
+                    s.add(row)
+            for kind, data in pending:
+                if kind == "event":
+                    s.add(EventRow(at=at, **data))
+                elif kind == "task":
+                    s.execute(
+                        update(TaskRow)
+                        .where(TaskRow.id == data["id"])
+                        .values(**_task_values(data, at))
+                    )
+                elif kind == "robots":
+                    self._upsert_robots(s, data["rows"], at)
+                elif kind == "forget":
+                    forget.append(data["id"])
+        if len(self.alloc_latency) > 10_000:
+            del self.alloc_latency[:5_000]
+        for tid in forget:
+            self.sim.forget(tid)
+
+    def _upsert_robots(self, s: Any, rows: list[dict[str, Any]], at: Any) -> None:
+        known = set(s.scalars(select(RobotRow.id)).all())
+        for r in rows:
+            if r["id"] in known:
+                s.execute(
+                    update(RobotRow)
+                    .where(RobotRow.id == r["id"])
+                    .values(**r, updated_at=at)
+                )
+            else:
+                s.add(RobotRow(**r, updated_at=at))
+
+    def _prune(self) -> None:
+        """Keep the newest ``event_retention`` events."""
+        with self.sessions.begin() as s:
+            top = s.scalar(select(func.max(EventRow.id)))
+            if top is not None and top > self.event_retention:
+                s.execute(
+                    delete(EventRow).where(EventRow.id <= top - self.event_retention)
+                )
+
+    # -- snapshots ---------------------------------------------------------------
+
+    def _snapshot(self) -> Snapshot:
+        sim = self.sim
+        ex = sim.executor
+        poses = sim.world.poses
+        robots = []
+        paths: dict[str, tuple[tuple[float, float], ...]] = {}
+        for k, rid in enumerate(sim.world.ids):
+            state = ex.robot_state(rid).value
+            robots.append(
+                RobotView(
+                    rid,
+                    float(poses[k, 0]),
+                    float(poses[k, 1]),
+                    float(poses[k, 2]),
+                    state,
+                    state != "offline",
+                    ex.task_of(rid),
+                    sim.dispatcher.queue(rid),
+                    ex.stage_of(rid),
+                )
+            )
+            path = ex.path_of(rid)
+            if path is not None:
+                paths[rid] = tuple((float(p[0]), float(p[1])) for p in path)
+        teams = []
+        for tid, members, formation, stage in ex.teams():
+            t = ex.tasks.get(tid)
+            rep = t.last_report if t is not None else None
+            teams.append(
+                TeamView(
+                    tid,
+                    members,
+                    tuple(formation.edges) if formation is not None else (),
+                    stage,
+                    tuple(float(e) for e in rep.errors) if rep is not None else (),
+                    float(rep.heading_error) if rep is not None else None,
+                )
+            )
+        counts: dict[str, int] = {}
+        open_tasks = []
+        for rec in sim.records.values():
+            counts[rec.status] = counts.get(rec.status, 0) + 1
+            if rec.status not in FINAL:
+                task = sim._tasks.get(rec.id)
+                if task is not None:
+                    open_tasks.append((rec.id, rec.status, task.pickup, task.dropoff))
+        last = sim.decisions[-1] if sim.decisions else None
+        allocation = (
+            {
+                "method": last.method,
+                "level": last.level,
+                "compute_s": last.compute_s,
+                "objective_s": last.objectives.of(sim.dispatcher.params.objective),
+                "reason": last.reason,
+            }
+            if last is not None
+            else {}
+        )
+        return Snapshot(
+            sim.time,
+            self.ticks,
+            tuple(robots),
+            tuple(teams),
+            counts,
+            len(sim.dispatcher.pool),
+            paths,
+            tuple(open_tasks),
+            frozenset(ex.sensed_obstacles),
+            allocation,
+        )
+
+
+def _log_failure(fut: Future[Any]) -> None:
+    exc = fut.exception()
+    if exc is not None:
+        log.error("runtime command failed: %s", exc)
+
+
+def _task_values(data: dict[str, Any], at: Any) -> dict[str, Any]:
+    values: dict[str, Any] = {"status": data["status"]}
+    for key in ("phase", "robots", "reason", "attempts", "estimated_s", "actual_s"):
+        if key in data:
+            values[key] = data[key]
+    kind = data.get("kind")
+    if data["status"] == "assigned":
+        values["assigned_at"] = at
+    if data["status"] == "in_progress" and kind == "in_progress":
+        values["started_at"] = at
+    if data["status"] in FINAL:
+        values["finished_at"] = at
+        values["phase"] = None
+    if "load" in data:
+        values["load_x"], values["load_y"] = data["load"]
+    return values
+
+
+def _decision_rows(d: Decision, at: Any) -> list[DecisionRow]:
+    awards = {a.task_id: a for a in d.awards}
+    out = []
+    for tid, robots in d.assignments.items():
+        a = awards.get(tid)
+        data: dict[str, Any] = {
+            "time_s": d.time,
+            "compute_s": d.compute_s,
+            "objectives": d.objectives.as_dict(),
+            "cnp_objectives": d.cnp_objectives.as_dict(),
+            "batch_size": len(d.assignments),
+        }
+        if a is not None:
+            data["bid"] = {
+                "robots": list(a.robots),
+                "cost_s": a.cost,
+                "start_s": a.start_s,
+                "finish_s": a.finish_s,
+                "runner_up": (
+                    {"robot": a.runner_up[0], "cost_s": a.runner_up[1]}
+                    if a.runner_up is not None
+                    else None
+                ),
+            }
+        out.append(
+            DecisionRow(
+                task_id=tid,
+                at=at,
+                level=d.level,
+                method=d.method,
+                robots=list(robots),
+                reason=d.reason,
+                data=data,
+            )
+        )
+    return out

@@ -1,0 +1,105 @@
+"""Service settings: environment variables with the prefix ``DISPATCHER_`` (or
+arguments to :class:`Settings`); nothing is read or connected at import."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["ApiKey", "Role", "Settings", "hash_key"]
+
+Role = Literal["operator", "read-only"]
+
+
+def hash_key(key: str) -> str:
+    """What is kept of an API key: its SHA-256, hex."""
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+class ApiKey(BaseModel):
+    """One key (or only its hash) and its role."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    key: str | None = None
+    sha256: str | None = None
+    role: Role = "operator"
+
+    @model_validator(mode="after")
+    def _one(self) -> ApiKey:
+        if (self.key is None) == (self.sha256 is None):
+            raise ValueError("give either key or sha256")
+        if self.key is not None and len(self.key) < 16:
+            raise ValueError("key: must be at least 16 characters")
+        return self
+
+    @property
+    def digest(self) -> str:
+        """The key's hash, however it was given."""
+        return self.sha256 if self.sha256 is not None else hash_key(self.key or "")
+
+
+class Settings(BaseSettings):
+    """Everything ``dispatcher serve`` can be told. ``api_key`` sets one operator
+    key; ``api_keys`` is a JSON list of ``{"key" | "sha256", "role"}``."""
+
+    model_config = SettingsConfigDict(env_prefix="DISPATCHER_", extra="forbid")
+
+    database_url: str = "sqlite:///dispatcher.db"
+    api_key: str | None = Field(default=None, repr=False)
+    api_keys: list[ApiKey] = Field(default_factory=list, repr=False)
+    scenario: str = "warehouse-demo"
+    speed: float = 1.0
+    control_rate_hz: float = 20.0
+    urgent_threshold: int = 80
+    batch_period_s: float = 5.0
+    method: Literal["cnp", "tabu", "auto"] = "auto"
+    time_budget_s: float = 0.2
+    retry_budget: int = 2
+    host: str = "127.0.0.1"
+    port: int = 8000
+    dashboard_port: int = 8080
+    dashboard: bool = True
+    max_body_bytes: int = 64 * 1024
+    max_page_size: int = 500
+    event_retention: int = 100_000
+    cors_origins: list[str] = Field(default_factory=list)
+    rate_limit_per_s: float = 0.0
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _parse_keys(cls, value: object) -> object:
+        if isinstance(value, str):
+            return json.loads(value) if value.strip() else []
+        return value
+
+    @field_validator(
+        "speed", "control_rate_hz", "batch_period_s", "time_budget_s", mode="after"
+    )
+    @classmethod
+    def _positive(cls, value: float) -> float:
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError("must be a finite number >= 0")
+        return value
+
+    @model_validator(mode="after")
+    def _check(self) -> Settings:
+        if self.control_rate_hz <= 0:
+            raise ValueError("control_rate_hz: must be > 0")
+        if not 0 <= self.urgent_threshold <= 101:
+            raise ValueError("urgent_threshold: must be between 0 and 101")
+        if self.api_key is not None and len(self.api_key) < 16:
+            raise ValueError("api_key: must be at least 16 characters")
+        return self
+
+    def keys(self) -> list[tuple[str, Role]]:
+        """``(sha256, role)`` of every configured key."""
+        out: list[tuple[str, Role]] = [(k.digest, k.role) for k in self.api_keys]
+        if self.api_key is not None:
+            out.append((hash_key(self.api_key), "operator"))
+        return out

@@ -183,6 +183,7 @@ class DispatcherParams:
     objective: Objective = Objective.COMPLETION
     time_budget_s: float = 0.2
     seed: int = 0
+    max_batch: int = 200
 
     def __post_init__(self) -> None:
         if not 0 <= self.urgent_threshold <= 101:
@@ -193,6 +194,8 @@ class DispatcherParams:
             raise InvalidInput("method: must be cnp, tabu or auto")
         if not (self.time_budget_s >= 0 and math.isfinite(self.time_budget_s)):
             raise InvalidInput("time_budget_s: must be finite and >= 0")
+        if self.max_batch < 1:
+            raise InvalidInput("max_batch: must be at least 1")
         object.__setattr__(self, "objective", Objective(self.objective))
 
 
@@ -422,6 +425,11 @@ class Dispatcher:
         todo = [t for t in self._pool if self._tasks[t].robots_required <= len(ids)]
         if not todo or not ids:
             return None
+        if len(todo) > self.params.max_batch:
+            # the most urgent, then the oldest; the rest wait for the next batch
+            order = {t: k for k, t in enumerate(self._pool)}
+            todo = sorted(todo, key=lambda t: (-self._tasks[t].priority, order[t]))
+            todo = todo[: self.params.max_batch]
         ends = self._queue_ends(ids, now)
         robots = [Robot(rid, ends[rid][0], ends[rid][1]) for rid in ids]
         problem = Problem.build(robots, [self._tasks[t] for t in todo], self.oracle)

@@ -23,7 +23,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse, StreamingResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from sqlalchemy import String, cast, func, select
+from sqlalchemy import String, cast, func, insert, select
 from sqlalchemy.exc import IntegrityError
 
 import scenarios
@@ -37,6 +37,8 @@ from app.db import (
     create_engine_for,
     now_utc,
     session_factory,
+    table,
+    write_lock,
 )
 from app.metrics import ServiceMetrics
 from app.migrate import upgrade
@@ -69,6 +71,13 @@ def load_service_scenario(name_or_path: str) -> Scenario:
     if not p.exists() and name_or_path in scenarios.names():
         p = scenarios.path(name_or_path)
     return load_scenario(p)
+
+
+# Core statements, compiled once: the ORM's per-call work is most of a POST's cost
+_INSERT_TASK = insert(table(TaskRow)).returning(table(TaskRow).c.seq)
+_INSERT_LABEL = insert(table(TaskLabelRow))
+_INSERT_IDEMPOTENCY = insert(table(IdempotencyRow))
+_INSERT_EVENT = insert(table(EventRow))
 
 
 def _error(status: int, loc: list[str], msg: str, kind: str) -> JSONResponse:
@@ -196,6 +205,7 @@ def create_app(
     upgrade(settings.database_url)
     engine = create_engine_for(settings.database_url)
     sessions = session_factory(engine)
+    lock = write_lock(engine)
     scenario = scenario or load_service_scenario(settings.scenario)
     metrics = ServiceMetrics()
     runtime = Runtime(
@@ -213,6 +223,7 @@ def create_app(
         threaded=threaded,
         event_retention=settings.event_retention,
         metrics=metrics,
+        lock=lock,
     )
     metrics.bind(
         lambda: float(runtime.snapshot.pool),
@@ -302,14 +313,17 @@ def create_app(
                     )
 
     @app.post("/v1/tasks", status_code=201, response_model=TaskOut, tags=["tasks"])
-    def create_task(
+    async def create_task(
         body: TaskIn,
         response: Response,
         _: Writer,
         idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
-    ) -> TaskOut:
+    ) -> Any:
         """Accept a task; it is stored before the answer. The same
-        ``Idempotency-Key`` with the same body returns the same task."""
+        ``Idempotency-Key`` with the same body returns the same task.
+
+        Runs on the event loop: its database work is one short local transaction,
+        cheaper than the hand-off to a worker thread it would otherwise take."""
         digest = hashlib.sha256(
             json.dumps(body.model_dump(mode="json"), sort_keys=True).encode()
         ).hexdigest()
@@ -322,51 +336,58 @@ def create_app(
         spec = _spec(task_id, body)
         _validate(spec, body)
         at = now_utc()
-        row = TaskRow(
-            id=task_id,
-            status="queued",
-            phase=None,
-            pickup_x=body.pickup.x,
-            pickup_y=body.pickup.y,
-            dropoff_x=body.dropoff.x,
-            dropoff_y=body.dropoff.y,
-            dropoff_heading=body.dropoff_heading,
-            robots_required=body.robots_required,
-            priority=body.priority,
-            formation=body.formation.model_dump(exclude_none=True)
+        values = {
+            "id": task_id,
+            "status": "queued",
+            "phase": None,
+            "pickup_x": body.pickup.x,
+            "pickup_y": body.pickup.y,
+            "dropoff_x": body.dropoff.x,
+            "dropoff_y": body.dropoff.y,
+            "dropoff_heading": body.dropoff_heading,
+            "robots_required": body.robots_required,
+            "priority": body.priority,
+            "formation": body.formation.model_dump(exclude_none=True)
             if body.formation
             else None,
-            assign_to=body.assign_to,
-            labels=dict(body.labels),
-            robots=[],
-            reason="",
-            attempts=0,
-            created_at=at,
-        )
+            "assign_to": body.assign_to,
+            "labels": dict(body.labels),
+            "robots": [],
+            "reason": "",
+            "attempts": 0,
+            "created_at": at,
+        }
         try:
-            with sessions.begin() as s:
-                s.add(row)
-                s.flush()
-                for k, v in body.labels.items():
-                    s.add(TaskLabelRow(task_seq=row.seq, key=k, value=v))
+            with lock, engine.begin() as conn:
+                seq = conn.execute(_INSERT_TASK, values).scalar_one()
+                if body.labels:
+                    conn.execute(
+                        _INSERT_LABEL,
+                        [
+                            {"task_seq": seq, "key": k, "value": v}
+                            for k, v in body.labels.items()
+                        ],
+                    )
                 if idempotency_key is not None:
-                    s.add(
-                        IdempotencyRow(
-                            key=idempotency_key,
-                            request_hash=digest,
-                            task_id=task_id,
-                            created_at=at,
-                        )
+                    conn.execute(
+                        _INSERT_IDEMPOTENCY,
+                        {
+                            "key": idempotency_key,
+                            "request_hash": digest,
+                            "task_id": task_id,
+                            "created_at": at,
+                        },
                     )
-                s.add(
-                    EventRow(
-                        at=at,
-                        sim_time=runtime.snapshot.time,
-                        kind="created",
-                        task_id=task_id,
-                        robot_id=None,
-                        data={"priority": body.priority},
-                    )
+                conn.execute(
+                    _INSERT_EVENT,
+                    {
+                        "at": at,
+                        "sim_time": runtime.snapshot.time,
+                        "kind": "created",
+                        "task_id": task_id,
+                        "robot_id": None,
+                        "data": {"priority": body.priority},
+                    },
                 )
         except IntegrityError:
             # the same key raced us: answer with the task the other request made
@@ -376,10 +397,16 @@ def create_app(
                     response.headers["Idempotent-Replayed"] = "true"
                     return existing
             raise
+        row = TaskRow(**values)
         metrics.tasks_created.inc()
         assign = tuple(body.assign_to) if body.assign_to else None
         runtime.post(lambda sim: _admit(sim, spec, assign))
-        return _task_out(row)
+        # serialised by pydantic's own encoder: skips FastAPI's second validation
+        return Response(
+            _task_out(row).model_dump_json(),
+            status_code=201,
+            media_type="application/json",
+        )
 
     def _admit(sim: Any, spec: TaskSpec, assign: tuple[str, ...] | None) -> None:
         try:
@@ -389,7 +416,7 @@ def create_app(
             rec_fail(spec.id, str(exc))
 
     def rec_fail(task_id: str, reason: str) -> None:
-        with sessions.begin() as s:
+        with lock, sessions.begin() as s:
             row = s.scalar(select(TaskRow).where(TaskRow.id == task_id))
             if row is not None and row.status not in FINAL:
                 row.status, row.reason, row.finished_at = "failed", reason, now_utc()
@@ -709,7 +736,7 @@ def create_app(
     return app
 
 
-def _caller(
+async def _caller(
     request: Request, authorization: Annotated[str | None, Header()] = None
 ) -> Role:
     """The role of the bearer key; 401 without a valid one. Every key is compared
@@ -733,7 +760,7 @@ def _caller(
     return role
 
 
-def _writer(role: Annotated[Role, Depends(_caller)]) -> Role:
+async def _writer(role: Annotated[Role, Depends(_caller)]) -> Role:
     """An operator key: read-only keys get 403 on writes."""
     if role != "operator":
         raise HTTPException(403, "this key is read-only")

@@ -7,8 +7,10 @@ owned by Alembic (``migrations/``); ``create_engine_for`` only connects.
 
 from __future__ import annotations
 
+import threading
+from contextlib import AbstractContextManager, nullcontext
 from datetime import UTC, datetime
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 from sqlalchemy import (
     JSON,
@@ -20,6 +22,7 @@ from sqlalchemy import (
     Index,
     Integer,
     String,
+    Table,
     Text,
     TypeDecorator,
     create_engine,
@@ -38,6 +41,8 @@ __all__ = [
     "create_engine_for",
     "now_utc",
     "session_factory",
+    "table",
+    "write_lock",
 ]
 
 
@@ -190,6 +195,17 @@ def create_engine_for(url: str) -> Engine:
     if url.startswith("postgresql://"):
         url = "postgresql+psycopg://" + url[len("postgresql://") :]
     return create_engine(url, pool_pre_ping=True)
+
+
+def table(model: type[Base]) -> Table:
+    """The Core table of a model (for compiled-once bulk statements)."""
+    return cast(Table, model.__table__)
+
+
+def write_lock(engine: Engine) -> AbstractContextManager[Any]:
+    """What a writer holds around its transaction: SQLite has one writer at a time,
+    and threads that queue here wait less than on its sleeping busy handler."""
+    return threading.Lock() if engine.dialect.name == "sqlite" else nullcontext()
 
 
 def session_factory(engine: Engine) -> sessionmaker[Any]:

@@ -17,10 +17,11 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
-from sqlalchemy import delete, func, select, update
+from sqlalchemy import bindparam, delete, func, insert, select, update
 from sqlalchemy.engine import Engine
 
 from allocation import Decision, DispatcherParams, InvalidInput
@@ -31,6 +32,8 @@ from app.db import (
     TaskRow,
     now_utc,
     session_factory,
+    table,
+    write_lock,
 )
 from app.metrics import ServiceMetrics
 from app.simulation import FINAL, Simulation, TaskRecord
@@ -126,8 +129,10 @@ class Runtime:
         event_retention: int = 100_000,
         on_tick: Callable[[Snapshot], None] | None = None,
         metrics: ServiceMetrics | None = None,
+        lock: AbstractContextManager[Any] | None = None,
     ) -> None:
         self.engine = engine
+        self.write_lock = lock if lock is not None else write_lock(engine)
         self.metrics = metrics
         self.sessions = session_factory(engine)
         self.speed = float(speed)
@@ -156,6 +161,9 @@ class Runtime:
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._last_pose_save = -math.inf
+        self._tally: (
+            tuple[int, dict[str, int], tuple[tuple[str, str, Any, Any], ...]] | None
+        ) = None
         self._last_prune = 0.0
         self.tick_s: list[float] = []
         self.alloc_latency: list[float] = []
@@ -193,6 +201,12 @@ class Runtime:
                     ("task", {"id": row.id, "status": "failed", "reason": str(exc)})
                 )
                 continue
+            self._pending.append(
+                (
+                    "task",
+                    {"id": row.id, "status": "queued", "phase": None, "robots": []},
+                )
+            )
             self._event("requeued", row.id, None, {"reason": "service restarted"})
 
     # -- the thread --------------------------------------------------------------
@@ -234,19 +248,29 @@ class Runtime:
                 next_at = time.perf_counter()  # fell behind: do not try to catch up
 
     def _run_commands(self) -> None:
-        while True:
-            try:
-                fn, fut = self._commands.get_nowait()
-            except queue.Empty:
-                return
-            if fut.set_running_or_notify_cancel():
+        """Every queued command, then one write for all they changed."""
+        done: list[tuple[Future[Any], Any, BaseException | None]] = []
+        with self._lock:
+            while True:
                 try:
-                    with self._lock:
-                        result = fn(self.sim)
-                        self._flush()
-                    fut.set_result(result)
-                except BaseException as exc:
-                    fut.set_exception(exc)
+                    fn, fut = self._commands.get_nowait()
+                except queue.Empty:
+                    break
+                if not fut.set_running_or_notify_cancel():
+                    continue
+                try:
+                    done.append((fut, fn(self.sim), None))
+                except Exception as exc:
+                    done.append((fut, None, exc))
+            if not done:
+                return
+            self._flush()
+            self.snapshot = self._snapshot()
+        for fut, result, error in done:
+            if error is None:
+                fut.set_result(result)
+            else:
+                fut.set_exception(error)
 
     def post(self, fn: Callable[[Simulation], Any]) -> None:
         """Run ``fn(sim)`` in the runtime before its next tick, without waiting (at
@@ -323,7 +347,8 @@ class Runtime:
         if kind == "queued":
             with contextlib.suppress(InvalidInput):  # not handed over yet
                 data["load"] = self.sim.dispatcher.task(rec.id).pickup
-        self._pending.append(("task", data))
+        if not (kind == "queued" and rec.attempts == 0 and not detail):
+            self._pending.append(("task", data))  # (a new task is stored as queued)
         self._event(kind, rec.id, None, {"detail": detail, "status": rec.status})
         if rec.status in FINAL:
             self._pending.append(("forget", {"id": rec.id}))
@@ -386,48 +411,78 @@ class Runtime:
         pending, self._pending = self._pending, []
         at = now_utc()
         forget: list[str] = []
-        with self.sessions.begin() as s:
-            for d in decisions:
-                self.alloc_latency.append(d.compute_s)
-                if self.metrics is not None:
-                    self.metrics.allocation_latency.labels(level=str(d.level)).observe(
-                        d.compute_s
-                    )
-                for row in _decision_rows(d, at):
-                    s.add(row)
-            for kind, data in pending:
-                if kind == "event":
-                    s.add(EventRow(at=at, **data))
-                elif kind == "task":
-                    s.execute(
-                        update(TaskRow)
-                        .where(TaskRow.id == data["id"])
-                        .values(**_task_values(data, at))
-                    )
-                elif kind == "robots":
-                    self._upsert_robots(s, data["rows"], at)
-                elif kind == "forget":
-                    forget.append(data["id"])
+        events: list[dict[str, Any]] = []
+        decision_rows: list[dict[str, Any]] = []
+        updates: list[dict[str, Any]] = []
+        robots: list[dict[str, Any]] | None = None
+        for d in decisions:
+            self.alloc_latency.append(d.compute_s)
+            if self.metrics is not None:
+                self.metrics.allocation_latency.labels(level=str(d.level)).observe(
+                    d.compute_s
+                )
+            decision_rows.extend(_decision_rows(d, at))
+        for kind, data in pending:
+            if kind == "event":
+                events.append({"at": at, **data})
+            elif kind == "task":
+                updates.append({"_id": data["id"], **_task_values(data, at)})
+            elif kind == "robots":
+                robots = data["rows"]  # the newest poses are enough
+            elif kind == "forget":
+                forget.append(data["id"])
+        # Core statements, one executemany each where the columns agree: the ORM's
+        # per-row work would cost more than the tick itself
+        with self.write_lock, self.engine.begin() as conn:
+            if decision_rows:
+                conn.execute(insert(table(DecisionRow)), decision_rows)
+            if events:
+                conn.execute(insert(table(EventRow)), events)
+            by_columns: dict[tuple[str, ...], list[dict[str, Any]]] = {}
+            for u in updates:
+                by_columns.setdefault(tuple(sorted(u)), []).append(u)
+            tasks = table(TaskRow)
+            for cols, rows in by_columns.items():
+                stmt = (
+                    update(tasks)
+                    .where(tasks.c.id == bindparam("_id"))
+                    .values({c: bindparam(c) for c in cols if c != "_id"})
+                )
+                conn.execute(stmt, rows)
+            if robots is not None:
+                self._upsert_robots(conn, robots, at)
         if len(self.alloc_latency) > 10_000:
             del self.alloc_latency[:5_000]
         for tid in forget:
             self.sim.forget(tid)
 
-    def _upsert_robots(self, s: Any, rows: list[dict[str, Any]], at: Any) -> None:
-        known = set(s.scalars(select(RobotRow.id)).all())
-        for r in rows:
-            if r["id"] in known:
-                s.execute(
-                    update(RobotRow)
-                    .where(RobotRow.id == r["id"])
-                    .values(**r, updated_at=at)
-                )
-            else:
-                s.add(RobotRow(**r, updated_at=at))
+    def _upsert_robots(self, conn: Any, rows: list[dict[str, Any]], at: Any) -> None:
+        robots = table(RobotRow)
+        known = set(conn.execute(select(robots.c.id)).scalars().all())
+        fresh = [{**r, "updated_at": at} for r in rows if r["id"] not in known]
+        old = [
+            {
+                **{k: v for k, v in r.items() if k != "id"},
+                "_id": r["id"],
+                "updated_at": at,
+            }
+            for r in rows
+            if r["id"] in known
+        ]
+        if fresh:
+            conn.execute(insert(robots), fresh)
+        if old:
+            cols = [c for c in old[0] if c != "_id"]
+            conn.execute(
+                update(robots)
+                .where(robots.c.id == bindparam("_id"))
+                .values({c: bindparam(c) for c in cols}),
+                old,
+            )
 
     def _prune(self) -> None:
         """Keep the newest ``event_retention`` events."""
-        with self.sessions.begin() as s:
+        with self.write_lock, self.sessions.begin() as s:
             top = s.scalar(select(func.max(EventRow.id)))
             if top is not None and top > self.event_retention:
                 s.execute(
@@ -474,14 +529,20 @@ class Runtime:
                     float(rep.heading_error) if rep is not None else None,
                 )
             )
-        counts: dict[str, int] = {}
-        open_tasks = []
-        for rec in sim.records.values():
-            counts[rec.status] = counts.get(rec.status, 0) + 1
-            if rec.status not in FINAL:
-                task = sim._tasks.get(rec.id)
-                if task is not None:
-                    open_tasks.append((rec.id, rec.status, task.pickup, task.dropoff))
+        # the task tallies walk every live record: refreshed twice a simulated second
+        if self._tally is None or self.ticks - self._tally[0] >= 10:
+            counts: dict[str, int] = {}
+            open_tasks = []
+            for rec in sim.records.values():
+                counts[rec.status] = counts.get(rec.status, 0) + 1
+                if rec.status not in FINAL:
+                    task = sim._tasks.get(rec.id)
+                    if task is not None:
+                        open_tasks.append(
+                            (rec.id, rec.status, task.pickup, task.dropoff)
+                        )
+            self._tally = (self.ticks, counts, tuple(open_tasks))
+        _, counts, open_view = self._tally
         last = sim.decisions[-1] if sim.decisions else None
         allocation = (
             {
@@ -502,7 +563,7 @@ class Runtime:
             counts,
             len(sim.dispatcher.pool),
             paths,
-            tuple(open_tasks),
+            open_view,
             frozenset(ex.sensed_obstacles),
             allocation,
         )
@@ -532,7 +593,7 @@ def _task_values(data: dict[str, Any], at: Any) -> dict[str, Any]:
     return values
 
 
-def _decision_rows(d: Decision, at: Any) -> list[DecisionRow]:
+def _decision_rows(d: Decision, at: Any) -> list[dict[str, Any]]:
     awards = {a.task_id: a for a in d.awards}
     out = []
     for tid, robots in d.assignments.items():
@@ -557,14 +618,14 @@ def _decision_rows(d: Decision, at: Any) -> list[DecisionRow]:
                 ),
             }
         out.append(
-            DecisionRow(
-                task_id=tid,
-                at=at,
-                level=d.level,
-                method=d.method,
-                robots=list(robots),
-                reason=d.reason,
-                data=data,
-            )
+            {
+                "task_id": tid,
+                "at": at,
+                "level": d.level,
+                "method": d.method,
+                "robots": list(robots),
+                "reason": d.reason,
+                "data": data,
+            }
         )
     return out

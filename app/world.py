@@ -26,6 +26,8 @@ class World:
     oracle: TravelTimes
     robots: tuple[Robot, ...]
     tasks: tuple[Task, ...]
+    components: frozenset[int] = frozenset()
+    """Free regions of the map some robot stands in (what a pickup must lie in)."""
 
     def problem(self) -> Problem:
         """The static allocation problem of every task in the scenario."""
@@ -38,12 +40,15 @@ def build_world(scenario: Scenario) -> World:
     model = scenario.robot_model
     warehouse = Warehouse.from_spec(scenario.map, model.radius)
     oracle = TravelTimes(warehouse, model.max_speed * NOMINAL_SPEED_FACTOR)
-    for r in scenario.robots:
+    cells = [
         warehouse.cell_of((r.pose[0], r.pose[1]), f"robot {r.id} pose")
+        for r in scenario.robots
+    ]
+    components = frozenset(int(warehouse.component[c]) for c in cells)
     robots = tuple(Robot(r.id, (r.pose[0], r.pose[1])) for r in scenario.robots)
-    world = World(scenario, warehouse, oracle, robots, ())
+    world = World(scenario, warehouse, oracle, robots, (), components)
     tasks = tuple(task_of(world, spec) for spec in scenario.tasks)
-    return World(scenario, warehouse, oracle, robots, tasks)
+    return World(scenario, warehouse, oracle, robots, tasks, components)
 
 
 def task_of(world: World, spec: TaskSpec, what: str | None = None) -> Task:
@@ -52,8 +57,7 @@ def task_of(world: World, spec: TaskSpec, what: str | None = None) -> Task:
     otherwise. Reads the map only, so any thread may call it."""
     warehouse = world.warehouse
     name = what or f"task {spec.id}"
-    robot_cells = [warehouse.cell_of(r.position) for r in world.robots]
-    components = {int(warehouse.component[c]) for c in robot_cells}
+    components = world.components
     pick = warehouse.cell_of(spec.pickup, f"{name} pickup")
     drop = warehouse.cell_of(spec.dropoff, f"{name} dropoff")
     if int(warehouse.component[pick]) not in components:

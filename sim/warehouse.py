@@ -62,6 +62,7 @@ class Warehouse:
             raise ValueError("inflation must be >= 0")
         self.nx = max(1, math.ceil(self.width / self.resolution - 1e-9))
         self.ny = max(1, math.ceil(self.height / self.resolution - 1e-9))
+        self._rect_array = np.array(self.racks, dtype=float).reshape(-1, 4)
         xs, ys = self.cell_centers()
         self.free = self._clearance_ok(xs, ys).reshape(self.ny, self.nx)
         self.component = self._label_components()
@@ -112,9 +113,13 @@ class Warehouse:
             return "is not a finite point"
         if not (0 <= x <= self.width and 0 <= y <= self.height):
             return f"is off the map (0..{self.width:g} x 0..{self.height:g})"
-        px, py = np.array([x]), np.array([y])
-        for k, rect in enumerate(self.racks):
-            d = float(_rect_distance(px, py, rect)[0])
+        if self.racks:
+            rects = self._rect_array
+            dx = np.maximum(np.maximum(rects[:, 0] - x, 0.0), x - rects[:, 2])
+            dy = np.maximum(np.maximum(rects[:, 1] - y, 0.0), y - rects[:, 3])
+            dist = np.hypot(dx, dy)
+            k = int(np.argmin(dist))
+            d = float(dist[k])
             if d == 0.0:
                 return f"is inside rack {k}"
             if d <= self.inflation:

@@ -60,6 +60,8 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'dispatcher.db'}"
     if _PG_REASON is not None:
+        if os.environ.get("DISPATCHER_REQUIRE_POSTGRES"):
+            pytest.fail(_PG_REASON)  # CI promised a server: its absence is a failure
         pytest.skip(_PG_REASON)
     _reset_postgres()
     return POSTGRES_URL

@@ -4,7 +4,8 @@
   S1 convergence after the team assembles (noise off);
 - the same with localisation noise 1 cm and actuation noise 5%, over several seeds;
 - warehouse-demo: tasks completed, collisions, real-time factor (one process, one core);
-- a generated warehouse of 50 robots and 200 tasks (10% teams): completion,
+- a generated warehouse of 50 robots and 200 tasks (10% teams), posted over ten
+  minutes as a WMS would, in a layout with cross aisles: completion,
   collisions, real-time factor, and the share of time in control, planning,
   allocation and the world step;
 - estimated against actual task durations (mean and worst relative error).
@@ -109,8 +110,13 @@ def fleets(quick: bool) -> None:
     )
     if quick:
         return
-    print("== generated: 50 robots, 200 tasks, 10% teams ==")
-    sc = generate_scenario(50, 200, 0.1, seed=0)
+    print(
+        "== generated: 50 robots, 200 tasks (10% teams) posted over 10 minutes; racks "
+        "split by 3.5 m cross aisles, team loads 5 m apart =="
+    )
+    sc = generate_scenario(
+        50, 200, 0.1, seed=0, release_span_s=600, cross_aisle_m=3.5, team_spacing_m=5.0
+    )
     m = Simulation(sc).run(7200).metrics
     _run_line(sc.name, m)
     print(

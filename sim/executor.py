@@ -257,6 +257,7 @@ class Executor:
         self._filtered = localisation_sigma_m > 0
         self._last_command = np.zeros((len(self.robots), 2))
         self._last_aside = -math.inf
+        self._zone_key: tuple[str, ...] = ()
         self.deadlocks = 0
         self.deadlocks_resolved = 0
         self.replans = 0
@@ -489,8 +490,9 @@ class Executor:
         a straight line) if there is none."""
         pose = self.estimate[r.index]
         start = offset_points(pose[None, :], self.model.offset)[0]
+        zones = [(c, rad) for c, rad, who in self._zones() if r.index not in who]
         path = self.planner.plan(
-            start, goal, avoid, self.params.drive.robot_safety + 0.1
+            start, goal, avoid, self.params.drive.robot_safety + 0.1, zones
         )
         r.goal = np.array(goal, dtype=float)
         r.progress.clear()
@@ -502,7 +504,62 @@ class Executor:
         r.path = np.array(path, dtype=float)
         return True
 
+    def _zones(self) -> list[tuple[np.ndarray, float, set[int]]]:
+        """Floor reserved by teams gathering or forming: the load's footprint and a
+        robot's clearance round it. Others plan around it, so traffic does not
+        keep pushing a shape that is trying to settle to half a millimetre."""
+        out = []
+        for t in self.tasks.values():
+            if (
+                t.formation is not None
+                and t.slots is not None
+                and t.phase in (Phase.GATHERING, Phase.FORMING)
+            ):
+                reach = float(np.hypot(*t.formation.offsets.T).max())
+                radius = reach + self.warehouse.inflation + 0.5
+                out.append((t.slots.mean(axis=0), radius, set(t.members)))
+        return out
+
+    def _replan_into_zones(self) -> None:
+        """When a team reserves floor, robots whose path crosses it go round."""
+        zones = self._zones()
+        key = tuple(sorted(self.robots[min(w)].id for _, _, w in zones))
+        if key == self._zone_key:
+            return
+        self._zone_key = key
+        if not zones:
+            return
+        pts = offset_points(self.estimate, self.model.offset)
+        for r in self.robots:
+            if not (r.online and r.path is not None and r.goal is not None):
+                continue
+            path = np.vstack([pts[r.index], r.path[r.seg + 1 :]])
+            for centre, radius, who in zones:
+                if r.index in who:
+                    continue
+                goal_inside = np.hypot(*(r.goal - centre)) < radius
+                if (
+                    not goal_inside
+                    and _polyline_distance(centre[None, :], path)[0] < radius
+                ):
+                    self.replans += 1
+                    self._route(r, (float(r.goal[0]), float(r.goal[1])))
+                    break
+        for t in self.tasks.values():
+            if t.phase is not Phase.CARRYING or t.path is None or t.formation is None:
+                continue
+            reach = float(np.hypot(*t.formation.offsets.T).max())
+            here = pts[t.members].mean(axis=0)
+            route = np.vstack([here, t.path[t.seg + 1 :]])
+            for centre, radius, who in zones:
+                near = _polyline_distance(centre[None, :], route)[0] < radius + reach
+                if near and not t.final and not who & set(t.members):
+                    self.replans += 1
+                    self._plan_team(t)
+                    break
+
     def _replan_blocked(self) -> None:
+        self._replan_into_zones()
         for r in self.robots:
             if (
                 r.online
@@ -686,8 +743,10 @@ class Executor:
                 )
                 out.append((np.vstack([p, r.path[r.seg + 1 :]]), d, {r.index}))
         for t in self.tasks.values():
-            if t.phase is Phase.CARRYING and t.path is not None and t.formation:
-                reach = float(np.hypot(*t.formation.offsets.T).max())
+            if t.formation is None:
+                continue
+            reach = float(np.hypot(*t.formation.offsets.T).max())
+            if t.phase is Phase.CARRYING and t.path is not None:
                 centre = self.estimate[t.members, :2].mean(axis=0)
                 out.append(
                     (
@@ -696,6 +755,9 @@ class Executor:
                         set(t.members),
                     )
                 )
+            elif t.slots is not None:
+                # gathering or forming: the load's footprint must stay clear
+                out.append((t.slots.mean(axis=0)[None, :], reach + d, set(t.members)))
         return out
 
     def _move_aside(self) -> None:
@@ -806,7 +868,9 @@ class Executor:
     def _plan_team(self, t: _Task) -> None:
         assert t.planner is not None
         centre = offset_points(self.estimate[t.members], self.model.offset).mean(axis=0)
-        path = t.planner.plan(centre, t.job.dropoff)
+        own = set(t.members)
+        zones = [(c, rad) for c, rad, who in self._zones() if not who & own]
+        path = t.planner.plan(centre, t.job.dropoff, zones=zones)
         t.path_version = t.planner.version
         t.seg = 0
         t.final = False
@@ -990,10 +1054,25 @@ class Executor:
             if r.goal is not None and self._arrived(r, p, self.params.slot_m):
                 t.at_slot.add(r.index)
                 self._clear_motion(r)
+            elif r.stuck and self._boxed_in(t, r, p):
+                # the others wait at their slots round it: S1 sorts the shape out
+                # from here, members kept apart
+                t.at_slot.add(r.index)
+                self._clear_motion(r)
             elif r.stuck:
                 self._stuck_check(t, r, p, (float(slot[0]), float(slot[1])), nearby)
         if len(t.at_slot) == len(t.members) and t.phase is Phase.GATHERING:
             self._start_forming(t)
+
+    def _boxed_in(self, t: _Task, r: _Robot, p: np.ndarray) -> bool:
+        """Every other member is at its slot and this one is stuck within the
+        shape's reach of its own: close enough for S1 to finish the job."""
+        assert t.formation is not None and t.slots is not None
+        if len(t.at_slot) != len(t.members) - 1:
+            return False
+        reach = float(np.hypot(*t.formation.offsets.T).max())
+        slot = t.slots[t.members.index(r.index)]
+        return float(np.hypot(*(p - slot))) < 2.0 * reach + 0.5
 
     def _start_forming(self, t: _Task) -> None:
         assert t.formation is not None and t.record is not None

@@ -27,6 +27,7 @@ def generate_scenario(
     name: str | None = None,
     release_span_s: float = 0.0,
     cross_aisle_m: float = 0.0,
+    team_spacing_m: float = 0.0,
 ) -> Scenario:
     """A warehouse with ``robots`` robots and ``tasks`` tasks, ``team_share`` of teams.
 
@@ -34,6 +35,9 @@ def generate_scenario(
     posted at random times over ``release_span_s`` seconds (0: all at the start).
     ``cross_aisle_m`` > 0 splits every rack in two with an aisle that wide, as
     real layouts do, so traffic is not funnelled through the aisles' ends.
+    ``team_spacing_m`` > 0 sets team loads' floor spots in one row that far apart,
+    pickup and dropoff spots alternating (default: two rows 3 m by 2 m apart, closer
+    than two teams' footprints, any spot either).
     """
     if robots < 1 or tasks < 0:
         raise ValueError("need at least one robot and a non-negative number of tasks")
@@ -80,12 +84,19 @@ def generate_scenario(
         for x in np.arange(4.0, width - 3.0, 5.0)
         if (p := free_spot(float(x), 2.0)) is not None
     ]
-    floor = [
-        p
-        for x in np.arange(6.0, width - 6.0, 3.0)
-        for y in (5.5, 7.5)
-        if (p := free_spot(float(x), y)) is not None
-    ]
+    if team_spacing_m > 0:
+        floor = [
+            p
+            for x in np.arange(6.0, width - 6.0, team_spacing_m)
+            if (p := free_spot(float(x), 6.5)) is not None
+        ]
+    else:
+        floor = [
+            p
+            for x in np.arange(6.0, width - 6.0, 3.0)
+            for y in (5.5, 7.5)
+            if (p := free_spot(float(x), y)) is not None
+        ]
     n_teams = round(tasks * team_share)
     team_ids = (
         set(rng.choice(tasks, size=n_teams, replace=False).tolist()) if tasks else set()
@@ -96,7 +107,13 @@ def generate_scenario(
     )
     for j in range(tasks):
         if j in team_ids and robots >= 2:
-            a, b = rng.choice(len(floor), size=2, replace=False)
+            if team_spacing_m > 0:
+                # loads are picked up from even spots and set down on odd ones, so a
+                # team never carries onto a load that another team is forming round
+                a = 2 * int(rng.integers((len(floor) + 1) // 2))
+                b = 2 * int(rng.integers(len(floor) // 2)) + 1
+            else:
+                a, b = rng.choice(len(floor), size=2, replace=False)
             size = int(rng.integers(2, min(max_team, robots) + 1))
             task_list.append(
                 {

@@ -314,16 +314,21 @@ class Planner:
         b: Sequence[float],
         avoid: np.ndarray | None = None,
         avoid_radius: float | None = None,
+        zones: Sequence[tuple[Sequence[float] | np.ndarray, float]] = (),
     ) -> list[Point] | None:
         """Smoothed waypoints from ``a`` to ``b`` around racks and what was sensed
         (and ``avoid``, points to keep ``avoid_radius`` clear of just for this path,
-        such as robots in the way); None if the way
+        such as robots in the way, and ``zones``, discs ``(centre, radius)`` reserved
+        by others); None if the way
         is shut. The ends are the points themselves, so a robot standing in an
         inflated margin still gets a path out."""
         free = self._free
-        if avoid is not None and len(avoid):
+        if (avoid is not None and len(avoid)) or zones:
             extra = np.zeros_like(free)
-            self.add_points(avoid, extra, avoid_radius)
+            if avoid is not None and len(avoid):
+                self.add_points(avoid, extra, avoid_radius)
+            for centre, radius in zones:  # areas reserved by others (forming teams)
+                self.add_points(np.asarray(centre, dtype=float)[None, :], extra, radius)
             free = free & ~extra
         ca, cb = self._cell(free, a), self._cell(free, b)
         if ca is None or cb is None:

@@ -4,9 +4,10 @@ S1 forms the shape: one level, the formation task under wheel limits and obstacl
 separation limits. S2 carries: the same first level, then navigation of the centroid and
 heading in what freedom is left. Priority is wheel limits > obstacle avoidance >
 formation > navigation. S1 gives way to S2 once every inter-distance error is below
-``converge_m``, and S2 falls back to S1 if one jumps above ``jump_m``. Entering S2,
-the navigation push ramps up over ``ramp_s``: robots that hold their S1 headings must
-turn to follow the team, and a sudden push would have them turn hard.
+``converge_m`` (or below ``settle_m`` after ``patience_s`` in S1, for a team that
+passing traffic keeps nudging), and S2 falls back to S1 if one jumps above ``jump_m``.
+Entering S2, the navigation push ramps up over ``ramp_s``: robots that hold their S1
+headings must turn to follow the team, and a sudden push would have them turn hard.
 
 A solved QP every tick does not mean progress: a team held by an obstacle gets one too.
 The controller watches the distance to the goal over a window and reports a stall.
@@ -65,6 +66,8 @@ class ControllerParams:
     stall_window_s: float = 5.0
     stall_progress_m: float = 0.1
     ramp_s: float = 3.0
+    patience_s: float = 30.0
+    settle_m: float = 0.005
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
@@ -72,8 +75,10 @@ class ControllerParams:
                 raise ControlError(
                     f"ControllerParams.{name}: must be a positive number"
                 )
-        if self.jump_m <= self.converge_m:
-            raise ControlError("ControllerParams.jump_m: must exceed converge_m")
+        if self.jump_m <= max(self.converge_m, self.settle_m):
+            raise ControlError(
+                "ControllerParams.jump_m: must exceed converge_m and settle_m"
+            )
 
 
 @dataclass(frozen=True)
@@ -135,6 +140,7 @@ class FormationController:
         self._progress: deque[tuple[float, float]] = deque()
         self._has_goal = False
         self._s2_since = 0.0
+        self._s1_since = 0.0
         self._last_omega: np.ndarray | None = None
 
     def set_goal(
@@ -172,11 +178,23 @@ class FormationController:
         self.time += dt
         errors = self.formation_task.errors(state.points)
         worst = float(errors.max()) if len(errors) else 0.0
-        if self.stage is Stage.S1 and worst < self.params.converge_m and self._has_goal:
+        if (
+            self.stage is Stage.S1
+            and self._has_goal
+            and (
+                worst < self.params.converge_m
+                or (
+                    self.time - self._s1_since > self.params.patience_s
+                    and worst < self.params.settle_m
+                )
+            )
+        ):
+            # converged, or near enough after a long wait (traffic keeps nudging it)
             self.stage = Stage.S2
             self._s2_since = self.time
         elif self.stage is Stage.S2 and worst > self.params.jump_m:
             self.stage = Stage.S1
+            self._s1_since = self.time
         limits: list[Inequality] = [self.wheels.inequality(state)]
         apart = self.members.inequality(state)
         if apart is not None:

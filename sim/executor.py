@@ -130,6 +130,7 @@ class FormationRecord:
     carry_sq_sum: float = 0.0
     carry_samples: int = 0
     final_heading_error_rad: float | None = None
+    final_position_error_m: float | None = None
     completed: bool = False
 
     def as_dict(self) -> dict[str, object]:
@@ -148,6 +149,7 @@ class FormationRecord:
             ),
             "carry_rms_interdistance_error_m": _round(rms, 5),
             "final_heading_error_rad": _round(self.final_heading_error_rad, 5),
+            "final_position_error_m": _round(self.final_position_error_m, 4),
             "completed": self.completed,
         }
 
@@ -176,6 +178,7 @@ class ExecutorParams:
     team_lookahead_m: float = 1.5
     drop_m: float = 0.01
     drop_heading_rad: float = 0.004
+    settle_m: float = 0.3
     backoff_s: float = 2.0
     aside_check_s: float = 1.0
     localisation_gain: float = 0.25
@@ -793,10 +796,11 @@ class Executor:
         ix = np.clip((cand[:, 0] / wh.resolution).astype(int), 0, wh.nx - 1)
         iy = np.clip((cand[:, 1] / wh.resolution).astype(int), 0, wh.ny - 1)
         ok &= self.planner.free[iy, ix]
+        margin = np.full(len(cand), np.inf)  # least clearance to a path, less its need
         for path, need, who in paths:
             if r.index in who:
                 continue
-            ok &= _polyline_distance(cand, path) >= need
+            margin = np.minimum(margin, _polyline_distance(cand, path) - need)
         others = np.delete(self.estimate[:, :2], r.index, axis=0)
         if len(others):
             ok &= (
@@ -810,7 +814,12 @@ class Executor:
                 ok &= np.hypot(*(cand - o.goal).T) > 1.8
         if not ok.any():
             return
-        goal = cand[np.flatnonzero(ok)[0]]
+        clear = ok & (margin >= 0)
+        if clear.any():
+            goal = cand[np.flatnonzero(clear)[0]]  # the nearest spot clear of all
+        else:
+            # nowhere is clear of every path: the spot that crowds them least
+            goal = cand[np.flatnonzero(ok)[int(np.argmax(margin[ok]))]]
         if self._route(r, (float(goal[0]), float(goal[1]))):
             r.aside = True
         else:
@@ -1099,10 +1108,16 @@ class Executor:
                 or abs(rep.heading_error) < self.params.drop_heading_rad
             )
             close = rep.goal_distance < self.params.drop_m
-            settled = t.still and rep.goal_distance < 0.1
+            # held short by something on the spot: set down as near as it gets
+            settled = t.still and rep.goal_distance < self.params.settle_m
             if (close and heading_ok) or settled:
                 assert t.record is not None
                 t.record.final_heading_error_rad = self._true_heading_error(t)
+                t.record.final_position_error_m = float(
+                    np.hypot(
+                        *(self.world.points[t.members].mean(axis=0) - t.job.dropoff)
+                    )
+                )
                 t.record.completed = True
                 self._finish(t, "completed", "")
                 return

@@ -162,3 +162,26 @@ def test_members_keep_apart_while_the_shape_forms(husky: DiffDrive) -> None:
     errors = ctl.formation_task.errors(offset_points(poses, husky.offset))
     final = [rep for *_, rep in run(ctl, poses, 30.0)][-1]
     assert final.max_error < 1e-3 < errors.max()
+
+
+def test_s2_starts_after_patience_when_near_enough(husky: DiffDrive) -> None:
+    """A shape that closes slowly (low gain) is taken to S2 once it has waited
+    ``patience_s`` and is within ``settle_m``, long before it reaches ``converge_m``."""
+    f = Formation.polygon(3, 2.0)
+    rng = np.random.default_rng(3)
+    poses = np.column_stack(
+        [f.offsets + rng.normal(0, 0.1, f.offsets.shape), np.zeros(3)]
+    )
+    params = ControllerParams(
+        formation_gain=0.5, converge_m=1e-6, settle_m=0.01, patience_s=2.0
+    )
+    ctl = FormationController(f, husky, params)
+    ctl.set_goal(5.0, 0.0)
+    switched = None
+    for _, _, rep in run(ctl, poses, 20.0):
+        if rep.stage is Stage.S2:
+            switched = (ctl.time, rep.max_error)
+            break
+    assert switched is not None
+    t, err = switched
+    assert t > 2.0 and 1e-6 < err < 0.01

@@ -279,40 +279,40 @@ class Simulation:
                 for h in holders
             ):
                 continue
-            positions = {h: self.executor.position(h) for h in holders}
             task = self.dispatcher.task(tid)
+            job = self._job(tid, tuple(holders), task)
+            if not self.executor.spot_free(job):
+                continue  # another team's load is on the spot: wait for it to go
+            positions = {h: self.executor.position(h) for h in holders}
             self.dispatcher.start(tid, now, positions)
-            spec = self.specs[tid]
             rec = self.records[tid]
             rec.robots = tuple(holders)
             rec.started_at = now
             rec.attempts += 1
             rec.estimated_s = self._estimate(task, positions)
             self._set(rec, "in_progress", "")
-            formation = spec.formation
-            offsets = None
-            if formation is not None and formation.offsets is not None:
-                offsets = tuple((float(x), float(y)) for x, y in formation.offsets)
-            heading = self._pickup_heading.get(tid)
-            events = self.executor.assign(
-                Job(
-                    tid,
-                    tuple(holders),
-                    task.pickup,
-                    task.dropoff,
-                    spec.dropoff_heading,
-                    formation.spacing
-                    if formation is not None and formation.spacing
-                    else 2.0,
-                    offsets,
-                    formation.graph
-                    if formation is not None and formation.graph
-                    else "minimal",
-                    heading,
-                )
-            )
+            events = self.executor.assign(job)
             for ev in events:
                 self._report(ev)
+
+    def _job(self, tid: str, holders: tuple[str, ...], task: Task) -> Job:
+        """What the executor needs to run ``tid`` with ``holders``."""
+        spec = self.specs[tid]
+        formation = spec.formation
+        offsets = None
+        if formation is not None and formation.offsets is not None:
+            offsets = tuple((float(x), float(y)) for x, y in formation.offsets)
+        return Job(
+            tid,
+            holders,
+            task.pickup,
+            task.dropoff,
+            spec.dropoff_heading,
+            formation.spacing if formation is not None and formation.spacing else 2.0,
+            offsets,
+            formation.graph if formation is not None and formation.graph else "minimal",
+            self._pickup_heading.get(tid),
+        )
 
     def _estimate(self, task: Task, positions: dict[str, tuple[float, float]]) -> float:
         """What the oracle says the task takes from here: the last member's arrival

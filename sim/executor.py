@@ -223,6 +223,7 @@ class _Task:
     stage: str = ""
     stall_since: float | None = None
     still: bool = False
+    yield_until: float = -math.inf
     last_replan: float = -math.inf
     progress: deque[tuple[float, float]] = field(default_factory=deque)
     last_report: TickReport | None = None
@@ -304,6 +305,25 @@ class Executor:
             return self._by_id[robot_id]
         except KeyError:
             raise KeyError(f"robot: unknown id {robot_id!r}") from None
+
+    def spot_free(self, job: Job) -> bool:
+        """Whether a team job's pickup is clear of every other team's load: two
+        loads cannot lie on one spot, so a second team waits for the first."""
+        if len(job.robots) < 2:
+            return True
+        mine = float(np.hypot(*job.formation().offsets.T).max())
+        for t in self.tasks.values():
+            if t.formation is None:
+                continue
+            reach = float(np.hypot(*t.formation.offsets.T).max())
+            if t.slots is not None and not t.lifted:
+                where = t.slots.mean(axis=0)
+            else:
+                where = self.estimate[t.members, :2].mean(axis=0)
+            gap = float(np.hypot(where[0] - job.pickup[0], where[1] - job.pickup[1]))
+            if gap < mine + reach + self.warehouse.inflation:
+                return False
+        return True
 
     def assign(self, job: Job) -> list[ExecEvent]:
         """Start ``job`` now (its robots must be online and free); its first event."""
@@ -393,6 +413,7 @@ class Executor:
         seen = self._sense()
         tp = _time.perf_counter()
         self._replan_blocked()
+        self._right_of_way()
         if self.time - self._last_aside >= self.params.aside_check_s:
             self._last_aside = self.time
             self._move_aside()
@@ -521,7 +542,40 @@ class Executor:
                 reach = float(np.hypot(*t.formation.offsets.T).max())
                 radius = reach + self.warehouse.inflation + 0.5
                 out.append((t.slots.mean(axis=0), radius, set(t.members)))
+            elif t.formation is not None and t.lifted and t.yield_until > self.time:
+                reach = float(np.hypot(*t.formation.offsets.T).max())
+                radius = reach + self.warehouse.inflation + 0.5
+                centre = self.estimate[t.members, :2].mean(axis=0)
+                out.append((centre, radius, set(t.members)))
         return out
+
+    def _right_of_way(self) -> None:
+        """Two carrying teams closing on each other: the one that started later
+        holds still for a while, reserving its floor, and the other plans round it.
+        Rigid shapes cannot squeeze past each other the way single robots do."""
+        teams = [t for t in self.tasks.values() if t.lifted and t.formation is not None]
+        for i, a in enumerate(teams):
+            for b in teams[i + 1 :]:
+                assert a.formation is not None and b.formation is not None
+                ra = float(np.hypot(*a.formation.offsets.T).max())
+                rb = float(np.hypot(*b.formation.offsets.T).max())
+                ca = self.estimate[a.members, :2].mean(axis=0)
+                cb = self.estimate[b.members, :2].mean(axis=0)
+                if float(np.hypot(*(ca - cb))) > ra + rb + 2.0:
+                    continue
+                later, first = (
+                    (a, b)
+                    if (a.started, a.job.task) > (b.started, b.job.task)
+                    else (b, a)
+                )
+                if later.yield_until > self.time or first.yield_until > self.time:
+                    continue
+                if self.time - later.yield_until < 30.0:
+                    # it gave way a moment ago and they still meet: the other's turn
+                    later, first = first, later
+                later.yield_until = self.time + 15.0
+                self.replans += 1
+                self._plan_team(first)
 
     def _replan_into_zones(self) -> None:
         """When a team reserves floor, robots whose path crosses it go round."""
@@ -878,7 +932,9 @@ class Executor:
         assert t.planner is not None
         centre = offset_points(self.estimate[t.members], self.model.offset).mean(axis=0)
         own = set(t.members)
-        zones = [(c, rad) for c, rad, who in self._zones() if not who & own]
+        assert t.formation is not None
+        mine = float(np.hypot(*t.formation.offsets.T).max())
+        zones = [(c, rad + mine) for c, rad, who in self._zones() if not who & own]
         path = t.planner.plan(centre, t.job.dropoff, zones=zones)
         t.path_version = t.planner.version
         t.seg = 0
@@ -899,7 +955,9 @@ class Executor:
         poses = self.estimate[t.members]
         pts = offset_points(poses, self.model.offset)
         centre = pts.mean(axis=0)
-        if (ctl.stage is Stage.S2 or t.lifted) and not t.final:
+        if t.yield_until > self.time and not t.final:
+            ctl.navigation.set_target(float(centre[0]), float(centre[1]), None)
+        elif (ctl.stage is Stage.S2 or t.lifted) and not t.final:
             target, t.seg = lookahead_point(
                 t.path, centre, t.seg, self.params.team_lookahead_m
             )
@@ -1073,6 +1131,26 @@ class Executor:
         if len(t.at_slot) == len(t.members) and t.phase is Phase.GATHERING:
             self._start_forming(t)
 
+    def _relabel(self, t: _Task) -> None:
+        """Match members to the shape's vertices as they stand now (best rotation,
+        then linear assignment): one that joined from the wrong side would
+        otherwise have to pass its team-mates, which member separation forbids."""
+        assert t.formation is not None
+        pts = offset_points(self.estimate[t.members], self.model.offset)
+        centre = pts.mean(axis=0)
+        best: tuple[float, np.ndarray] | None = None
+        for k in range(36):
+            yaw = k * math.pi / 18
+            c, s = math.cos(yaw), math.sin(yaw)
+            verts = centre + t.formation.offsets @ np.array([[c, s], [-s, c]])
+            cost = np.hypot(*(pts[:, None, :] - verts[None]).transpose(2, 0, 1))
+            rows, cols = linear_sum_assignment(cost)
+            total = float(cost[rows, cols].sum())
+            if best is None or total < best[0]:
+                best = (total, rows[np.argsort(cols)])
+        assert best is not None
+        t.members = [t.members[i] for i in best[1]]
+
     def _boxed_in(self, t: _Task, r: _Robot, p: np.ndarray) -> bool:
         """Every other member is at its slot and this one is stuck within the
         shape's reach of its own: close enough for S1 to finish the job."""
@@ -1089,6 +1167,7 @@ class Executor:
         t.record.assembled_at = self.time
         for m in t.members:
             self._clear_motion(self.robots[m])
+        self._relabel(t)
         ctl = FormationController(t.formation, self.model, self.params.controller)
         t.controller = ctl
         t.planner = self._team_planner(t.formation)
@@ -1102,7 +1181,8 @@ class Executor:
         rep = t.last_report
         if rep is None:
             return
-        if t.final and rep.stage is Stage.S2:
+        # at the spot the load can go down even if a jump put the team back in S1
+        if t.final and (rep.stage is Stage.S2 or (t.lifted and t.still)):
             heading_ok = (
                 t.job.dropoff_heading is None
                 or abs(rep.heading_error) < self.params.drop_heading_rad

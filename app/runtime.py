@@ -13,6 +13,7 @@ import contextlib
 import logging
 import math
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -42,6 +43,7 @@ from sim import Scenario, TaskSpec
 __all__ = ["Runtime", "Snapshot", "spec_of_row"]
 
 log = logging.getLogger("dispatcher.runtime")
+_SLICE = 64  # rows per write transaction of the runtime
 T = TypeVar("T")
 
 
@@ -215,6 +217,10 @@ class Runtime:
         """Run ticks in a background thread at the control rate times the speed."""
         if not self.threaded or self._thread is not None:
             return
+        # the runtime computes in long stretches (a batch, a tick of 50 robots);
+        # handing the interpreter over every 1 ms instead of 5 keeps the request
+        # latency tail short while it does
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
         self._thread = threading.Thread(target=self._loop, name="runtime", daemon=True)
         self._thread.start()
 
@@ -431,25 +437,32 @@ class Runtime:
                 robots = data["rows"]  # the newest poses are enough
             elif kind == "forget":
                 forget.append(data["id"])
-        # Core statements, one executemany each where the columns agree: the ORM's
-        # per-row work would cost more than the tick itself
-        with self.write_lock, self.engine.begin() as conn:
-            if decision_rows:
-                conn.execute(insert(table(DecisionRow)), decision_rows)
-            if events:
-                conn.execute(insert(table(EventRow)), events)
-            by_columns: dict[tuple[str, ...], list[dict[str, Any]]] = {}
-            for u in updates:
-                by_columns.setdefault(tuple(sorted(u)), []).append(u)
-            tasks = table(TaskRow)
-            for cols, rows in by_columns.items():
-                stmt = (
-                    update(tasks)
-                    .where(tasks.c.id == bindparam("_id"))
-                    .values({c: bindparam(c) for c in cols if c != "_id"})
-                )
-                conn.execute(stmt, rows)
-            if robots is not None:
+        # Core statements, one executemany each where the columns agree (the ORM's
+        # per-row work would cost more than the tick itself), in slices of at most
+        # _SLICE rows, each its own transaction: a batch's hundreds of rows would
+        # otherwise hold SQLite's single write lock while requests queue behind it
+        work: list[tuple[Any, list[dict[str, Any]]]] = []
+        if decision_rows:
+            work.append((insert(table(DecisionRow)), decision_rows))
+        if events:
+            work.append((insert(table(EventRow)), events))
+        by_columns: dict[tuple[str, ...], list[dict[str, Any]]] = {}
+        for u in updates:
+            by_columns.setdefault(tuple(sorted(u)), []).append(u)
+        tasks = table(TaskRow)
+        for cols, rows in by_columns.items():
+            stmt = (
+                update(tasks)
+                .where(tasks.c.id == bindparam("_id"))
+                .values({c: bindparam(c) for c in cols if c != "_id"})
+            )
+            work.append((stmt, rows))
+        for stmt, rows in work:
+            for k in range(0, len(rows), _SLICE):
+                with self.write_lock, self.engine.begin() as conn:
+                    conn.execute(stmt, rows[k : k + _SLICE])
+        if robots is not None:
+            with self.write_lock, self.engine.begin() as conn:
                 self._upsert_robots(conn, robots, at)
         if len(self.alloc_latency) > 10_000:
             del self.alloc_latency[:5_000]

@@ -3,7 +3,7 @@
 Handlers never touch them: they post commands (callables run in the runtime thread
 between ticks) and read the latest :class:`Snapshot`. Each tick's changes (task
 statuses and phases, robot states, allocation decisions) are written to the database
-in one transaction. In deterministic mode there is no thread: ``advance`` runs ticks
+after it, in short transactions. In deterministic mode there is no thread: ``advance`` runs ticks
 in the caller's thread, and commands run at once, for tests.
 """
 
@@ -406,7 +406,7 @@ class Runtime:
         self._pending.append(("robots", {"rows": rows}))
 
     def _flush(self) -> None:
-        """Write what changed since the last flush, in one transaction."""
+        """Write what changed since the last flush."""
         decisions = self.sim.decisions[self._decisions_seen :]
         self._decisions_seen = len(self.sim.decisions)
         if len(self.sim.decisions) > 1000:

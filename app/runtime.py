@@ -3,8 +3,8 @@
 Handlers never touch them: they post commands (callables run in the runtime thread
 between ticks) and read the latest :class:`Snapshot`. Each tick's changes (task
 statuses and phases, robot states, allocation decisions) are written to the database
-after it, in short transactions. In deterministic mode there is no thread: ``advance`` runs ticks
-in the caller's thread, and commands run at once, for tests.
+after it, in short transactions. In deterministic mode there is no thread:
+``advance`` runs ticks in the caller's thread, and commands run at once, for tests.
 """
 
 from __future__ import annotations

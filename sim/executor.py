@@ -311,11 +311,11 @@ class Executor:
         loads cannot lie on one spot, so a second team waits for the first."""
         if len(job.robots) < 2:
             return True
-        mine = float(np.hypot(*job.formation().offsets.T).max())
+        mine = _reach(job.formation())
         for t in self.tasks.values():
             if t.formation is None:
                 continue
-            reach = float(np.hypot(*t.formation.offsets.T).max())
+            reach = _reach(t.formation)
             if t.slots is not None and not t.lifted:
                 where = t.slots.mean(axis=0)
             else:
@@ -496,7 +496,7 @@ class Executor:
                     self._seen_points.append(np.array(new))
 
     def _team_planner(self, formation: Formation) -> Planner:
-        reach = float(np.hypot(*formation.offsets.T).max())
+        reach = _reach(formation)
         key = round(reach, 3)
         pl = self._team_planners.get(key)
         if pl is None:
@@ -539,11 +539,11 @@ class Executor:
                 and t.slots is not None
                 and t.phase in (Phase.GATHERING, Phase.FORMING)
             ):
-                reach = float(np.hypot(*t.formation.offsets.T).max())
+                reach = _reach(t.formation)
                 radius = reach + self.warehouse.inflation + 0.5
                 out.append((t.slots.mean(axis=0), radius, set(t.members)))
             elif t.formation is not None and t.lifted and t.yield_until > self.time:
-                reach = float(np.hypot(*t.formation.offsets.T).max())
+                reach = _reach(t.formation)
                 radius = reach + self.warehouse.inflation + 0.5
                 centre = self.estimate[t.members, :2].mean(axis=0)
                 out.append((centre, radius, set(t.members)))
@@ -557,8 +557,8 @@ class Executor:
         for i, a in enumerate(teams):
             for b in teams[i + 1 :]:
                 assert a.formation is not None and b.formation is not None
-                ra = float(np.hypot(*a.formation.offsets.T).max())
-                rb = float(np.hypot(*b.formation.offsets.T).max())
+                ra = _reach(a.formation)
+                rb = _reach(b.formation)
                 ca = self.estimate[a.members, :2].mean(axis=0)
                 cb = self.estimate[b.members, :2].mean(axis=0)
                 if float(np.hypot(*(ca - cb))) > ra + rb + 2.0:
@@ -605,7 +605,7 @@ class Executor:
         for t in self.tasks.values():
             if t.phase is not Phase.CARRYING or t.path is None or t.formation is None:
                 continue
-            reach = float(np.hypot(*t.formation.offsets.T).max())
+            reach = _reach(t.formation)
             here = pts[t.members].mean(axis=0)
             route = np.vstack([here, t.path[t.seg + 1 :]])
             for centre, radius, who in zones:
@@ -802,7 +802,7 @@ class Executor:
         for t in self.tasks.values():
             if t.formation is None:
                 continue
-            reach = float(np.hypot(*t.formation.offsets.T).max())
+            reach = _reach(t.formation)
             if t.phase is Phase.CARRYING and t.path is not None:
                 centre = self.estimate[t.members, :2].mean(axis=0)
                 out.append(
@@ -933,7 +933,7 @@ class Executor:
         centre = offset_points(self.estimate[t.members], self.model.offset).mean(axis=0)
         own = set(t.members)
         assert t.formation is not None
-        mine = float(np.hypot(*t.formation.offsets.T).max())
+        mine = _reach(t.formation)
         zones = [(c, rad + mine) for c, rad, who in self._zones() if not who & own]
         path = t.planner.plan(centre, t.job.dropoff, zones=zones)
         t.path_version = t.planner.version
@@ -1157,7 +1157,7 @@ class Executor:
         assert t.formation is not None and t.slots is not None
         if len(t.at_slot) != len(t.members) - 1:
             return False
-        reach = float(np.hypot(*t.formation.offsets.T).max())
+        reach = _reach(t.formation)
         slot = t.slots[t.members.index(r.index)]
         return float(np.hypot(*(p - slot))) < 2.0 * reach + 0.5
 
@@ -1336,6 +1336,11 @@ class Executor:
             for tid, t in self.tasks.items()
             if t.formation is not None
         ]
+
+
+def _reach(formation: Formation) -> float:
+    """How far the shape's farthest mounting point lies from the load's centre (m)."""
+    return float(np.hypot(*formation.offsets.T).max())
 
 
 def _noise_aware(params: ExecutorParams, sigma: float) -> ExecutorParams:

@@ -168,7 +168,6 @@ class Runtime:
         ) = None
         self._last_prune = 0.0
         self.tick_s: list[float] = []
-        self.alloc_latency: list[float] = []
         self.ticks = 0
         self.paused = False
         for rid in offline:
@@ -422,7 +421,6 @@ class Runtime:
         updates: list[dict[str, Any]] = []
         robots: list[dict[str, Any]] | None = None
         for d in decisions:
-            self.alloc_latency.append(d.compute_s)
             if self.metrics is not None:
                 self.metrics.allocation_latency.labels(level=str(d.level)).observe(
                     d.compute_s
@@ -464,8 +462,6 @@ class Runtime:
         if robots is not None:
             with self.write_lock, self.engine.begin() as conn:
                 self._upsert_robots(conn, robots, at)
-        if len(self.alloc_latency) > 10_000:
-            del self.alloc_latency[:5_000]
         for tid in forget:
             self.sim.forget(tid)
 

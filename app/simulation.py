@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import csv
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
@@ -99,7 +98,8 @@ class Simulation:
         self.decisions: list[Decision] = []
         self.timers = {"allocation": 0.0}
         self._done: set[str] = set()
-        self.log: list[ExecEvent] = []
+        # the newest executor events (a service runs for weeks: keep a window)
+        self.log: deque[ExecEvent] = deque(maxlen=10_000)
         self._pickup_heading: dict[str, float | None] = {}
 
     # -- the loop ----------------------------------------------------------------
@@ -210,6 +210,7 @@ class Simulation:
             self._tasks.pop(task_id, None)
             self._pickup_heading.pop(task_id, None)
             self.dispatcher.forget(task_id)
+            self.executor.forget(task_id)
 
     def _set(self, rec: TaskRecord, status: str, detail: str) -> None:
         rec.status = status
@@ -494,11 +495,3 @@ class Simulation:
             "wall_time_s": round(wall_s, 3),
             "real_time_factor": round(self.time / wall_s, 1) if wall_s > 0 else None,
         }
-
-
-def run_file(path: str | Path, **kwargs: Any) -> SimulationResult:
-    """Load and run a scenario file (a convenience for scripts)."""
-    from sim import load_scenario
-
-    max_time = kwargs.pop("max_time", 3600.0)
-    return Simulation(load_scenario(path), **kwargs).run(max_time)

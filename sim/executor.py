@@ -265,7 +265,8 @@ class Executor:
         self.deadlocks = 0
         self.deadlocks_resolved = 0
         self.replans = 0
-        self.tick_s: list[float] = []
+        # tick times for the metrics: the newest 200,000 (10,000 s at 20 Hz)
+        self.tick_s: deque[float] = deque(maxlen=200_000)
         self.timers = {"control": 0.0, "planning": 0.0, "world": 0.0}
         self._events: list[ExecEvent] = []
 
@@ -397,6 +398,11 @@ class Executor:
         r.online = True
         self._clear_motion(r)
         return self._take(self._emit("online", None, "", robots=(r.id,)))
+
+    def forget(self, task_id: str) -> None:
+        """Drop the formation record of an ended task (a long run keeps no history)."""
+        if task_id not in self.tasks:
+            self.records = [r for r in self.records if r.task != task_id]
 
     def _take(self, ev: ExecEvent) -> ExecEvent:
         """An event returned to the caller at once, so not again by the next step."""

@@ -8,11 +8,9 @@ write. A task is committed before 201 is answered, then handed to the runtime.
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import hmac
 import json
 import logging
-import uuid
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -23,21 +21,17 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse, StreamingResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from sqlalchemy import String, cast, func, insert, select
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy import String, cast, func, select
 
 import scenarios
 from allocation import DispatcherParams, InfeasibleTask, InvalidInput
 from app.db import (
     DecisionRow,
     EventRow,
-    IdempotencyRow,
     TaskLabelRow,
     TaskRow,
     create_engine_for,
-    now_utc,
     session_factory,
-    table,
     write_lock,
 )
 from app.metrics import ServiceMetrics
@@ -49,16 +43,16 @@ from app.schemas import (
     EstimateOut,
     EventOut,
     FleetOut,
-    Point,
     RobotOut,
     TaskIn,
     TaskOut,
     TaskPage,
     TeamOut,
 )
+from app.service import TaskService, geometry_error, spec_of, task_out
 from app.settings import Role, Settings, hash_key
 from app.simulation import FINAL
-from sim import MapError, Scenario, SimError, TaskSpec, load_scenario
+from sim import Scenario, SimError, load_scenario
 
 __all__ = ["create_app", "load_service_scenario"]
 
@@ -71,13 +65,6 @@ def load_service_scenario(name_or_path: str) -> Scenario:
     if not p.exists() and name_or_path in scenarios.names():
         p = scenarios.path(name_or_path)
     return load_scenario(p)
-
-
-# Core statements, compiled once: the ORM's per-call work is most of a POST's cost
-_INSERT_TASK = insert(table(TaskRow)).returning(table(TaskRow).c.seq)
-_INSERT_LABEL = insert(table(TaskLabelRow))
-_INSERT_IDEMPOTENCY = insert(table(IdempotencyRow))
-_INSERT_EVENT = insert(table(EventRow))
 
 
 def _error(status: int, loc: list[str], msg: str, kind: str) -> JSONResponse:
@@ -127,71 +114,6 @@ class _BodyLimit:
 
 class _TooBig(Exception):
     pass
-
-
-def _task_out(row: TaskRow) -> TaskOut:
-    return TaskOut(
-        id=row.id,
-        status=row.status,  # type: ignore[arg-type]
-        phase=row.phase,  # type: ignore[arg-type]
-        pickup=Point(x=row.pickup_x, y=row.pickup_y),
-        dropoff=Point(x=row.dropoff_x, y=row.dropoff_y),
-        dropoff_heading=row.dropoff_heading,
-        robots_required=row.robots_required,
-        priority=row.priority,
-        formation=row.formation,
-        assign_to=row.assign_to,
-        labels=row.labels or {},
-        robots=row.robots or [],
-        reason=row.reason or "",
-        attempts=row.attempts or 0,
-        created_at=row.created_at,
-        assigned_at=row.assigned_at,
-        started_at=row.started_at,
-        finished_at=row.finished_at,
-        estimated_duration_s=row.estimated_s,
-        actual_duration_s=row.actual_s,
-    )
-
-
-def _spec(task_id: str, body: TaskIn) -> TaskSpec:
-    return TaskSpec.model_validate(
-        {
-            "id": task_id,
-            "pickup": [body.pickup.x, body.pickup.y],
-            "dropoff": [body.dropoff.x, body.dropoff.y],
-            "dropoff_heading": body.dropoff_heading,
-            "robots_required": body.robots_required,
-            "priority": body.priority,
-            "formation": body.formation.model_dump(exclude_none=True)
-            if body.formation
-            else None,
-        }
-    )
-
-
-def _geometry_error(exc: Exception) -> HTTPException:
-    """A map or fleet problem as 422 naming the field."""
-    if isinstance(exc, MapError):
-        field = "dropoff" if "dropoff" in exc.what else "pickup"
-        msg = f"{field} ({exc.point[0]:g}, {exc.point[1]:g}) {exc.reason}"
-        return HTTPException(
-            422, [{"loc": ["body", field], "msg": msg, "type": "value_error.map"}]
-        )
-    if isinstance(exc, InfeasibleTask):
-        return HTTPException(
-            422,
-            [
-                {
-                    "loc": ["body", "robots_required"],
-                    "msg": exc.reason,
-                    "type": "value_error.fleet",
-                }
-            ],
-        )
-    return HTTPException(
-        422, [{"loc": ["body"], "msg": str(exc), "type": "value_error"}]
-    )
 
 
 def create_app(
@@ -280,42 +202,12 @@ def create_app(
 
     # -- tasks ---------------------------------------------------------------
 
-    def _validate(spec: TaskSpec, body: TaskIn) -> None:
-        try:
-            runtime.sim.validate(spec)
-        except (SimError, InfeasibleTask) as exc:
-            raise _geometry_error(exc) from None
-        if body.assign_to:
-            snap = runtime.snapshot
-            for rid in body.assign_to:
-                robot = snap.robot(rid)
-                if robot is None:
-                    raise HTTPException(
-                        422,
-                        [
-                            {
-                                "loc": ["body", "assign_to"],
-                                "msg": f"unknown robot {rid!r}",
-                                "type": "value_error.robot",
-                            }
-                        ],
-                    )
-                if not robot.online:
-                    raise HTTPException(
-                        422,
-                        [
-                            {
-                                "loc": ["body", "assign_to"],
-                                "msg": f"robot {rid!r} is offline",
-                                "type": "value_error.robot",
-                            }
-                        ],
-                    )
+    service = TaskService(runtime, lock, metrics)
+    app.state.service = service
 
     @app.post("/v1/tasks", status_code=201, response_model=TaskOut, tags=["tasks"])
     async def create_task(
         body: TaskIn,
-        response: Response,
         _: Writer,
         idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
     ) -> Any:
@@ -324,125 +216,14 @@ def create_app(
 
         Runs on the event loop: its database work is one short local transaction,
         cheaper than the hand-off to a worker thread it would otherwise take."""
-        digest = hashlib.sha256(
-            json.dumps(body.model_dump(mode="json"), sort_keys=True).encode()
-        ).hexdigest()
-        if idempotency_key is not None:
-            existing = _replay(idempotency_key, digest)
-            if existing is not None:
-                response.headers["Idempotent-Replayed"] = "true"
-                return existing
-        task_id = "t-" + uuid.uuid4().hex[:16]
-        spec = _spec(task_id, body)
-        _validate(spec, body)
-        at = now_utc()
-        values = {
-            "id": task_id,
-            "status": "queued",
-            "phase": None,
-            "pickup_x": body.pickup.x,
-            "pickup_y": body.pickup.y,
-            "dropoff_x": body.dropoff.x,
-            "dropoff_y": body.dropoff.y,
-            "dropoff_heading": body.dropoff_heading,
-            "robots_required": body.robots_required,
-            "priority": body.priority,
-            "formation": body.formation.model_dump(exclude_none=True)
-            if body.formation
-            else None,
-            "assign_to": body.assign_to,
-            "labels": dict(body.labels),
-            "robots": [],
-            "reason": "",
-            "attempts": 0,
-            "created_at": at,
-        }
-        try:
-            with lock, engine.begin() as conn:
-                seq = conn.execute(_INSERT_TASK, values).scalar_one()
-                if body.labels:
-                    conn.execute(
-                        _INSERT_LABEL,
-                        [
-                            {"task_seq": seq, "key": k, "value": v}
-                            for k, v in body.labels.items()
-                        ],
-                    )
-                if idempotency_key is not None:
-                    conn.execute(
-                        _INSERT_IDEMPOTENCY,
-                        {
-                            "key": idempotency_key,
-                            "request_hash": digest,
-                            "task_id": task_id,
-                            "created_at": at,
-                        },
-                    )
-                conn.execute(
-                    _INSERT_EVENT,
-                    {
-                        "at": at,
-                        "sim_time": runtime.snapshot.time,
-                        "kind": "created",
-                        "task_id": task_id,
-                        "robot_id": None,
-                        "data": {"priority": body.priority},
-                    },
-                )
-        except IntegrityError:
-            # the same key raced us: answer with the task the other request made
-            if idempotency_key is not None:
-                existing = _replay(idempotency_key, digest)
-                if existing is not None:
-                    response.headers["Idempotent-Replayed"] = "true"
-                    return existing
-            raise
-        row = TaskRow(**values)
-        metrics.tasks_created.inc()
-        assign = tuple(body.assign_to) if body.assign_to else None
-        runtime.post(lambda sim: _admit(sim, spec, assign))
+        task, replayed = service.submit(body, idempotency_key)
         # serialised by pydantic's own encoder: skips FastAPI's second validation
         return Response(
-            _task_out(row).model_dump_json(),
+            task.model_dump_json(),
             status_code=201,
             media_type="application/json",
+            headers={"Idempotent-Replayed": "true"} if replayed else None,
         )
-
-    def _admit(sim: Any, spec: TaskSpec, assign: tuple[str, ...] | None) -> None:
-        try:
-            sim.add_task(spec, assign)
-        except (InvalidInput, SimError, InfeasibleTask) as exc:
-            # the fleet changed between the check and now (a robot went offline)
-            rec_fail(spec.id, str(exc))
-
-    def rec_fail(task_id: str, reason: str) -> None:
-        with lock, sessions.begin() as s:
-            row = s.scalar(select(TaskRow).where(TaskRow.id == task_id))
-            if row is not None and row.status not in FINAL:
-                row.status, row.reason, row.finished_at = "failed", reason, now_utc()
-                s.add(
-                    EventRow(
-                        at=now_utc(),
-                        sim_time=runtime.snapshot.time,
-                        kind="failed",
-                        task_id=task_id,
-                        robot_id=None,
-                        data={"detail": reason, "status": "failed"},
-                    )
-                )
-
-    def _replay(key: str, digest: str) -> TaskOut | None:
-        with sessions() as s:
-            idem = s.get(IdempotencyRow, key)
-            if idem is None:
-                return None
-            if idem.request_hash != digest:
-                raise HTTPException(
-                    409,
-                    "Idempotency-Key was used before with a different body",
-                )
-            row = s.scalar(select(TaskRow).where(TaskRow.id == idem.task_id))
-            return _task_out(row) if row is not None else None
 
     def _row(s: Any, task_id: str) -> TaskRow:
         row = s.scalar(select(TaskRow).where(TaskRow.id == task_id))
@@ -512,7 +293,7 @@ def create_app(
         more = len(rows) > limit
         rows = rows[:limit]
         return TaskPage(
-            items=[_task_out(r) for r in rows],
+            items=[task_out(r) for r in rows],
             next_cursor=str(rows[-1].seq) if more and rows else None,
         )
 
@@ -520,7 +301,7 @@ def create_app(
     def get_task(task_id: str, _: Reader) -> TaskOut:
         """One task: status and phase, robots, timestamps, durations."""
         with sessions() as s:
-            return _task_out(_row(s, task_id))
+            return task_out(_row(s, task_id))
 
     @app.get(
         "/v1/tasks/{task_id}/events", response_model=list[EventOut], tags=["tasks"]
@@ -571,17 +352,17 @@ def create_app(
         except InvalidInput as exc:
             raise HTTPException(409, str(exc)) from None
         with sessions() as s:
-            return _task_out(_row(s, task_id))
+            return task_out(_row(s, task_id))
 
     @app.post("/v1/estimates", response_model=EstimateOut, tags=["tasks"])
     def estimate(body: TaskIn, _: Reader) -> EstimateOut:
         """What the task would cost and when it would finish, without booking it."""
-        spec = _spec("estimate", body)
-        _validate(spec, body)
+        spec = spec_of("estimate", body)
+        service.validate(spec, body)
         try:
             q = runtime.call(lambda sim: (sim.time, sim.quote(spec)))
         except (InfeasibleTask, SimError) as exc:
-            raise _geometry_error(exc) from None
+            raise geometry_error(exc) from None
         now, quote = q
         return EstimateOut(
             robots=quote["robots"],
@@ -620,8 +401,7 @@ def create_app(
         return _robot_out(robot_id)
 
     def _maintenance(robot_id: str, online: bool) -> RobotOut:
-        _robot_out(robot_id)
-        runtime.call(lambda sim: sim.set_online(robot_id, online))
+        service.set_online(robot_id, online)
         return _robot_out(robot_id)
 
     @app.post("/v1/robots/{robot_id}/offline", response_model=RobotOut, tags=["robots"])

@@ -11,6 +11,7 @@ import asyncio
 import hmac
 import json
 import logging
+import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -157,9 +158,27 @@ def create_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         runtime.start()
+        dashboard = None
+        if settings.dashboard:
+            from app.dashboard import Dashboard
+
+            dashboard = Dashboard(
+                runtime,
+                service,
+                scenario,
+                settings.dashboard_host,
+                settings.dashboard_port,
+                settings.dashboard_rate_hz,
+            )
+            dashboard.start()
+            app.state.dashboard = dashboard
+            print(f"Dashboard: {dashboard.url}  (local only, no authentication)")
+            sys.stdout.flush()
         try:
             yield
         finally:
+            if dashboard is not None:
+                dashboard.stop()
             runtime.stop()
             engine.dispose()
 

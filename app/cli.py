@@ -139,7 +139,7 @@ def _settings(args: argparse.Namespace) -> Any:
 
     from app.settings import Settings
 
-    overrides = {
+    overrides: dict[str, Any] = {
         k: v
         for k, v in {
             "scenario": getattr(args, "scenario", None),
@@ -147,6 +147,7 @@ def _settings(args: argparse.Namespace) -> Any:
             "host": getattr(args, "host", None),
             "port": getattr(args, "port", None),
             "dashboard_port": getattr(args, "dashboard_port", None),
+            "dashboard": False if getattr(args, "no_dashboard", False) else None,
             "database_url": getattr(args, "database", None),
         }.items()
         if v is not None
@@ -250,14 +251,19 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_simulate)
 
-    p = sub.add_parser("serve", help="run the service: API, simulation (and dashboard)")
+    p = sub.add_parser("serve", help="run the service: API, simulation, dashboard")
     p.add_argument("--scenario", help="map and fleet (default warehouse-demo)")
     p.add_argument(
         "--speed", type=_non_negative, help="simulation speed (1 = real time)"
     )
     p.add_argument("--host", help="bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, help="API port (default 8000)")
-    p.add_argument("--dashboard-port", type=int, help="dashboard port (default 8080)")
+    p.add_argument(
+        "--dashboard-port", type=int, help="dashboard port (default 8080, local only)"
+    )
+    p.add_argument(
+        "--no-dashboard", action="store_true", help="serve the API without the page"
+    )
     p.add_argument("--database", metavar="URL", help="database URL (default SQLite)")
     p.set_defaults(func=_cmd_serve)
 

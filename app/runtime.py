@@ -145,6 +145,7 @@ class Runtime:
         poses, offline = self._stored_robots()
         # the service takes its tasks from the API, not from the scenario file
         scenario = scenario.model_copy(update={"tasks": [], "events": []})
+        self.scenario = scenario
         self.sim = Simulation(
             scenario,
             dt=self.dt,

@@ -4,6 +4,7 @@ arguments to :class:`Settings`); nothing is read or connected at import."""
 from __future__ import annotations
 
 import hashlib
+import ipaddress
 import json
 import math
 from typing import Literal
@@ -14,6 +15,15 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 __all__ = ["ApiKey", "Role", "Settings", "hash_key"]
 
 Role = Literal["operator", "read-only"]
+
+
+def _loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def hash_key(key: str) -> str:
@@ -63,8 +73,11 @@ class Settings(BaseSettings):
     retry_budget: int = 2
     host: str = "127.0.0.1"
     port: int = 8000
-    dashboard_port: int = 8080
     dashboard: bool = True
+    dashboard_host: str = "127.0.0.1"
+    dashboard_port: int = 8080
+    dashboard_rate_hz: float = 10.0
+    dashboard_allow_remote: bool = False
     max_body_bytes: int = 64 * 1024
     max_page_size: int = 500
     event_retention: int = 100_000
@@ -93,6 +106,18 @@ class Settings(BaseSettings):
             raise ValueError("control_rate_hz: must be > 0")
         if not 0 <= self.urgent_threshold <= 101:
             raise ValueError("urgent_threshold: must be between 0 and 101")
+        if not self.dashboard_rate_hz > 0:
+            raise ValueError("dashboard_rate_hz: must be > 0")
+        if (
+            self.dashboard
+            and not _loopback(self.dashboard_host)
+            and not self.dashboard_allow_remote
+        ):
+            raise ValueError(
+                f"dashboard_host: {self.dashboard_host!r} is not a loopback address; "
+                "the dashboard has no authentication, so it stays local unless "
+                "DISPATCHER_DASHBOARD_ALLOW_REMOTE=true (or use an SSH tunnel)"
+            )
         if self.api_key is not None and len(self.api_key) < 16:
             raise ValueError("api_key: must be at least 16 characters")
         return self

@@ -75,6 +75,7 @@ def make_settings(db_url: str, **kw: Any) -> Settings:
         "api_keys": [{"key": READER, "role": "read-only"}],
         "batch_period_s": 1.0,
         "time_budget_s": 0.05,
+        "dashboard": False,
     }
     base.update(kw)
     return Settings(**base)

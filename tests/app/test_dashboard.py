@@ -1,0 +1,171 @@
+"""The dashboard without a browser: what it draws from snapshots, and its form and
+buttons going through the service like the API."""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from pydantic import ValidationError
+
+from app.api import create_app
+from app.dashboard import (
+    STAGE_COLORS,
+    Dashboard,
+    fleet_markdown,
+    prism,
+    robot_instances,
+    robot_mesh,
+    yaw_wxyz,
+)
+from app.runtime import RobotView
+from app.settings import Settings
+from tests.app.conftest import AUTH, advance, make_settings
+from tests.app.test_api import TEAM
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def served(tmp_path: Path) -> Iterator[tuple[TestClient, Dashboard]]:
+    """The service in deterministic mode with its dashboard serving on loopback."""
+    app = create_app(make_settings(f"sqlite:///{tmp_path / 'd.db'}"), threaded=False)
+    with TestClient(app) as client:
+        state = client.app.state  # type: ignore[attr-defined]
+        dash = Dashboard(
+            state.runtime,
+            state.service,
+            state.runtime.scenario,
+            port=_free_port(),
+        )
+        dash.start()
+        try:
+            yield client, dash
+        finally:
+            dash.stop()
+
+
+def _robot(rid: str, stage: str, online: bool = True, theta: float = 0.0) -> RobotView:
+    return RobotView(rid, 1.0, 2.0, theta, "busy", online, None, (), stage)
+
+
+def test_robots_are_coloured_by_stage_and_turned_by_heading() -> None:
+    robots = [
+        _robot("a", "idle"),
+        _robot("b", "S2", theta=np.pi / 2),
+        _robot("c", "to_pickup", online=False),
+    ]
+    positions, wxyzs, colors = robot_instances(robots)
+    assert positions.shape == (3, 3) and np.allclose(positions[0], (1, 2, 0))
+    assert [tuple(c) for c in colors] == [
+        STAGE_COLORS["idle"],
+        STAGE_COLORS["S2"],
+        STAGE_COLORS["offline"],
+    ]
+    # the quaternion turns +x onto the heading
+    w, _, _, z = wxyzs[1]
+    angle = 2 * np.arctan2(z, w)
+    assert angle == pytest.approx(np.pi / 2)
+    assert np.allclose(np.linalg.norm(yaw_wxyz(np.linspace(-3, 3, 7)), axis=1), 1.0)
+
+
+def test_prism_is_closed_and_faces_outwards() -> None:
+    square = np.array([[0, 0], [2, 0], [2, 1], [0, 1]], dtype=float)
+    v, f = prism(square, 0.0, 0.5)
+    edges: dict[tuple[int, int], int] = {}
+    for tri in f:
+        for a, b in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])):
+            edges[(a, b)] = edges.get((a, b), 0) + 1
+    # closed and consistently wound: every directed edge once, its reverse once
+    assert all(n == 1 and edges.get((b, a)) == 1 for (a, b), n in edges.items())
+    p = v[f]
+    volume = np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6
+    assert volume == pytest.approx(2 * 1 * 0.5)
+    body_v, body_f = robot_mesh(0.5)
+    assert body_f.max() < len(body_v)
+
+
+def test_fleet_summary_names_states_statuses_and_queue(
+    served: tuple[TestClient, Dashboard],
+) -> None:
+    client, dash = served
+    client.post("/v1/robots/r1/offline", headers=AUTH)
+    dash.runtime.sim.dispatcher._next_batch = 1e9  # keep the task in the pool
+    client.post("/v1/tasks", json=TEAM, headers=AUTH)
+    advance(client, 0.6)  # task tallies are refreshed twice a simulated second
+    text = fleet_markdown(dash.runtime.snapshot)
+    assert "offline 1" in text and "idle 9" in text
+    assert "queued 1" in text and "Queue depth**: 1" in text
+
+
+def test_form_posts_through_the_service_and_shows_errors(
+    served: tuple[TestClient, Dashboard],
+) -> None:
+    client, dash = served
+    msg = dash.post({"pickup": {"x": 10.0, "y": 14.5}, "dropoff": {"x": 5, "y": 5}})
+    assert msg.startswith("**Rejected**") and "pickup" in msg and "rack" in msg
+    msg = dash.post(
+        {
+            "pickup": {"x": 46, "y": 2},
+            "dropoff": {"x": 22.43, "y": 13.1},
+            "dropoff_heading": "north",
+        }
+    )
+    assert "dropoff_heading" in msg
+    assert client.get("/v1/tasks", headers=AUTH).json()["items"] == []
+    # the form's own widgets, as an operator fills them in
+    dash.in_pickup.value = (46.0, 2.0)
+    dash.in_dropoff.value = (22.43, 13.1)
+    dash.in_priority.value = 85
+    dash.post_form()
+    assert dash.md_post.content.startswith("**Posted**")
+    (task,) = client.get("/v1/tasks", headers=AUTH).json()["items"]
+    assert task["id"] in dash.md_post.content and task["priority"] == 85
+    with pytest.raises(ValidationError):
+        Settings(dashboard_host="0.0.0.0")
+
+
+def test_robot_buttons_take_robots_out_and_back(
+    served: tuple[TestClient, Dashboard],
+) -> None:
+    client, dash = served
+    dash.dd_robot.value = "r3"
+    assert "offline" in dash.maintenance(False)
+    assert client.get("/v1/robots/r3", headers=AUTH).json()["online"] is False
+    assert "idle" in dash.maintenance(True)
+    assert client.get("/v1/robots/r3", headers=AUTH).json()["online"] is True
+    assert "Refused" in dash.maintenance(False, robot_id="nobody")
+
+
+def test_a_carrying_team_is_drawn_and_plotted(
+    served: tuple[TestClient, Dashboard],
+) -> None:
+    client, dash = served
+    task = client.post("/v1/tasks", json=TEAM, headers=AUTH).json()
+    drawn_load = False
+    for _ in range(300):
+        advance(client, 0.5)
+        dash.frame()
+        drawn_load = drawn_load or task["id"] in dash._loads
+        hist = dash.histories.get(task["id"])
+        if drawn_load and hist is not None and hist.last_stage == "S2":
+            break
+    assert drawn_load, "no load drawn while the team carried"
+    hist = dash.histories[task["id"]]
+    data = hist.arrays()
+    assert len(data) == 1 + len(hist.edges) + 2 and len(data[0]) >= 2
+    assert set(np.unique(data[-1])) <= {1.0, 2.0} and data[-1][-1] == 2.0
+    # the live plot follows the selected team (panels redraw every fifth frame)
+    for _ in range(5):
+        dash.frame()
+    assert dash._plot is not None and dash._plot_key == (task["id"], len(hist.edges))
+    assert dash.server is not None
+    assert dash.server.request_share_url() is None  # never a public tunnel

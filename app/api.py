@@ -18,11 +18,14 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request, Response
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse, StreamingResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from sqlalchemy import String, cast, func, select
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 import scenarios
 from allocation import DispatcherParams, InfeasibleTask, InvalidInput
@@ -41,6 +44,7 @@ from app.runtime import Runtime
 from app.schemas import (
     AllocationOut,
     DecisionOut,
+    ErrorOut,
     EstimateOut,
     EventOut,
     FleetOut,
@@ -117,6 +121,26 @@ class _TooBig(Exception):
     pass
 
 
+# one server-sent event: its id (resume from it), kind, and a JSON payload
+_SSE_EVENT = {
+    "type": "object",
+    "required": ["id", "event", "data"],
+    "properties": {
+        "id": {"type": "string"},
+        "event": {"type": "string"},
+        "data": {"type": "string", "contentMediaType": "application/json"},
+    },
+}
+
+
+class _EventStream(StreamingResponse):
+    media_type = "text/event-stream"
+
+
+class _PrometheusText(Response):
+    media_type = "text/plain"
+
+
 def create_app(
     settings: Settings | None = None,
     threaded: bool = True,
@@ -191,6 +215,7 @@ def create_app(
             "`Authorization: Bearer <key>`."
         ),
         lifespan=lifespan,
+        responses=_errors(401, 403, 413, 429),
     )
     app.state.runtime = runtime
     app.state.settings = settings
@@ -219,12 +244,32 @@ def create_app(
         ]
         return JSONResponse({"detail": errors}, status_code=422)
 
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> Response:
+        headers = dict(exc.headers or {})
+        if exc.status_code == 400:  # a body that is not JSON at all (bad UTF-8)
+            return _error(
+                422, ["body"], f"not valid JSON: {exc.detail}", "json_invalid"
+            )
+        if exc.status_code == 405:
+            # Starlette names only the first route on the path; list them all
+            headers["Allow"] = ", ".join(sorted(_methods_at(app, request.scope)))
+        return await http_exception_handler(
+            request, StarletteHTTPException(exc.status_code, exc.detail, headers)
+        )
+
     # -- tasks ---------------------------------------------------------------
 
     service = TaskService(runtime, lock, metrics)
     app.state.service = service
 
-    @app.post("/v1/tasks", status_code=201, response_model=TaskOut, tags=["tasks"])
+    @app.post(
+        "/v1/tasks",
+        status_code=201,
+        response_model=TaskOut,
+        tags=["tasks"],
+        responses=_errors(409),
+    )
     async def create_task(
         body: TaskIn,
         _: Writer,
@@ -295,7 +340,7 @@ def create_app(
                 TaskLabelRow.key == key, TaskLabelRow.value == value
             )
         if cursor is not None:
-            if not cursor.isdigit():
+            if not cursor.isdigit() or int(cursor) > _MAX_ID:
                 raise HTTPException(
                     422,
                     [
@@ -316,14 +361,22 @@ def create_app(
             next_cursor=str(rows[-1].seq) if more and rows else None,
         )
 
-    @app.get("/v1/tasks/{task_id}", response_model=TaskOut, tags=["tasks"])
+    @app.get(
+        "/v1/tasks/{task_id}",
+        response_model=TaskOut,
+        tags=["tasks"],
+        responses=_errors(404),
+    )
     def get_task(task_id: str, _: Reader) -> TaskOut:
         """One task: status and phase, robots, timestamps, durations."""
         with sessions() as s:
             return task_out(_row(s, task_id))
 
     @app.get(
-        "/v1/tasks/{task_id}/events", response_model=list[EventOut], tags=["tasks"]
+        "/v1/tasks/{task_id}/events",
+        response_model=list[EventOut],
+        tags=["tasks"],
+        responses=_errors(404),
     )
     def task_events(task_id: str, _: Reader) -> list[EventOut]:
         """Every recorded change of the task, oldest first."""
@@ -337,7 +390,10 @@ def create_app(
             return [EventOut.model_validate(r, from_attributes=True) for r in rows]
 
     @app.get(
-        "/v1/tasks/{task_id}/allocation", response_model=AllocationOut, tags=["tasks"]
+        "/v1/tasks/{task_id}/allocation",
+        response_model=AllocationOut,
+        tags=["tasks"],
+        responses=_errors(404),
     )
     def task_allocation(task_id: str, _: Reader) -> AllocationOut:
         """The allocation decisions about the task: method, bids, costs, why."""
@@ -355,7 +411,12 @@ def create_app(
                 ],
             )
 
-    @app.post("/v1/tasks/{task_id}/cancel", response_model=TaskOut, tags=["tasks"])
+    @app.post(
+        "/v1/tasks/{task_id}/cancel",
+        response_model=TaskOut,
+        tags=["tasks"],
+        responses=_errors(404, 409),
+    )
     def cancel_task(task_id: str, _: Writer) -> TaskOut:
         """Cancel a task that has not ended; a carrying team sets the load down."""
         with sessions() as s:
@@ -414,7 +475,12 @@ def create_app(
         """Every robot: pose, state, task, queue."""
         return [_robot_out(r.id) for r in runtime.snapshot.robots]
 
-    @app.get("/v1/robots/{robot_id}", response_model=RobotOut, tags=["robots"])
+    @app.get(
+        "/v1/robots/{robot_id}",
+        response_model=RobotOut,
+        tags=["robots"],
+        responses=_errors(404),
+    )
     def robot(robot_id: str, _: Reader) -> RobotOut:
         """One robot."""
         return _robot_out(robot_id)
@@ -423,12 +489,22 @@ def create_app(
         service.set_online(robot_id, online)
         return _robot_out(robot_id)
 
-    @app.post("/v1/robots/{robot_id}/offline", response_model=RobotOut, tags=["robots"])
+    @app.post(
+        "/v1/robots/{robot_id}/offline",
+        response_model=RobotOut,
+        tags=["robots"],
+        responses=_errors(404),
+    )
     def offline(robot_id: str, _: Writer) -> RobotOut:
         """Take a robot out of service; what it held is reallocated."""
         return _maintenance(robot_id, False)
 
-    @app.post("/v1/robots/{robot_id}/online", response_model=RobotOut, tags=["robots"])
+    @app.post(
+        "/v1/robots/{robot_id}/online",
+        response_model=RobotOut,
+        tags=["robots"],
+        responses=_errors(404),
+    )
     def online(robot_id: str, _: Writer) -> RobotOut:
         """Return a robot to service."""
         return _maintenance(robot_id, True)
@@ -467,12 +543,19 @@ def create_app(
             allocation=snap.allocation,
         )
 
-    @app.get("/v1/events", tags=["events"])
+    @app.get(
+        "/v1/events",
+        tags=["events"],
+        response_class=_EventStream,
+        responses={
+            200: {"content": {"text/event-stream": {"schema": {"type": "string"}}}}
+        },
+    )
     async def events(
         request: Request,
         _: Reader,
         last_event_id: Annotated[str | None, Header()] = None,
-        after: Annotated[int | None, Query(ge=0)] = None,
+        after: Annotated[int | None, Query(ge=0, le=_MAX_ID)] = None,
         follow: bool = True,
     ) -> StreamingResponse:
         """Server-sent events of task, robot and team changes. Resume with
@@ -480,7 +563,7 @@ def create_app(
         ends."""
         start = after if after is not None else 0
         if last_event_id is not None and last_event_id.isdigit():
-            start = int(last_event_id)
+            start = min(int(last_event_id), _MAX_ID)
 
         async def stream() -> AsyncIterator[bytes]:
             last = start
@@ -524,7 +607,12 @@ def create_app(
         snap = runtime.snapshot
         return {"status": "ok", "sim_time_s": snap.time, "ticks": snap.tick}
 
-    @app.get("/metrics", tags=["ops"])
+    @app.get(
+        "/metrics",
+        tags=["ops"],
+        response_class=_PrometheusText,
+        responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}},
+    )
     def prometheus() -> Response:
         """Prometheus text format."""
         metrics.refresh()
@@ -532,6 +620,16 @@ def create_app(
             generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST
         )
 
+    def openapi() -> dict[str, Any]:
+        """The generated schema, with the event stream's events described."""
+        if app.openapi_schema is None:
+            schema = FastAPI.openapi(app)
+            ok = schema["paths"]["/v1/events"]["get"]["responses"]["200"]
+            ok["content"] = {"text/event-stream": {"schema": _SSE_EVENT}}
+            _link_tasks(schema)
+        return app.openapi_schema  # type: ignore[return-value]
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app
 
 
@@ -568,6 +666,58 @@ async def _writer(role: Annotated[Role, Depends(_caller)]) -> Role:
 
 Reader = Annotated[Role, Depends(_caller)]
 Writer = Annotated[Role, Depends(_writer)]
+
+
+_ERROR_WHY = {
+    401: "no valid bearer key",
+    403: "a read-only key on a write",
+    404: "no such task or robot",
+    409: "the task has ended, or the Idempotency-Key was used with another body",
+    413: "the request body is over the limit",
+    429: "too many requests for this key (see Retry-After)",
+}
+
+
+def _link_tasks(schema: dict[str, Any]) -> None:
+    """OpenAPI links from a created task to what can be asked about it, so clients
+    and stateful fuzzers can follow them."""
+    paths = schema["paths"]
+    task = {"task_id": "$response.body#/id"}
+    targets = {
+        "GetTask": ("/v1/tasks/{task_id}", "get"),
+        "TaskEvents": ("/v1/tasks/{task_id}/events", "get"),
+        "TaskAllocation": ("/v1/tasks/{task_id}/allocation", "get"),
+        "CancelTask": ("/v1/tasks/{task_id}/cancel", "post"),
+    }
+    links = {
+        name: {"operationId": paths[path][verb]["operationId"], "parameters": task}
+        for name, (path, verb) in targets.items()
+    }
+    paths["/v1/tasks"]["post"]["responses"]["201"]["links"] = links
+
+
+_MAX_ID = 2**63 - 1  # the largest id a database integer column holds
+
+
+def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI entries for error statuses, all with the :class:`ErrorOut` body."""
+    return {c: {"model": ErrorOut, "description": _ERROR_WHY[c]} for c in codes}
+
+
+def _methods_at(app: FastAPI, scope: Any) -> set[str]:
+    """Every method some route accepts at the request's path."""
+    methods: set[str] = set()
+    for route in app.router.routes:
+        match, _ = route.matches({**scope, "method": "GET"})
+        if match != Match.NONE:
+            methods |= set(getattr(route, "methods", None) or ())
+        for m in ("POST", "PUT", "DELETE", "PATCH"):
+            match, _ = route.matches({**scope, "method": m})
+            if match == Match.FULL:
+                methods.add(m)
+    if "GET" in methods:
+        methods.add("HEAD")
+    return methods
 
 
 def _count_states(runtime: Runtime) -> dict[str, int]:

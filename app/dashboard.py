@@ -63,6 +63,8 @@ _BUSY = (33, 120, 243)
 PATH_COLOR = (84, 110, 122)
 PICKUP_COLOR = (0, 137, 123)
 DROPOFF_COLOR = (194, 24, 91)
+LABELS_UP_TO = 20  # robots; larger fleets start with labels off
+_NO_SHADOW: dict[str, Any] = {"cast_shadow": False, "receive_shadow": False}
 _BODY_H = 0.35  # robot body height (m)
 _LOAD_Z = 0.55  # underside of a carried load
 
@@ -282,6 +284,8 @@ class Dashboard:
         self._thread: threading.Thread | None = None
         self._loads: dict[str, _Load] = {}
         self._labels: dict[str, Any] = {}
+        self._lines: dict[str, Any] = {}
+        self._last_paths: Any = None
         self._sensed: frozenset[int] = frozenset()
         self._obstacles: list[Any] = []
         self._plot: Any = None
@@ -350,6 +354,8 @@ class Dashboard:
             0.7 * max(m.width, m.height),
         )
         server.initial_camera.look_at = (0.6 * m.width, 0.5 * m.height, 0.0)
+        # shadows are the costliest part of a frame in a software-rendered browser
+        server.scene.configure_default_lights(True, cast_shadow=False)
         self._build_map()
         radius = self.scenario.robot_model.radius
         self._robot_v, self._robot_f = robot_mesh(radius)
@@ -360,16 +366,28 @@ class Dashboard:
         assert self.server is not None
         scene = self.server.scene
         m = self.scenario.map
-        scene.add_grid(
+        # a plain slab and a 5 m line grid: cheaper to draw than a shader grid
+        scene.add_box(
             "/floor",
-            width=m.width,
-            height=m.height,
-            cell_size=1.0,
-            section_size=5.0,
-            plane_color=(235, 235, 230),
-            plane_opacity=1.0,
-            position=(m.width / 2, m.height / 2, -0.01),
+            color=(236, 236, 230),
+            dimensions=(m.width, m.height, 0.02),
+            position=(m.width / 2, m.height / 2, -0.02),
+            material="toon3",
+            **_NO_SHADOW,
         )
+        xs = np.arange(5.0, m.width, 5.0)
+        ys = np.arange(5.0, m.height, 5.0)
+        grid = [((x, 0.0, 0.0), (x, m.height, 0.0)) for x in xs] + [
+            ((0.0, y, 0.0), (m.width, y, 0.0)) for y in ys
+        ]
+        if grid:
+            scene.add_line_segments(
+                "/map/grid",
+                np.asarray(grid, dtype=np.float32),
+                (200, 200, 195),
+                thickness=1.0,
+                thickness_units="screen",
+            )
         corners = np.array(
             [[0, 0, 0], [m.width, 0, 0], [m.width, m.height, 0], [0, m.height, 0]],
             dtype=np.float32,
@@ -382,6 +400,8 @@ class Dashboard:
                 color=(141, 110, 99),
                 dimensions=(x1 - x0, y1 - y0, 1.2),
                 position=((x0 + x1) / 2, (y0 + y1) / 2, 0.6),
+                material="toon3",
+                **_NO_SHADOW,
             )
         for k, ob in enumerate(self.scenario.obstacles):
             if isinstance(ob, BoxObstacle):
@@ -402,6 +422,7 @@ class Dashboard:
                     color=(255, 160, 0),
                     opacity=0.35,
                     flat_shading=True,
+                    **_NO_SHADOW,
                 )
             )
 
@@ -410,7 +431,10 @@ class Dashboard:
         gui = self.server.gui
         with gui.add_folder("Fleet"):
             self.md_fleet = gui.add_markdown(fleet_markdown(self.runtime.snapshot))
-            self.cb_labels = gui.add_checkbox("Robot labels", True)
+            # a label is one message per move: on by default for small fleets only
+            self.cb_labels = gui.add_checkbox(
+                "Robot labels", len(self.runtime.snapshot.robots) <= LABELS_UP_TO
+            )
             self.cb_paths = gui.add_checkbox("Planned paths", True)
         with gui.add_folder("Recent tasks"):
             self.md_tasks = gui.add_markdown("No tasks yet.")
@@ -523,7 +547,8 @@ class Dashboard:
             self._draw_teams(snap)
             self._draw_markers(snap)
             self._draw_obstacles(snap)
-            self._draw_labels(snap)
+            if self.frames % 2 == 0:  # labels at half the frame rate
+                self._draw_labels(snap)
         if self.frames % 5 == 0:
             self._draw_panels(snap)
         if self.frames % 10 == 0:
@@ -544,6 +569,7 @@ class Dashboard:
                 batched_colors=colors,
                 material="toon3",
                 lod="off",
+                **_NO_SHADOW,
             )
             return
         self._robots.batched_positions = positions
@@ -559,6 +585,8 @@ class Dashboard:
         thickness: float,
         visible: bool = True,
     ) -> None:
+        """One line node for many segments; its points are updated in place while
+        their count stays the same, the node is re-sent only when it changes."""
         assert self.server is not None
         if not segs or not visible:
             pts = np.zeros((1, 2, 3), dtype=np.float32)
@@ -568,7 +596,14 @@ class Dashboard:
             pts = np.concatenate([xy, np.full((*xy.shape[:2], 1), z)], axis=2).astype(
                 np.float32
             )
-        self.server.scene.add_line_segments(
+        handle = self._lines.get(name)
+        if handle is not None and handle.points.shape == pts.shape:
+            if visible:
+                handle.points = pts
+            if handle.visible != visible:
+                handle.visible = visible
+            return
+        self._lines[name] = self.server.scene.add_line_segments(
             name,
             pts,
             color,
@@ -578,12 +613,17 @@ class Dashboard:
         )
 
     def _draw_paths(self, snap: Snapshot) -> None:
+        show = bool(self.cb_paths.value)
+        key = (show, snap.paths)
+        if key == self._last_paths:
+            return
+        self._last_paths = key
         segs = []
         for path in snap.paths.values():
             p = np.asarray(path, dtype=float)
             if len(p) >= 2:
                 segs.append(np.stack([p[:-1], p[1:]], axis=1))
-        self._segments("/paths", segs, PATH_COLOR, 0.03, 2.0, bool(self.cb_paths.value))
+        self._segments("/paths", segs, PATH_COLOR, 0.03, 2.0, show)
 
     def _draw_teams(self, snap: Snapshot) -> None:
         assert self.server is not None
@@ -630,7 +670,12 @@ class Dashboard:
                     outline = outline[::-1]
             v, f = prism(outline, _LOAD_Z, _LOAD_Z + 0.15)
             handle = self.server.scene.add_mesh_simple(
-                f"/loads/{tid}", v, f, color=(121, 85, 72), material="toon3"
+                f"/loads/{tid}",
+                v,
+                f,
+                color=(121, 85, 72),
+                material="toon3",
+                **_NO_SHADOW,
             )
             load = self._loads[tid] = _Load(handle, bearing)
         load.handle.position = (float(centre[0]), float(centre[1]), 0.0)
@@ -690,7 +735,10 @@ class Dashboard:
                 )
             if label.visible != show:
                 label.visible = show
-            if show:
+            if not show:
+                continue
+            x, y, _ = label.position
+            if abs(x - r.x) + abs(y - r.y) > 0.03:  # a position message per move
                 label.position = (r.x, r.y, _BODY_H + 0.3)
 
     def _draw_panels(self, snap: Snapshot) -> None:

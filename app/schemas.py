@@ -9,6 +9,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 __all__ = [
+    "ErrorOut",
     "EstimateOut",
     "FormationIn",
     "Point",
@@ -229,3 +230,17 @@ class FleetOut(BaseModel):
     queue_depth: int
     teams: int
     allocation: dict[str, Any]
+
+
+class ErrorItem(BaseModel):
+    """One problem with a request: where (``loc``), what (``msg``), its kind."""
+
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ErrorOut(BaseModel):
+    """Every 4xx body: a sentence, or the problems each naming its field."""
+
+    detail: str | list[ErrorItem]

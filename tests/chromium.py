@@ -45,8 +45,15 @@ def find_chromium() -> str | None:
 class Chromium:
     """One headless Chromium; ``with Chromium() as c: page = c.open(url)``."""
 
-    def __init__(self, binary: str | None = None, width: int = 1400, height: int = 850):
+    def __init__(
+        self,
+        binary: str | None = None,
+        width: int = 1400,
+        height: int = 850,
+        cpus: set[int] | None = None,
+    ):
         self.binary = binary or find_chromium()
+        self.cpus = cpus
         if self.binary is None:
             raise FileNotFoundError("no chromium on PATH")
         self.size = (width, height)
@@ -66,6 +73,8 @@ class Chromium:
         """Launch Chromium and attach Playwright to it."""
         from playwright.sync_api import sync_playwright
 
+        cpus = self.cpus
+
         self.proc = subprocess.Popen(
             [
                 str(self.binary),
@@ -77,6 +86,7 @@ class Chromium:
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
             start_new_session=True,
+            preexec_fn=(lambda: os.sched_setaffinity(0, cpus)) if cpus else None,
         )
         port_file = self.profile / "DevToolsActivePort"
         deadline = time.monotonic() + timeout

@@ -1,0 +1,85 @@
+"""Schemathesis against the service's own OpenAPI schema: generated requests to every
+operation (and call sequences along its links) get no 5xx, and every response
+matches the schema."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import schemathesis
+from fastapi.testclient import TestClient
+from hypothesis import HealthCheck, settings
+from schemathesis.specs.openapi.checks import positive_data_acceptance
+
+from app.api import create_app
+from tests.app.conftest import AUTH, make_settings
+
+_DB = Path(__file__).parent / ".fuzz.db"
+SENT = {"requests": 0}
+
+
+def _app():  # type: ignore[no-untyped-def]
+    _DB.unlink(missing_ok=True)
+    return create_app(make_settings(f"sqlite:///{_DB}"), threaded=False)
+
+
+APP = _app()
+schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _lifespan() -> Iterator[None]:
+    with TestClient(APP):
+        yield
+    _DB.unlink(missing_ok=True)
+
+
+@schema.parametrize()
+@settings(
+    max_examples=70,
+    deadline=None,
+    suppress_health_check=list(HealthCheck),
+    derandomize=True,
+)
+def test_api_conforms(case: schemathesis.Case) -> None:
+    SENT["requests"] += 1
+    if case.path == "/v1/events":  # a followed stream never ends by itself
+        case.query = {**(case.query or {}), "follow": "false"}
+    # positive_data_acceptance expects every schema-valid body to be accepted; ours
+    # are also checked against the map and fleet (a pickup inside a rack is a 422
+    # naming the field), which no schema can say
+    case.call_and_validate(headers=AUTH, excluded_checks=[positive_data_acceptance])
+
+
+def test_api_conforms_along_links() -> None:
+    """Call sequences along the schema's links: create a task, then read, list its
+    events and allocation, or cancel it."""
+    machine = schema.as_state_machine()
+
+    class Fuzz(machine):  # type: ignore[misc,valid-type]
+        def call(self, case: schemathesis.Case, **kwargs: object) -> object:
+            SENT["requests"] += 1
+            return case.call(headers=AUTH, **kwargs)
+
+        def validate_response(
+            self, response: object, case: schemathesis.Case, **kwargs: object
+        ) -> None:
+            case.validate_response(response, excluded_checks=[positive_data_acceptance])
+
+    Fuzz.run(
+        settings=settings(
+            max_examples=4,
+            stateful_step_count=4,
+            deadline=None,
+            suppress_health_check=list(HealthCheck),
+            derandomize=True,
+        )
+    )
+
+
+def test_fuzzing_sent_enough_requests() -> None:
+    """The fuzz run above is worth its name: at least 1,000 generated requests."""
+    print(f"fuzzing sent {SENT['requests']} requests")
+    assert SENT["requests"] >= 1000

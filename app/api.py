@@ -455,9 +455,7 @@ def create_app(
     # -- robots, teams, fleet -------------------------------------------------
 
     def _robot_out(rid: str) -> RobotOut:
-        robot = runtime.snapshot.robot(rid)
-        if robot is None:
-            raise HTTPException(404, f"no robot {rid!r}")
+        robot = service.robot(rid)
         return RobotOut(
             id=robot.id,
             x=robot.x,

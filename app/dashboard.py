@@ -281,6 +281,7 @@ class Dashboard:
         self.by_method: collections.Counter[str] = collections.Counter()
         self._last_alloc: tuple[Any, ...] | None = None
         self._stop = threading.Event()
+        self._frame_lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._loads: dict[str, _Load] = {}
         self._labels: dict[str, Any] = {}
@@ -529,7 +530,12 @@ class Dashboard:
     # -- drawing -------------------------------------------------------------
 
     def frame(self) -> None:
-        """Draw the latest snapshot: the scene every frame, panels less often."""
+        """Draw the latest snapshot: the scene every frame, panels less often. Safe to
+        call beside the frame thread: frames are drawn one at a time."""
+        with self._frame_lock:
+            self._frame()
+
+    def _frame(self) -> None:
         if self.server is None:
             return
         t0 = time.perf_counter()

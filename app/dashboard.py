@@ -15,7 +15,6 @@ share-tunnel requests are refused. Reach it from elsewhere through an SSH tunnel
 from __future__ import annotations
 
 import collections
-import contextlib
 import logging
 import math
 import threading
@@ -291,7 +290,7 @@ class Dashboard:
         self._obstacles: list[Any] = []
         self._plot: Any = None
         self._plot_key: tuple[str, int] | None = None
-        self._counts: tuple[int, int] = (-1, -1)
+        self._markers_of: Any = None  # the open-task tally the markers show
 
     # -- life cycle ----------------------------------------------------------
 
@@ -690,9 +689,9 @@ class Dashboard:
     def _draw_markers(self, snap: Snapshot) -> None:
         assert self.server is not None
         n = len(snap.open_tasks)
-        if self._counts[0] == id(snap.open_tasks):
+        if snap.open_tasks is self._markers_of:  # tallies are shared between ticks
             return
-        self._counts = (id(snap.open_tasks), n)
+        self._markers_of = snap.open_tasks
         if n == 0:
             pts = np.zeros((1, 3), dtype=np.float32)
             colors = np.zeros((1, 3), dtype=np.uint8)
@@ -830,13 +829,3 @@ class Dashboard:
         else:
             self._plot.data = data
             self._plot.title = title
-
-
-@contextlib.contextmanager
-def running(dashboard: Dashboard) -> Any:
-    """Start the dashboard for the body of a ``with``, then stop it."""
-    dashboard.start()
-    try:
-        yield dashboard
-    finally:
-        dashboard.stop()

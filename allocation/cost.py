@@ -121,6 +121,52 @@ class CostMatrix:
 
 
 @dataclass(frozen=True, eq=False)
+class QueueCosts(CostMatrix):
+    """Only the travel times of fixed queues: each robot to its first task, each
+    task's dropoff to the next task's pickup in a queue, and every carry. A
+    :class:`~allocation.schedule.Schedule` of exactly those queues reads nothing else,
+    so timing queues of m tasks costs O(m) oracle entries instead of the full
+    ``m x m`` matrix. ``trans``, ``start`` and ``from_node`` are empty: code that
+    needs any pair must build a :class:`CostMatrix`."""
+
+    rows: tuple[dict[int, float], ...] = ()
+
+    @cached_property
+    def from_node_rows(self) -> list[dict[int, float]]:  # type: ignore[override]
+        """Row u holds the times from node u to the tasks queued after it."""
+        return list(self.rows)
+
+    @classmethod
+    def along(
+        cls,
+        robots: Sequence[Robot],
+        tasks: Sequence[Task],
+        queues: Sequence[Sequence[int]],
+        oracle: TravelTimeOracle,
+    ) -> QueueCosts:
+        """The times ``queues`` (task indices per robot) need, from ``oracle``."""
+        m = len(tasks)
+        carry = np.array(
+            [oracle.times([t.pickup], [t.dropoff])[0, 0] for t in tasks], dtype=float
+        )
+        for j, c in enumerate(carry):
+            if not math.isfinite(c) or c < 0:
+                raise InfeasibleTask(
+                    tasks[j].id, "its dropoff cannot be reached from its pickup"
+                )
+        rows: list[dict[int, float]] = [{} for _ in range(m + len(robots))]
+        for r, q in enumerate(queues):
+            if not q:
+                continue
+            prev = [robots[r].position, *(tasks[a].dropoff for a in q[:-1])]
+            for u, here, b in zip([m + r, *q[:-1]], prev, q, strict=True):
+                rows[u][b] = float(oracle.times([here], [tasks[b].pickup])[0, 0])
+        empty = np.zeros((0, 0))
+        carry.setflags(write=False)
+        return cls(carry, empty, empty, empty, tuple(rows))
+
+
+@dataclass(frozen=True, eq=False)
 class Problem:
     """Robots, tasks and the cost matrix between them: the input of every allocator."""
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field, replace
 from typing import Literal
 
 from allocation.contract_net import Award, CNPResult, contract_net
-from allocation.cost import Problem, TravelTimeOracle
+from allocation.cost import Problem, QueueCosts, TravelTimeOracle
 from allocation.errors import InfeasibleTask, InvalidInput
 from allocation.problem import Objective, Objectives, Plan, Robot, Task
 from allocation.schedule import Schedule
@@ -468,11 +468,12 @@ class Dispatcher:
         if not queued:
             return {r.id: (r.position, r.available_at) for r in robots}
         tasks = [self._tasks[t] for t in queued]
-        problem = Problem.build(robots, tasks, self.oracle)
         index = {t: k for k, t in enumerate(queued)}
-        sched = Schedule(
-            problem, [[index[t] for t in self._robots[rid].queue] for rid in ids]
-        )
+        queues = [[index[t] for t in self._robots[rid].queue] for rid in ids]
+        # only the legs of the queues: a full matrix over every queued task grows
+        # with the square of the backlog
+        costs = QueueCosts.along(robots, tasks, queues, self.oracle)
+        sched = Schedule(Problem(tuple(robots), tuple(tasks), costs), queues)
         out = {}
         for k, rid in enumerate(ids):
             q = self._robots[rid].queue

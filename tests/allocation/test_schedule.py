@@ -152,3 +152,21 @@ def test_evaluate_by_ids(two_robots_three_tasks: Problem) -> None:
     )
     with pytest.raises(InvalidPlan, match="unknown task 'nope'"):
         evaluate(two_robots_three_tasks, Plan({"a": ("nope",)}))
+
+
+def test_queue_costs_time_queues_like_the_full_matrix() -> None:
+    """Timing fixed queues from their legs alone gives the full matrix's timeline,
+    team waits included."""
+    from allocation import EuclideanOracle
+    from allocation.cost import QueueCosts
+
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        full = random_problem(rng, 4, 14, team_share=0.3)
+        queues = contract_net(full).schedule.queues
+        legs = QueueCosts.along(full.robots, full.tasks, queues, EuclideanOracle(1.0))
+        sparse = Problem(full.robots, full.tasks, legs)
+        a, b = Schedule(full, queues), Schedule(sparse, queues)
+        assert b.end == pytest.approx(a.end) and b.start == pytest.approx(a.start)
+        # one entry per leg (team-mates share legs), not the m x m matrix
+        assert sum(len(row) for row in legs.from_node_rows) <= sum(map(len, queues))

@@ -1,0 +1,166 @@
+"""Sustained load: 10,000 tasks posted at 200 per second to a running service.
+
+Starts ``dispatcher serve`` (warehouse-demo, simulation at ``--speed``, SQLite, a small
+event retention so pruning shows), posts tasks open-loop at ``--rate`` from client
+threads in this process, and every few seconds prints the server's resident memory,
+the database's event count and file size. At the end it prints the POST latency
+percentiles and checks that every task that got a 201 is stored, once, with a status.
+
+    python bench/load.py [--tasks 10000] [--rate 200] [--speed 20] [--retention 20000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sqlite3
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+from chaos import AUTH, Server, demo_bodies  # noqa: E402
+
+
+def rss_mib(pid: int) -> float:
+    """Resident memory of a process (MiB), from /proc."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _events(db: Path) -> tuple[int, int]:
+    """(events stored, highest event id) read straight from the file."""
+    with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5) as conn:
+        n, top = conn.execute("select count(*), max(id) from events").fetchone()
+    return int(n), int(top or 0)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tasks", type=int, default=10_000)
+    ap.add_argument("--rate", type=float, default=200.0, help="tasks per second")
+    ap.add_argument("--speed", type=float, default=20.0, help="simulation speed")
+    ap.add_argument("--retention", type=int, default=20_000, help="events kept")
+    ap.add_argument("--clients", type=int, default=8)
+    ap.add_argument("--every", type=float, default=5.0, help="s between samples")
+    args = ap.parse_args()
+
+    import os
+
+    os.environ["DISPATCHER_EVENT_RETENTION"] = str(args.retention)
+    pool = demo_bodies()
+    with tempfile.TemporaryDirectory() as tmp:
+        db = Path(tmp) / "load.db"
+        server = Server(f"sqlite:///{db}", args.speed, Path(tmp) / "serve.log")
+        server.start()
+        assert server.proc is not None
+        latencies: list[float] = []
+        ids: list[str] = []
+        errors: Counter[str] = Counter()
+        lock = threading.Lock()
+        t_start = time.monotonic() + 0.5
+        per_client = args.rate / args.clients
+
+        def client(k: int) -> None:
+            with httpx.Client(timeout=10.0) as http:
+                for i in range(k, args.tasks, args.clients):
+                    at = t_start + (i // args.clients) / per_client
+                    delay = at - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                    t0 = time.perf_counter()
+                    try:
+                        r = http.post(
+                            f"{server.base}/v1/tasks",
+                            json=pool[i % len(pool)],
+                            headers={**AUTH, "Idempotency-Key": f"load-{i}"},
+                        )
+                    except httpx.HTTPError as exc:
+                        with lock:
+                            errors[type(exc).__name__] += 1
+                        continue
+                    dt = time.perf_counter() - t0
+                    with lock:
+                        latencies.append(dt)
+                        if r.status_code == 201:
+                            ids.append(r.json()["id"])
+                        else:
+                            errors[str(r.status_code)] += 1
+
+        threads = [
+            threading.Thread(target=client, args=(k,), daemon=True)
+            for k in range(args.clients)
+        ]
+        for t in threads:
+            t.start()
+        print(" wall s | posted | RSS MiB | events kept | max event id | db MiB")
+        samples: list[float] = []
+        while any(t.is_alive() for t in threads):
+            time.sleep(args.every)
+            n, top = _events(db)
+            rss = rss_mib(server.proc.pid)
+            samples.append(rss)
+            print(
+                f"{time.monotonic() - t_start:7.1f} | {len(ids):6d} | {rss:7.1f} | "
+                f"{n:11d} | {top:12d} | {db.stat().st_size / 2**20:6.1f}",
+                flush=True,
+            )
+        wall = time.monotonic() - t_start
+        time.sleep(2.0)  # the last commands reach the runtime
+        stored: Counter[str] = Counter()
+        statuses: Counter[str] = Counter()
+        cursor = None
+        with httpx.Client(timeout=30.0) as http:
+            while True:
+                params: dict[str, object] = {"limit": 500}
+                if cursor:
+                    params["cursor"] = cursor
+                page = http.get(
+                    f"{server.base}/v1/tasks", params=params, headers=AUTH
+                ).json()
+                for t in page["items"]:
+                    stored[t["id"]] += 1
+                    statuses[t["status"]] += 1
+                cursor = page["next_cursor"]
+                if not cursor:
+                    break
+        rss_end = rss_mib(server.proc.pid)
+        n, top = _events(db)
+        server.stop()
+    lat = sorted(latencies)
+    missing = [i for i in ids if stored[i] != 1]
+    print(
+        f"posted {len(ids)} of {args.tasks} in {wall:.1f} s "
+        f"({len(ids) / wall:.0f}/s; target {args.rate:.0f}/s); errors {dict(errors)}"
+    )
+    print(
+        f"POST latency p50 {1000 * lat[len(lat) // 2]:.1f} ms, "
+        f"p99 {1000 * lat[int(0.99 * (len(lat) - 1))]:.1f} ms, "
+        f"max {1000 * lat[-1]:.1f} ms, mean {1000 * statistics.fmean(lat):.1f} ms"
+    )
+    print(
+        f"stored {sum(stored.values())} tasks, {len(stored)} distinct; 201s not "
+        f"stored exactly once: {len(missing)}; by status {dict(statuses)}"
+    )
+    print(
+        f"RSS: first sample {samples[0]:.1f} MiB, last {samples[-1]:.1f} MiB, "
+        f"max {max(samples):.1f} MiB, after the listing {rss_end:.1f} MiB"
+    )
+    print(
+        f"events kept {n} (retention {args.retention}) of {top} written: "
+        f"{'pruned' if top > n else 'none pruned yet'}"
+    )
+    return 0 if not missing and len(ids) == args.tasks else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

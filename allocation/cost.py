@@ -143,12 +143,22 @@ class QueueCosts(CostMatrix):
         tasks: Sequence[Task],
         queues: Sequence[Sequence[int]],
         oracle: TravelTimeOracle,
+        memo: dict[tuple[float, float, float, float], float] | None = None,
     ) -> QueueCosts:
-        """The times ``queues`` (task indices per robot) need, from ``oracle``."""
+        """The times ``queues`` (task indices per robot) need, from ``oracle``.
+        ``memo`` keeps point-to-point times between calls: a dispatcher re-times the
+        same queued legs at every batch."""
         m = len(tasks)
-        carry = np.array(
-            [oracle.times([t.pickup], [t.dropoff])[0, 0] for t in tasks], dtype=float
-        )
+        memo = {} if memo is None else memo
+
+        def time(a: Sequence[float], b: Sequence[float]) -> float:
+            key = (a[0], a[1], b[0], b[1])
+            t = memo.get(key)
+            if t is None:
+                t = memo[key] = float(oracle.times([a], [b])[0, 0])
+            return t
+
+        carry = np.array([time(t.pickup, t.dropoff) for t in tasks], dtype=float)
         for j, c in enumerate(carry):
             if not math.isfinite(c) or c < 0:
                 raise InfeasibleTask(
@@ -160,7 +170,7 @@ class QueueCosts(CostMatrix):
                 continue
             prev = [robots[r].position, *(tasks[a].dropoff for a in q[:-1])]
             for u, here, b in zip([m + r, *q[:-1]], prev, q, strict=True):
-                rows[u][b] = float(oracle.times([here], [tasks[b].pickup])[0, 0])
+                rows[u][b] = time(here, tasks[b].pickup)
         empty = np.zeros((0, 0))
         carry.setflags(write=False)
         return cls(carry, empty, empty, empty, tuple(rows))

@@ -256,6 +256,7 @@ class Dispatcher:
         self._tasks: dict[str, Task] = {}
         self._holders: dict[str, list[str]] = {}
         self._pool: list[str] = []
+        self._legs: dict[tuple[float, float, float, float], float] = {}
         self._next_batch = -math.inf
 
     # -- views -------------------------------------------------------------------
@@ -472,7 +473,9 @@ class Dispatcher:
         queues = [[index[t] for t in self._robots[rid].queue] for rid in ids]
         # only the legs of the queues: a full matrix over every queued task grows
         # with the square of the backlog
-        costs = QueueCosts.along(robots, tasks, queues, self.oracle)
+        if len(self._legs) > 100_000:  # robots' positions make new keys each batch
+            self._legs.clear()
+        costs = QueueCosts.along(robots, tasks, queues, self.oracle, self._legs)
         sched = Schedule(Problem(tuple(robots), tuple(tasks), costs), queues)
         out = {}
         for k, rid in enumerate(ids):

@@ -64,7 +64,19 @@ def demo_bodies() -> list[dict[str, Any]]:
 class Server:
     """``dispatcher serve`` in its own process group, restartable."""
 
-    def __init__(self, database: str, speed: float, log: Path) -> None:
+    def __init__(
+        self,
+        database: str,
+        speed: float,
+        log: Path,
+        env: dict[str, str] | None = None,
+    ) -> None:
+        self.env = {
+            "DISPATCHER_API_KEY": KEY,
+            "DISPATCHER_BATCH_PERIOD_S": "1",
+            "DISPATCHER_RETRY_BUDGET": "5",
+            **(env or {}),
+        }
         self.database = database
         self.speed = speed
         self.port = _port()
@@ -91,12 +103,7 @@ class Server:
                     self.database,
                 ],
                 cwd=ROOT,
-                env={
-                    **os.environ,
-                    "DISPATCHER_API_KEY": KEY,
-                    "DISPATCHER_BATCH_PERIOD_S": "1",
-                    "DISPATCHER_RETRY_BUDGET": "5",
-                },
+                env={**os.environ, **self.env},
                 stdout=out,
                 stderr=subprocess.STDOUT,
                 start_new_session=True,

@@ -54,13 +54,19 @@ def main() -> int:
     ap.add_argument("--every", type=float, default=5.0, help="s between samples")
     args = ap.parse_args()
 
-    import os
-
-    os.environ["DISPATCHER_EVENT_RETENTION"] = str(args.retention)
     pool = demo_bodies()
     with tempfile.TemporaryDirectory() as tmp:
         db = Path(tmp) / "load.db"
-        server = Server(f"sqlite:///{db}", args.speed, Path(tmp) / "serve.log")
+        server = Server(
+            f"sqlite:///{db}",
+            args.speed,
+            Path(tmp) / "serve.log",
+            # the service's own batch period (5 s), events kept as asked
+            {
+                "DISPATCHER_BATCH_PERIOD_S": "5",
+                "DISPATCHER_EVENT_RETENTION": str(args.retention),
+            },
+        )
         server.start()
         assert server.proc is not None
         latencies: list[float] = []

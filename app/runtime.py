@@ -250,8 +250,12 @@ class Runtime:
             delay = next_at - time.perf_counter()
             if delay > 0:
                 self._stop.wait(delay)
-            elif delay < -1.0:
-                next_at = time.perf_counter()  # fell behind: do not try to catch up
+            else:
+                # behind schedule (a high speed): still hand the interpreter to the
+                # request handlers between ticks, so the API is not starved
+                time.sleep(0.001)
+                if delay < -1.0:
+                    next_at = time.perf_counter()  # do not try to catch up
 
     def _run_commands(self) -> None:
         """Every queued command, then one write for all they changed."""

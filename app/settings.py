@@ -83,6 +83,7 @@ class Settings(BaseSettings):
     event_retention: int = 100_000
     cors_origins: list[str] = Field(default_factory=list)
     rate_limit_per_s: float = 0.0
+    access_log: bool = True
 
     @field_validator("api_keys", mode="before")
     @classmethod

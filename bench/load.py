@@ -51,6 +51,9 @@ def main() -> int:
     ap.add_argument("--speed", type=float, default=20.0, help="simulation speed")
     ap.add_argument("--retention", type=int, default=20_000, help="events kept")
     ap.add_argument("--clients", type=int, default=8)
+    ap.add_argument(
+        "--access-log", action="store_true", help="keep uvicorn's per-request log on"
+    )
     ap.add_argument("--every", type=float, default=5.0, help="s between samples")
     args = ap.parse_args()
 
@@ -65,6 +68,7 @@ def main() -> int:
             {
                 "DISPATCHER_BATCH_PERIOD_S": "5",
                 "DISPATCHER_EVENT_RETENTION": str(args.retention),
+                "DISPATCHER_ACCESS_LOG": "true" if args.access_log else "false",
             },
         )
         server.start()
@@ -75,6 +79,8 @@ def main() -> int:
         lock = threading.Lock()
         t_start = time.monotonic() + 0.5
         per_client = args.rate / args.clients
+
+        finished: list[float] = []
 
         def client(k: int) -> None:
             with httpx.Client(timeout=10.0) as http:
@@ -101,6 +107,8 @@ def main() -> int:
                             ids.append(r.json()["id"])
                         else:
                             errors[str(r.status_code)] += 1
+            with lock:
+                finished.append(time.monotonic())
 
         threads = [
             threading.Thread(target=client, args=(k,), daemon=True)
@@ -110,8 +118,14 @@ def main() -> int:
             t.start()
         print(" wall s | posted | RSS MiB | events kept | max event id | db MiB")
         samples: list[float] = []
+        sim0 = httpx.get(f"{server.base}/healthz").json()["sim_time_s"]
+        next_at = t_start + args.every
         while any(t.is_alive() for t in threads):
-            time.sleep(args.every)
+            for t in threads:
+                t.join(max(0.0, next_at - time.monotonic()))
+            if time.monotonic() < next_at and any(t.is_alive() for t in threads):
+                continue
+            next_at += args.every
             n, top = _events(db)
             rss = rss_mib(server.proc.pid)
             samples.append(rss)
@@ -120,7 +134,9 @@ def main() -> int:
                 f"{n:11d} | {top:12d} | {db.stat().st_size / 2**20:6.1f}",
                 flush=True,
             )
-        wall = time.monotonic() - t_start
+        wall = max(finished) - t_start
+        sim_s = httpx.get(f"{server.base}/healthz").json()["sim_time_s"] - sim0
+        sim_wall = time.monotonic() - t_start
         time.sleep(2.0)  # the last commands reach the runtime
         stored: Counter[str] = Counter()
         statuses: Counter[str] = Counter()
@@ -143,6 +159,10 @@ def main() -> int:
         n, top = _events(db)
         server.stop()
     lat = sorted(latencies)
+    print(
+        f"simulation ran {sim_s:.0f} s in {sim_wall:.1f} s: {sim_s / sim_wall:.1f}x "
+        f"real time (asked {args.speed:g}x)"
+    )
     missing = [i for i in ids if stored[i] != 1]
     print(
         f"posted {len(ids)} of {args.tasks} in {wall:.1f} s "

@@ -394,13 +394,26 @@ class Dashboard:
         )
         outline = np.stack([corners, np.roll(corners, -1, axis=0)], axis=1)
         scene.add_line_segments("/map/outline", outline, (40, 40, 40), thickness=0.12)
-        for k, (x0, y0, x1, y1) in enumerate(m.racks):
-            scene.add_box(
-                f"/map/racks/{k}",
-                color=(141, 110, 99),
-                dimensions=(x1 - x0, y1 - y0, 1.2),
-                position=((x0 + x1) / 2, (y0 + y1) / 2, 0.6),
+        if m.racks:  # one draw call for every rack
+            racks = np.asarray(m.racks, dtype=np.float32).reshape(-1, 4)
+            unit_v, unit_f = prism(np.array([[0, 0], [1, 0], [1, 1], [0, 1]]), 0, 1)
+            n = len(racks)
+            scene.add_batched_meshes_simple(
+                "/map/racks",
+                unit_v,
+                unit_f,
+                batched_wxyzs=np.tile((1.0, 0.0, 0.0, 0.0), (n, 1)),
+                batched_positions=np.column_stack([racks[:, :2], np.zeros(n)]),
+                batched_scales=np.column_stack(
+                    [
+                        racks[:, 2] - racks[:, 0],
+                        racks[:, 3] - racks[:, 1],
+                        np.full(n, 1.2),
+                    ]
+                ),
+                batched_colors=(141, 110, 99),
                 material="toon3",
+                lod="off",
                 **_NO_SHADOW,
             )
         for k, ob in enumerate(self.scenario.obstacles):

@@ -48,12 +48,12 @@ def _port() -> int:
 
 
 def workload() -> tuple[Scenario, list[TaskSpec]]:
-    """50 robots; 5 team tasks and 35 single ones."""
+    """50 robots; 6 team tasks (so that 5 run at once) and 34 single ones."""
     sc = generate_scenario(
         50, 200, team_share=0.1, seed=3, cross_aisle_m=3.5, team_spacing_m=5.0
     )
-    teams = [t for t in sc.tasks if t.robots_required > 1][:5]
-    singles = [t for t in sc.tasks if t.robots_required == 1][:35]
+    teams = [t for t in sc.tasks if t.robots_required > 1][:6]
+    singles = [t for t in sc.tasks if t.robots_required == 1][:34]
     return sc, teams + singles
 
 

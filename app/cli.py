@@ -14,6 +14,7 @@ from allocation import AllocationError, Objective, allocate
 from app.settings import MAX_SPEED
 from app.world import build_world
 from sim import Noise, SimError, load_scenario
+from sim.executor import ExecutorParams
 
 __all__ = ["main"]
 
@@ -104,7 +105,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(_scenario_path(args.scenario))
     noise = Noise(0.01, 0.05) if args.noise else Noise()
-    sim = Simulation(scenario, seed=args.seed, noise=noise)
+    sim = Simulation(
+        scenario,
+        seed=args.seed,
+        noise=noise,
+        executor=ExecutorParams(traffic=args.traffic),
+    )
     if args.trace is not None:
         target = Path(args.trace)
         partial = target.with_name(target.name + ".partial")
@@ -297,6 +303,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--trace", metavar="FILE.csv", help="write one row per robot per tick"
+    )
+    p.add_argument(
+        "--traffic",
+        choices=("reactive", "planned"),
+        default="reactive",
+        help="reactive give-way rules (default), or paths reserved in space and "
+        "time, executed in their planned order (experimental)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_simulate)

@@ -466,6 +466,9 @@ class Simulation:
         travel = sum(
             (r.actual_s or 0.0) * len(r.robots) for r in completed if r.actual_s
         )
+        planned = sum(
+            (r.estimated_s or 0.0) * len(r.robots) for r in completed if r.actual_s
+        )
         methods = Counter(d.method for d in self.decisions)
         level2 = [d.method for d in self.decisions if d.level == 2]
         compute = sum(d.compute_s for d in self.decisions)
@@ -515,6 +518,12 @@ class Simulation:
                 if ex.batteries is not None
                 else {}
             ),
+            "traffic": {
+                "mode": ex.params.traffic,
+                "waiting_s": round(ex.waiting_s, 1),
+                "planned_travel_s": round(planned, 1),
+                "replans": ex.replans,
+            },
             "deadlocks": {"detected": ex.deadlocks, "resolved": ex.deadlocks_resolved},
             "replans": ex.replans,
             "estimates": {

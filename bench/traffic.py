@@ -9,6 +9,7 @@ deadlock episodes, the share of wall time spent planning, and tasks per robot-ho
 against the free-flow bound.
 
     python bench/traffic.py [--quick] [--cases NAME ...] [--max-time S]
+                            [--traffic reactive|planned|both]
 
 The issue's targets: every task done, 0 collisions, 0 traffic failures, makespan at
 most 1.3x the plan, robot-seconds at most 1.25x planned travel, mean |estimate
@@ -31,6 +32,7 @@ from allocation import allocate  # noqa: E402
 from app.simulation import Simulation  # noqa: E402
 from app.world import build_world  # noqa: E402
 from sim import Scenario, generate_scenario  # noqa: E402
+from sim.executor import ExecutorParams  # noqa: E402
 
 TRAFFIC_FAILURES = ("blocked", "stalled", "could not form")
 
@@ -74,19 +76,20 @@ CASES = {
 QUICK = {"quick-20": Case("quick-20", 20, 80, rows=5, blocks=2)}
 
 
-def measure(case: Case, max_time: float) -> dict[str, Any]:
-    """Run ``case`` and its free-flow plan; the figures as a dict."""
+def measure(case: Case, max_time: float, traffic: str) -> dict[str, Any]:
+    """Run ``case`` with ``traffic`` and its free-flow plan; the figures as a dict."""
     sc = case.scenario()
     plan = allocate(build_world(sc).problem(), "auto", "completion", 1.0, 0)
     t0 = time.perf_counter()
-    m = Simulation(sc, seed=0).run(max_time).metrics
+    params = ExecutorParams(traffic=traffic)
+    m = Simulation(sc, seed=0, executor=params).run(max_time).metrics
     wall = time.perf_counter() - t0
     failures = m["failures"].values()
     makespan = m["makespan_s"]
     free = plan.objectives.makespan_s
     hours = case.robots * (m["sim_time_s"] / 3600.0)
     return {
-        "case": case.name,
+        "case": f"{case.name} [{traffic}]",
         "done": f"{m['tasks_completed']}/{m['tasks_total']}",
         "collisions": sum(m["collisions"].values()),
         "traffic_failures": sum(
@@ -111,6 +114,7 @@ def measure(case: Case, max_time: float) -> dict[str, Any]:
         )
         if free
         else None,
+        "waiting_s": m["traffic"]["waiting_s"],
         "sim_time_s": m["sim_time_s"],
         "wall_s": round(wall, 1),
     }
@@ -121,18 +125,25 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="one 20-robot case only")
     ap.add_argument("--cases", nargs="*", choices=sorted(CASES), help="which cases")
     ap.add_argument("--max-time", type=float, default=4000.0, metavar="S")
+    ap.add_argument(
+        "--traffic",
+        choices=("reactive", "planned", "both"),
+        default="both",
+        help="which traffic layer to run (default both, side by side)",
+    )
     args = ap.parse_args()
     cases = (
         list(QUICK.values())
         if args.quick
         else [CASES[n] for n in (args.cases or CASES)]
     )
-    for case in cases:
-        r = measure(case, args.max_time)
+    modes = ("reactive", "planned") if args.traffic == "both" else (args.traffic,)
+    for case, mode in ((c, m) for c in cases for m in modes):
+        r = measure(case, args.max_time, mode)
         print(
             f"{r['case']}: {r['done']} done, {r['collisions']} collisions, "
             f"{r['traffic_failures']} traffic failures, {r['deadlocks']} deadlock "
-            f"episodes"
+            f"episodes, {r['waiting_s']} robot-s waiting on the way"
         )
         print(
             f"  makespan {r['makespan_s']} s vs free-flow plan "

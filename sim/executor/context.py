@@ -3,12 +3,15 @@ its planners, and the event log. Behaviours never see the executor itself."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import cached_property
 
+from sim.drive import DriveParams
 from sim.executor.events import EventLog
 from sim.executor.params import ExecutorParams
 from sim.executor.sensed import SensedMap
 from sim.executor.state import Fleet
+from sim.executor.traffic_state import TrafficState
 
 __all__ = ["Context"]
 
@@ -21,3 +24,11 @@ class Context:
     params: ExecutorParams
     maps: SensedMap
     log: EventLog
+    traffic: TrafficState | None = None
+
+    @cached_property
+    def planned_drive(self) -> DriveParams:
+        """How a robot drives a planned path: the plan keeps robots a cell apart, so
+        it needs less room round others and no keep-right swerve."""
+        p = self.params
+        return replace(p.drive, robot_safety=p.traffic_robot_safety, keep_right=0.0)

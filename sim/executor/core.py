@@ -11,7 +11,7 @@ import numpy as np
 
 from control import Formation, TickReport, integrate, offset_points
 from sim.energy import Batteries
-from sim.executor import aside, single, team, traffic
+from sim.executor import aside, planned, single, team, traffic
 from sim.executor.context import Context
 from sim.executor.endings import finish, release
 from sim.executor.events import EventLog, ExecEvent
@@ -72,6 +72,10 @@ class Executor:
         self.maps = SensedMap(self.warehouse)
         self.log = EventLog(self.fleet)
         self._ctx = Context(self.fleet, params, self.maps, self.log)
+        if params.traffic == "planned":
+            self._ctx = Context(
+                self.fleet, params, self.maps, self.log, planned.build(self._ctx)
+            )
         self.batteries = Batteries.of(world.scenario)
         self._filtered = localisation_sigma_m > 0
         self._last_aside = -math.inf
@@ -79,6 +83,8 @@ class Executor:
         # tick times for the metrics: the newest 200,000 (10,000 s at 20 Hz)
         self.tick_s: deque[float] = deque(maxlen=200_000)
         self.timers = {"control": 0.0, "planning": 0.0, "world": 0.0}
+        # robot-seconds on a task standing still on the way (_count_waiting)
+        self.waiting_s = 0.0
 
     # -- what the runtime reads --------------------------------------------------
 
@@ -119,8 +125,9 @@ class Executor:
 
     @property
     def replans(self) -> int:
-        """Paths planned again, for whatever reason."""
-        return self.fleet.counts.replans
+        """Paths planned again, for whatever reason (fleet plans included)."""
+        tr = self._ctx.traffic
+        return self.fleet.counts.replans + (tr.replans if tr is not None else 0)
 
     def robot_state(self, robot_id: str) -> RobotState:
         """What a robot is doing now."""
@@ -300,12 +307,15 @@ class Executor:
         self._localise()
         seen = self.maps.sense(self.fleet, p.sensing_range_m)
         tp = _time.perf_counter()
-        self._zone_key = traffic.replan_into_zones(ctx, self._zone_key)
-        traffic.replan_blocked(ctx)
-        traffic.right_of_way(ctx)
-        if self.time - self._last_aside >= p.aside_check_s:
-            self._last_aside = self.time
-            aside.move_aside(ctx)
+        if ctx.traffic is not None:
+            planned.update(ctx, ctx.traffic)
+        else:
+            self._zone_key = traffic.replan_into_zones(ctx, self._zone_key)
+            traffic.replan_blocked(ctx)
+            traffic.right_of_way(ctx)
+            if self.time - self._last_aside >= p.aside_check_s:
+                self._last_aside = self.time
+                aside.move_aside(ctx)
         tc = _time.perf_counter()
         self.timers["planning"] += tc - tp
         commands = self._commands(seen)
@@ -315,11 +325,28 @@ class Executor:
         self.fleet.last_command = commands
         self.fleet.velocity = applied
         self.timers["world"] += _time.perf_counter() - tw
+        self._count_waiting(applied)
         if self.batteries is not None:
             self._drain(applied)
         self._progress()
         self.tick_s.append(_time.perf_counter() - t0)
         return self.log.events
+
+    def _count_waiting(self, applied: np.ndarray) -> None:
+        """Robot-seconds standing still on the way (to a pickup, a slot, or with
+        the load on), not at the load while the shape forms: time lost to traffic."""
+        fleet = self.fleet
+        still = (np.abs(applied[:, 0]) < 0.02) & (np.abs(applied[:, 1]) < 0.05)
+        n = 0
+        for t in fleet.tasks.values():
+            if t.phase is Phase.FORMING:
+                continue
+            if t.team is not None and t.phase is Phase.GATHERING:
+                rows = [m for m in t.members if m not in t.team.at_slot]
+            else:
+                rows = t.members
+            n += int(still[rows].sum())
+        self.waiting_s += n * self.world.dt
 
     def _drain(self, applied: np.ndarray) -> None:
         """Batteries after the step; a robot that ran flat stops where it is, its

@@ -65,11 +65,32 @@ class ExecutorParams:
     backoff_m: float = 1.5
     give_up_s: float = 120.0
     localisation_gain: float = 0.25
+    # planned traffic ("reactive": the rules above alone, as round one had it)
+    traffic: str = "reactive"
+    traffic_cell_m: float = 0.0  # 0: two robot radii and a quarter metre
+    traffic_horizon: int = 12  # steps (cells) of each window
+    traffic_replan_s: float = 3.0  # the window rolls this often
+    traffic_min_replan_s: float = 0.5  # least time between plans when a goal changes
+    traffic_hold_m: float = 1.2  # cells this close to a body are its own
+    traffic_team_hold_m: float = 1.45  # the same about a carrying team's members
+    traffic_reach: float = 0.4  # of a cell: this close to the next, the move is made
+    traffic_gate_m: float = 1.0  # someone this close to a cell's centre: do not enter
+    traffic_robot_safety: float = 1.05  # robot_safety when driving a planned path
+    traffic_max_expansions: int = 4000  # per agent and window
 
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name in ("drive", "controller"):
+                continue
+            if f.name == "traffic":
+                if value not in ("planned", "reactive"):
+                    raise SimError(
+                        f"executor params: traffic must be 'planned' or 'reactive', "
+                        f"got {value!r}"
+                    )
+                continue
+            if f.name == "traffic_cell_m" and value == 0:
                 continue
             if f.name == "aside_rings_m":
                 if not value or not all(math.isfinite(v) and v > 0 for v in value):

@@ -19,7 +19,7 @@ def watch_progress(ctx: Context, r: RobotRun, p: np.ndarray) -> None:
     """Flag a robot that has not closed on its goal over the stuck window; a
     blocked robot that moves again resolves its open deadlock."""
     fleet, params = ctx.fleet, ctx.params
-    if r.path is None or r.backoff_until > fleet.time:
+    if r.path is None or r.backoff_until > fleet.time or r.held:
         r.progress.clear()
         r.stuck = False
         return

@@ -41,6 +41,16 @@ def route(
     False (and a straight line) if there is none."""
     fleet, planner = ctx.fleet, ctx.maps.planner
     start = fleet.points_of(slice(r.index, r.index + 1))[0]
+    tr = ctx.traffic
+    if tr is not None and r.index not in tr.fallback:
+        # planned traffic drives it there: it waits for the next plan
+        r.goal = np.array(goal, dtype=float)
+        r.progress.clear()
+        r.seg = 0
+        r.path = None
+        r.plan_limit = None
+        tr.dirty = True
+        return True
     free_zones = [(c, rad) for c, rad, who in zones(ctx) if r.index not in who]
     clearance = ctx.params.drive.robot_safety + ctx.params.route_clearance_m
     path = planner.plan(start, goal, avoid, clearance, free_zones)
@@ -61,6 +71,14 @@ def plan_team(ctx: Context, t: TaskRun) -> None:
     team = t.team
     assert team is not None and team.planner is not None
     centre = ctx.fleet.points_of(t.members).mean(axis=0)
+    if ctx.traffic is not None:
+        # planned traffic gives the team its cells: it holds still until then
+        team.path = centre[None, :].copy()
+        team.path_full = False
+        team.seg = 0
+        team.final = False
+        ctx.traffic.dirty = True
+        return
     own = set(t.members)
     mine = team.reach
     held = [(c, rad + mine) for c, rad, who in zones(ctx) if not who & own]

@@ -41,21 +41,23 @@ def command(
     final = False
     if r.backoff_until > fleet.time and r.backoff_dir is not None:
         target = p + r.backoff_dir
-    elif r.path is not None:
+    elif r.path is not None and r.plan_limit != 0:
+        path = r.path if r.plan_limit is None else r.path[: r.plan_limit + 1]
         look = params.drive.lookahead_m
-        target, r.seg = lookahead_point(r.path, p, r.seg, look)
-        end = r.path[-1]
+        target, r.seg = lookahead_point(path, p, r.seg, look)
+        end = path[-1]
         final = math.hypot(p[0] - end[0], p[1] - end[1]) < look + 1e-9
         if final:
             target = end
     elif not (len(seen[k]) or len(racks) or len(robots)):
         return np.zeros(2)
+    drive = params.drive if r.plan_limit is None else ctx.planned_drive
     return drive_command(
         fleet.estimate[k],
         target,
         final,
         fleet.model,
-        params.drive,
+        drive,
         seen[k],
         racks,
         robots,

@@ -156,9 +156,13 @@ class RobotRun:
     backoff_dir: np.ndarray | None = None
     deadlock_open: bool = False
     blocked_since: float | None = None
+    plan_limit: int | None = None  # planned traffic: waypoints it may drive to now
+    held: bool = False  # planned traffic: waiting for robots planned before it
 
     def clear_motion(self) -> None:
         """Stop following anything: no route, no recovery under way."""
+        self.plan_limit = None
+        self.held = False
         self.path = None
         self.goal = None
         self.seg = 0
@@ -198,6 +202,8 @@ class TeamRun:
     progress: ProgressWindow = field(default_factory=ProgressWindow)
     last_report: TickReport | None = None
     load_heading: float = 0.0
+    path_full: bool = True  # the path ends at the dropoff (not where the plan stops)
+    held: bool = False  # planned traffic: waiting for robots planned before it
 
     @property
     def reach(self) -> float:

@@ -208,7 +208,8 @@ def command(
             team.path, centre, team.seg, params.team_lookahead_m
         )
         if (
-            team.seg >= len(team.path) - 2
+            team.path_full
+            and team.seg >= len(team.path) - 2
             and np.hypot(*(centre - team.path[-1])) < params.team_lookahead_m
         ):
             team.final = True
@@ -270,6 +271,8 @@ def _watch(ctx: Context, t: TaskRun, centre: np.ndarray, rep: TickReport) -> Non
         rem += float(np.hypot(*np.diff(rest, axis=0).T).sum())
     if team.final:
         rem = rep.goal_distance + abs(rep.heading_error)
+    if team.held:
+        team.progress.clear()
     ref = team.progress.push(fleet.time, rem, params.controller.stall_window_s)
     if ref is None:
         team.still = False
@@ -281,7 +284,11 @@ def _watch(ctx: Context, t: TaskRun, centre: np.ndarray, rep: TickReport) -> Non
         return
     if team.stall_since is None:
         team.stall_since = t0
-    if not team.final and fleet.time - team.last_replan > params.team_replan_s:
+    if (
+        ctx.traffic is None
+        and not team.final
+        and fleet.time - team.last_replan > params.team_replan_s
+    ):
         team.last_replan = fleet.time
         fleet.counts.replans += 1
         plan_team(ctx, t)

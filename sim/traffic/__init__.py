@@ -7,25 +7,32 @@ paths and permissions to move.
 """
 
 from sim.traffic.dependency import DependencyGraph, Move
-from sim.traffic.graph import FloorGraph
+from sim.traffic.graph import FloorGraph, Footprint
 from sim.traffic.planner import Agent, PlanParams, plan_fleet, plan_path
 from sim.traffic.reservations import (
+    NO_HOLD,
     Conflict,
+    Hold,
     ReservationConflict,
     ReservationTable,
     find_conflicts,
+    footprints,
 )
 
 __all__ = [
+    "NO_HOLD",
     "Agent",
     "Conflict",
     "DependencyGraph",
     "FloorGraph",
+    "Footprint",
+    "Hold",
     "Move",
     "PlanParams",
     "ReservationConflict",
     "ReservationTable",
     "find_conflicts",
+    "footprints",
     "plan_fleet",
     "plan_path",
 ]

@@ -14,7 +14,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from sim.traffic.graph import FloorGraph
+from sim.traffic.graph import FloorGraph, Footprint
+from sim.traffic.reservations import NO_HOLD, Hold, footprints
 
 __all__ = ["DependencyGraph", "Move"]
 
@@ -40,34 +41,36 @@ class DependencyGraph:
         self,
         graph: FloorGraph,
         paths: dict[str, Sequence[int]],
-        radii: dict[str, int] | None = None,
+        radii: dict[str, Footprint] | None = None,
         t0: int = 0,
+        holds: dict[str, Hold] | None = None,
+        groups: dict[str, str] | None = None,
     ) -> None:
         radii = radii or {}
+        holds = holds or {}
+        groups = groups or {}
         self.moves: dict[str, list[Move]] = {}
         self._next: dict[str, int] = {}
         # per cell: (step, kind, agent, move index); kind 0 = leaves, 1 = enters
         passages: dict[int, list[tuple[int, int, str, int | None]]] = {}
         for agent, path in paths.items():
-            fp = radii.get(agent, 0)
+            cover = footprints(
+                graph, path, radii.get(agent, 0), holds.get(agent, NO_HOLD)
+            )
             moves: list[Move] = []
             for k in range(1, len(path)):
                 if path[k] != path[k - 1]:
-                    moves.append(
-                        Move(agent, len(moves), path[k - 1], path[k], t0 + k - 1)
-                    )
+                    m = Move(agent, len(moves), path[k - 1], path[k], t0 + k - 1)
+                    moves.append(m)
+                    for c in cover[k - 1] - cover[k]:
+                        passages.setdefault(c, []).append((m.t, 0, agent, m.index))
+                    for c in cover[k] - cover[k - 1]:
+                        passages.setdefault(c, []).append((m.t, 1, agent, m.index))
             self.moves[agent] = moves
             self._next[agent] = 0
             if path:
-                for c in graph.disc(path[0], fp):
+                for c in cover[0]:
                     passages.setdefault(c, []).append((t0 - 1, 1, agent, None))
-            for m in moves:
-                before = set(graph.disc(m.src, fp))
-                after = set(graph.disc(m.dst, fp))
-                for c in before - after:
-                    passages.setdefault(c, []).append((m.t, 0, agent, m.index))
-                for c in after - before:
-                    passages.setdefault(c, []).append((m.t, 1, agent, m.index))
         for events in passages.values():
             events.sort(key=lambda e: (e[0], e[1]))  # a cell is left before entered
             holder: tuple[str, int | None] | None = None  # who last left, by which move
@@ -76,7 +79,8 @@ class DependencyGraph:
                     holder = (agent, index)
                 elif holder is not None and index is not None:
                     left_by, move = holder
-                    if left_by != agent and move is not None:
+                    same = groups.get(left_by, left_by) == groups.get(agent, agent)
+                    if not same and move is not None:
                         self.moves[agent][index].after.append((left_by, move))
                     holder = None
         for moves in self.moves.values():

@@ -16,9 +16,12 @@ import numpy as np
 
 from sim.warehouse import Warehouse
 
-__all__ = ["FloorGraph"]
+__all__ = ["FloorGraph", "Footprint"]
 
 Rect = tuple[float, float, float, float]
+Footprint = float | tuple[tuple[int, int], ...]
+"""What an agent covers about its cell: a disc of that many cells' radius, or the
+cells at those ``(dx, dy)`` offsets (a team's shape)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,8 +98,11 @@ class FloorGraph:
         cell = iy * self.nx + ix
         return cell if self.is_free(cell) else None
 
-    def disc(self, cell: int, radius: int) -> tuple[int, ...]:
-        """The cells within ``radius`` cells of ``cell`` (a footprint), on the grid."""
+    def disc(self, cell: int, radius: Footprint) -> tuple[int, ...]:
+        """The cells an agent at ``cell`` covers: those whose centres lie within
+        ``radius`` cells of its centre, or at the offsets ``radius`` lists."""
+        if isinstance(radius, tuple):
+            return _shape(self.nx, self.ny, cell, radius)
         return _disc(self.nx, self.ny, cell, radius)
 
     def distances_to(self, goal: int) -> np.ndarray:
@@ -131,14 +137,27 @@ class FloorGraph:
 
 
 @lru_cache(maxsize=4096)
-def _disc(nx: int, ny: int, cell: int, radius: int) -> tuple[int, ...]:
+def _disc(nx: int, ny: int, cell: int, radius: float) -> tuple[int, ...]:
     iy, ix = divmod(cell, nx)
+    r = int(radius)
     out = []
-    for jy in range(max(0, iy - radius), min(ny, iy + radius + 1)):
-        for jx in range(max(0, ix - radius), min(nx, ix + radius + 1)):
-            if (jx - ix) ** 2 + (jy - iy) ** 2 <= radius * radius:
+    for jy in range(max(0, iy - r), min(ny, iy + r + 1)):
+        for jx in range(max(0, ix - r), min(nx, ix + r + 1)):
+            if (jx - ix) ** 2 + (jy - iy) ** 2 <= radius * radius + 1e-9:
                 out.append(jy * nx + jx)
     return tuple(out)
+
+
+@lru_cache(maxsize=16384)
+def _shape(
+    nx: int, ny: int, cell: int, offsets: tuple[tuple[int, int], ...]
+) -> tuple[int, ...]:
+    iy, ix = divmod(cell, nx)
+    return tuple(
+        (iy + dy) * nx + ix + dx
+        for dx, dy in offsets
+        if 0 <= ix + dx < nx and 0 <= iy + dy < ny
+    )
 
 
 def _distances(into: tuple[tuple[int, ...], ...], goal: int) -> np.ndarray:

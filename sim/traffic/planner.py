@@ -8,6 +8,7 @@ around the reservations of those before it.
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import itertools
 import math
@@ -16,8 +17,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.traffic.graph import FloorGraph
-from sim.traffic.reservations import ReservationTable
+from sim.traffic.graph import FloorGraph, Footprint
+from sim.traffic.reservations import (
+    NO_HOLD,
+    Hold,
+    ReservationConflict,
+    ReservationTable,
+)
 
 __all__ = ["Agent", "PlanParams", "plan_fleet", "plan_path"]
 
@@ -26,11 +32,14 @@ __all__ = ["Agent", "PlanParams", "plan_fleet", "plan_path"]
 class PlanParams:
     """``horizon``: steps within which reservations are respected (None: all the
     way); ``max_steps``: the longest path looked for; ``max_expansions``: the search
-    gives up past that many states."""
+    gives up past that many states. ``commit``: return only the part within the
+    horizon, ending where the agent may wait for good (what an executor that plans
+    again as the window rolls should hold), instead of the whole way."""
 
     horizon: int | None = None
     max_steps: int = 4000
     max_expansions: int = 200_000
+    commit: bool = False
 
     def __post_init__(self) -> None:
         if self.horizon is not None and self.horizon < 1:
@@ -42,12 +51,16 @@ class PlanParams:
 @dataclass(frozen=True)
 class Agent:
     """One planning agent: a robot, or a team as one large agent of footprint
-    ``radius`` cells."""
+    ``radius`` cells. ``hold``: cells its body covers at the start and the goal
+    beyond the footprint. ``anywhere``: it has no goal of its own (an idle robot)
+    and waits at the nearest cell nobody needs, its start if it can."""
 
     id: str
     start: int
     goal: int
-    radius: int = 0
+    radius: Footprint = 0
+    hold: Hold = NO_HOLD
+    anywhere: bool = False
 
 
 def plan_path(
@@ -62,25 +75,41 @@ def plan_path(
     reserved within the horizon, ending where the agent may park; None if there
     is none within the limits."""
     p = params or PlanParams()
-    dist = graph.distances_to(agent.goal)
-    if math.isinf(dist[agent.start]):
-        return None
+    if agent.anywhere:
+        dist = np.zeros(graph.nx * graph.ny)
+    else:
+        dist = graph.distances_to(agent.goal)
+        if math.isinf(dist[agent.start]):
+            return None
     fp = graph.disc
+    hold = agent.hold
+    goal_cells = frozenset(fp(agent.goal, agent.radius)) | (
+        hold.goal_cells if hold.goal == agent.goal else frozenset()
+    )
+    start_cells = hold.start or frozenset(fp(agent.start, agent.radius))
     end = None if p.horizon is None else t0 + p.horizon
     tie = itertools.count()
     start = (agent.start, t0)
     parent: dict[tuple[int, int], tuple[int, int] | None] = {start: None}
-    frontier = [(dist[agent.start], 0, next(tie), agent.start, t0)]
+    # ties go to fewer moves (wait rather than dance round), then to the deeper
+    frontier = [(dist[agent.start], 0, 0, next(tie), agent.start, t0)]
     expanded = 0
     while frontier:
-        _, _, _, cell, t = heapq.heappop(frontier)
+        _, moves, _, _, cell, t = heapq.heappop(frontier)
         expanded += 1
         if expanded > p.max_expansions:
             return None
-        if end is not None and t >= end:
-            # beyond the window: the rest is the plain shortest path
-            return _rebuild(parent, (cell, t)) + _descend(graph, dist, cell)[1:]
-        if cell == agent.goal and table.free_from(fp(cell, agent.radius), t, agent.id):
+        if agent.anywhere:
+            stay = start_cells if (cell == agent.start and t == t0) else None
+            if table.free_from(stay or fp(cell, agent.radius), t, agent.id):
+                return _rebuild(parent, (cell, t))
+        elif end is not None and t >= end:
+            if not p.commit:
+                # beyond the window: the rest is the plain shortest path
+                return _rebuild(parent, (cell, t)) + _descend(graph, dist, cell)[1:]
+            if table.free_from(fp(cell, agent.radius), t, agent.id):
+                return _rebuild(parent, (cell, t))
+        if cell == agent.goal and table.free_from(goal_cells, t, agent.id):
             return _rebuild(parent, (cell, t))
         if t - t0 >= p.max_steps:
             continue
@@ -97,7 +126,8 @@ def plan_path(
                 continue
             parent[state] = (cell, t)
             g = t + 1 - t0
-            heapq.heappush(frontier, (g + dist[nxt], -g, next(tie), nxt, t + 1))
+            step = moves + (nxt != cell)
+            heapq.heappush(frontier, (g + dist[nxt], step, -g, next(tie), nxt, t + 1))
     return None
 
 
@@ -107,23 +137,39 @@ def plan_fleet(
     t0: int = 0,
     params: PlanParams | None = None,
     table: ReservationTable | None = None,
+    graphs: dict[str, FloorGraph] | None = None,
 ) -> tuple[dict[str, list[int]], list[str]]:
     """Prioritized planning in the order given: each agent's path is reserved before
-    the next plans. The paths, and the agents no path was found for (they hold
-    their start cell, reserved, for the others to plan round)."""
+    the next plans (on its own graph in ``graphs``, if it has one: a team's, of the
+    cells its shape fits). The paths, and the agents no path was found for (they
+    hold their start, reserved, for the others to plan round)."""
     table = table or ReservationTable(graph)
+    graphs = graphs or {}
     for a in agents:  # who has not planned yet stands where it is for a step
-        table.reserve(a.id, [a.start, a.start], t0, a.radius, park=False)
+        # two standing on one cell: the later one plans round the first
+        with contextlib.suppress(ReservationConflict):
+            table.reserve(
+                a.id, [a.start, a.start], t0, a.radius, park=False, hold=a.hold
+            )
     paths: dict[str, list[int]] = {}
     stuck: list[str] = []
     for a in agents:
         table.release(a.id)
-        path = plan_path(graph, table, a, t0, params)
+        path = plan_path(graphs.get(a.id, graph), table, a, t0, params)
+        if path is not None:
+            try:
+                table.reserve(a.id, path, t0, a.radius, hold=a.hold)
+            except ReservationConflict:
+                path = None
         if path is None:
             stuck.append(a.id)
-            table.reserve(a.id, [a.start], t0, a.radius)
+            try:
+                table.reserve(a.id, [a.start], t0, a.radius, hold=a.hold)
+            except ReservationConflict:
+                table.reserve(
+                    a.id, [a.start, a.start], t0, a.radius, park=False, hold=a.hold
+                )
             continue
-        table.reserve(a.id, path, t0, a.radius)
         paths[a.id] = path
     return paths, stuck
 

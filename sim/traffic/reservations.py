@@ -16,9 +16,55 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from sim.traffic.graph import FloorGraph
+from sim.traffic.graph import FloorGraph, Footprint
 
-__all__ = ["Conflict", "ReservationConflict", "ReservationTable", "find_conflicts"]
+__all__ = [
+    "Conflict",
+    "Hold",
+    "ReservationConflict",
+    "ReservationTable",
+    "find_conflicts",
+    "footprints",
+]
+
+
+@dataclass(frozen=True)
+class Hold:
+    """Cells an agent's body covers, other than its footprint: at its start (a
+    robot between cells, or off the grid at a pickup; in place of the footprint,
+    for the first step), and at its goal once it has arrived for good (with the
+    footprint; ``goal`` is that cell)."""
+
+    start: frozenset[int] = frozenset()
+    goal_cells: frozenset[int] = frozenset()
+    goal: int | None = None
+
+
+NO_HOLD = Hold()
+
+
+def footprints(
+    graph: FloorGraph, path: Sequence[int], radius: Footprint = 0, hold: Hold = NO_HOLD
+) -> list[frozenset[int]]:
+    """The cells the agent covers at each step of ``path``: its footprint about the
+    cell, ``hold.start`` instead at the first step (if given: in the step that
+    follows, a robot off its cell's centre drives onto it), and ``hold.goal_cells``
+    too from when it reaches ``hold.goal`` for good."""
+    n = len(path)
+    arrive = n - 1
+    while arrive > 0 and path[arrive - 1] == path[-1]:
+        arrive -= 1
+    at_goal = bool(hold.goal_cells) and n > 0 and path[-1] == hold.goal
+    out = []
+    for k, cell in enumerate(path):
+        if k == 0 and hold.start:
+            cells = set(hold.start)
+        else:
+            cells = set(graph.disc(cell, radius))
+        if at_goal and k >= arrive:
+            cells |= hold.goal_cells
+        out.append(frozenset(cells))
+    return out
 
 
 @dataclass(frozen=True)
@@ -46,8 +92,10 @@ class ReservationConflict(ValueError):
 class ReservationTable:
     """Cells held per step, edges crossed per step, and cells held for good."""
 
-    def __init__(self, graph: FloorGraph) -> None:
+    def __init__(self, graph: FloorGraph, groups: dict[str, str] | None = None) -> None:
         self.graph = graph
+        # agents of one group (a team and its members) may share cells
+        self.groups: dict[str, str] = dict(groups or {})
         self._cells: dict[tuple[int, int], str] = {}
         self._edges: dict[tuple[int, int, int], str] = {}
         self._parked: dict[int, tuple[str, int]] = {}
@@ -55,6 +103,13 @@ class ReservationTable:
         self._keys: dict[str, list[tuple[int, int]]] = {}
         self._edge_keys: dict[str, list[tuple[int, int, int]]] = {}
         self._park_keys: dict[str, list[int]] = {}
+
+    def foreign(self, who: str | None, agent: str) -> bool:
+        """Whether ``who`` holding a cell keeps ``agent`` out of it."""
+        if who is None or who == agent:
+            return False
+        g = self.groups
+        return g.get(who, who) != g.get(agent, agent)
 
     def holder(self, cell: int, t: int) -> str | None:
         """The agent holding ``cell`` at step ``t``, if any."""
@@ -68,29 +123,37 @@ class ReservationTable:
 
     def free(self, cells: Iterable[int], t: int, agent: str) -> bool:
         """Whether ``agent`` may hold ``cells`` at step ``t``."""
-        for c in cells:
-            who = self.holder(c, t)
-            if who is not None and who != agent:
-                return False
-        return True
+        return all(not self.foreign(self.holder(c, t), agent) for c in cells)
 
     def swap(self, u: int, v: int, t: int, agent: str) -> bool:
         """Whether another agent crosses ``v -> u`` during ``t -> t + 1``."""
-        who = self._edges.get((v, u, t))
-        return who is not None and who != agent
+        return self.foreign(self._edges.get((v, u, t)), agent)
 
     def free_from(self, cells: Iterable[int], t: int, agent: str) -> bool:
         """Whether no other agent holds any of ``cells`` at ``t`` or later (so
         ``agent`` may park there)."""
         return self._later_holder(cells, t, agent) is None
 
+    def free_after(self, cells: Iterable[int], agent: str) -> int | None:
+        """The first step from which no other agent holds any of ``cells`` (None if
+        one is parked on them for good)."""
+        t = 0
+        for c in cells:
+            parked = self._parked.get(c)
+            if parked is not None and self.foreign(parked[0], agent):
+                return None
+            for who, last in self._latest.get(c, {}).items():
+                if self.foreign(who, agent):
+                    t = max(t, last + 1)
+        return t
+
     def _later_holder(self, cells: Iterable[int], t: int, agent: str) -> str | None:
         for c in cells:
             parked = self._parked.get(c)
-            if parked is not None and parked[0] != agent:
+            if parked is not None and self.foreign(parked[0], agent):
                 return parked[0]
             for who, last in self._latest.get(c, {}).items():
-                if who != agent and last >= t:
+                if last >= t and self.foreign(who, agent):
                     return who
         return None
 
@@ -99,30 +162,30 @@ class ReservationTable:
         agent: str,
         path: Sequence[int],
         t0: int,
-        radius: int = 0,
+        radius: Footprint = 0,
         park: bool = True,
+        hold: Hold = NO_HOLD,
     ) -> None:
         """Hold ``path`` for ``agent`` from step ``t0`` (after releasing what it held
-        before), its last cell for good unless ``park`` is False;
+        before), its last cells for good unless ``park`` is False;
         :class:`ReservationConflict` and nothing held if any cell or edge is another
         agent's."""
         self.release(agent)
         if not path:
             return
-        fp = self.graph.disc
+        cover = footprints(self.graph, path, radius, hold)
         for k, cell in enumerate(path):
             t = t0 + k
-            for c in self._held(path, k, radius):
+            for c in _held(cover, path, k):
                 who = self.holder(c, t)
-                if who is not None and who != agent:
+                if self.foreign(who, agent):
+                    assert who is not None
                     raise ReservationConflict(Conflict("vertex", t, c, (agent, who)))
             if k and self.swap(path[k - 1], cell, t - 1, agent):
                 other = self._edges[(cell, path[k - 1], t - 1)]
                 raise ReservationConflict(Conflict("edge", t - 1, cell, (agent, other)))
         last_t = t0 + len(path) - 1
-        later = (
-            self._later_holder(fp(path[-1], radius), last_t, agent) if park else None
-        )
+        later = self._later_holder(cover[-1], last_t, agent) if park else None
         if later is not None:
             raise ReservationConflict(
                 Conflict("vertex", last_t, path[-1], (agent, later))
@@ -130,7 +193,7 @@ class ReservationTable:
         keys, edges = [], []
         for k, cell in enumerate(path):
             t = t0 + k
-            for c in self._held(path, k, radius):
+            for c in _held(cover, path, k):
                 self._cells[(c, t)] = agent
                 keys.append((c, t))
                 self._latest.setdefault(c, {})[agent] = t  # steps only grow
@@ -138,20 +201,11 @@ class ReservationTable:
                 key = (path[k - 1], cell, t - 1)
                 self._edges[key] = agent
                 edges.append(key)
-        parks = list(fp(path[-1], radius)) if park else []
+        parks = list(cover[-1]) if park else []
         for c in parks:
             self._parked[c] = (agent, last_t)
         self._keys[agent], self._edge_keys[agent] = keys, edges
         self._park_keys[agent] = parks
-
-    def _held(self, path: Sequence[int], k: int, radius: int) -> set[int]:
-        """What the agent holds at step ``k`` of ``path``: its footprint there, and
-        where it moves next."""
-        fp = self.graph.disc
-        out = set(fp(path[k], radius))
-        if k + 1 < len(path) and path[k + 1] != path[k]:
-            out.update(fp(path[k + 1], radius))
-        return out
 
     def release(self, agent: str) -> None:
         """Drop everything ``agent`` holds."""
@@ -169,11 +223,19 @@ class ReservationTable:
                 del self._parked[c]
 
 
+def _held(cover: list[frozenset[int]], path: Sequence[int], k: int) -> frozenset[int]:
+    """What the agent holds at step ``k``: its cover there, and where it moves next
+    (nobody enters a cell in the step another leaves it)."""
+    if k + 1 < len(path) and path[k + 1] != path[k]:
+        return cover[k] | cover[k + 1]
+    return cover[k]
+
+
 def find_conflicts(
     graph: FloorGraph,
     paths: dict[str, Sequence[int]],
     t0: int = 0,
-    radii: dict[str, int] | None = None,
+    radii: dict[str, Footprint] | None = None,
 ) -> list[Conflict]:
     """Every vertex and edge conflict among timed ``paths`` (each agent staying at
     its last cell afterwards): an independent check of what the planner made."""

@@ -1,0 +1,606 @@
+"""Planned traffic: every robot and every carrying team moves along cells it has
+reserved in space and time, in the order of passage the plan gives each shared cell.
+
+The floor is a grid of cells a robot wide plus a margin
+(:class:`sim.traffic.FloorGraph`).
+Every ``traffic_replan_s`` (sooner when a goal changes) the whole fleet is planned
+again from where it stands, as in RHCR (Li et al. 2021): windowed prioritized
+space-time A* (:func:`sim.traffic.plan_path`), each agent holding only the cells
+within its window, ending where it may wait for good. Teams are agents with the
+footprint of their load; a team gathering or forming holds its floor, and robots
+standing on it are planned out first. Idle robots have no goal and are pushed aside
+by the plan, then go back to a parking place.
+
+Execution follows the Action Dependency Graph (Hönig et al. 2019): a robot drives
+through the cells of its plan as far as every robot planned through them earlier
+has left them, so delays slow robots down but cannot lock them. The reactive rules
+(give way, back off, aside, give up) stay underneath as a last resort.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from sim.executor.context import Context
+from sim.executor.routing import route
+from sim.executor.state import Phase, RobotRun, TaskRun
+from sim.executor.traffic_state import AgentPlan, TrafficState
+from sim.planning import Planner
+from sim.traffic import (
+    Agent,
+    DependencyGraph,
+    FloorGraph,
+    Footprint,
+    Hold,
+    PlanParams,
+    ReservationConflict,
+    ReservationTable,
+    plan_path,
+)
+
+__all__ = ["build", "update"]
+
+
+def build(ctx: Context) -> TrafficState:
+    """The traffic layer for the executor's floor: the cell graph and its timing."""
+    p = ctx.params
+    radius = ctx.fleet.world.radius
+    cell = p.traffic_cell_m if p.traffic_cell_m > 0 else 2 * radius + 0.25
+    wh = ctx.maps.warehouse
+    free = _free_cells(ctx.maps.planner, wh.width, wh.height, cell)
+    st = TrafficState(FloorGraph(free, cell), cell, cell / p.drive.cruise_speed)
+    st.map_version = ctx.maps.planner.version
+    st.home = ctx.fleet.points().copy()
+    st.parking = _parking(ctx)
+    return st
+
+
+def _free_cells(
+    planner: Planner, width: float, height: float, cell: float
+) -> np.ndarray:
+    """Cells whose centre is free on ``planner``'s grid (sensed obstacles included)."""
+    nx, ny = max(1, int(width / cell)), max(1, int(height / cell))
+    xs = (np.arange(nx) + 0.5) * cell
+    ys = (np.arange(ny) + 0.5) * cell
+    gx, gy = np.meshgrid(xs, ys)
+    wh = planner.warehouse
+    ok = wh.clear(gx.ravel(), gy.ravel())
+    ix = np.clip((gx.ravel() / wh.resolution).astype(int), 0, wh.nx - 1)
+    iy = np.clip((gy.ravel() / wh.resolution).astype(int), 0, wh.ny - 1)
+    return (ok & planner.free[iy, ix]).reshape(ny, nx)
+
+
+def _parking(ctx: Context) -> np.ndarray:
+    """The scenario's parking places ``(k, 2)`` (none: robots go back to where they
+    started, off the routes in a generated warehouse)."""
+    locs = getattr(ctx.fleet.world.scenario, "locations", None) or []
+    pts = [(loc.x, loc.y) for loc in locs if loc.kind == "parking"]
+    return np.array(pts, dtype=float).reshape(-1, 2)
+
+
+# -- one tick -------------------------------------------------------------------
+
+
+def update(ctx: Context, st: TrafficState) -> None:
+    """Moves done, a new plan when one is due, and what each robot may drive to."""
+    fleet, p = ctx.fleet, ctx.params
+    if ctx.maps.planner.version != st.map_version:
+        _sensed(ctx, st)
+    _park_idle(ctx, st)
+    pts = fleet.points()
+    _complete_moves(ctx, st, pts)
+    key = _key(ctx)
+    if key != st.key:
+        st.key = key
+        st.dirty = True
+    since = fleet.time - st.planned_at
+    if since >= p.traffic_replan_s or (st.dirty and since >= p.traffic_min_replan_s):
+        _replan(ctx, st, pts)
+        _complete_moves(ctx, st, pts)
+    _apply(ctx, st, pts)
+
+
+def _key(ctx: Context) -> tuple[object, ...]:
+    """What the plan was made for: who is online, on which task, in which phase,
+    going where. A change asks for a new plan."""
+    fleet = ctx.fleet
+    out: list[object] = []
+    for r in fleet.robots:
+        goal = None if r.goal is None else (round(r.goal[0], 2), round(r.goal[1], 2))
+        out.append((r.online, r.task, goal))
+    for tid, t in fleet.tasks.items():
+        out.append((tid, t.phase.value))
+    return tuple(out)
+
+
+def _sensed(ctx: Context, st: TrafficState) -> None:
+    """Something unmapped was sensed: the cells it blocks leave the graphs, and the
+    fleet plans again round it."""
+    wh = ctx.maps.warehouse
+    st.map_version = ctx.maps.planner.version
+    free = _free_cells(ctx.maps.planner, wh.width, wh.height, st.cell_m)
+    st.graph = FloorGraph(free, st.cell_m)
+    st.team_graphs.clear()
+    st.dirty = True
+    ctx.fleet.counts.replans += 1
+
+
+def _park_idle(ctx: Context, st: TrafficState) -> None:
+    """Idle robots away from their parking place drive back to it, off the routes."""
+    fleet = ctx.fleet
+    pts = None
+    for r in fleet.robots:
+        if not r.online or r.task is not None or r.goal is not None or r.aside:
+            continue
+        if pts is None:
+            pts = fleet.points()
+        spot = _snap(st.graph, _spot(ctx, st, r))
+        if float(np.hypot(*(pts[r.index] - spot))) > st.cell_m:
+            r.goal = spot.copy()
+            r.aside = True
+            r.path = None
+            r.progress.clear()
+
+
+def _spot(ctx: Context, st: TrafficState, r: RobotRun) -> np.ndarray:
+    """Where ``r`` parks: the nearest parking place nobody else has, else home."""
+    if len(st.parking):
+        taken = st.parked_at
+        mine = taken.get(r.index)
+        if mine is None:
+            used = set(taken.values())
+            here = ctx.fleet.points()[r.index]
+            d = np.hypot(*(st.parking - here).T)
+            for k in np.argsort(d):
+                if int(k) not in used:
+                    mine = int(k)
+                    break
+            if mine is not None:
+                taken[r.index] = mine
+        if mine is not None:
+            return st.parking[mine]
+    return st.home[r.index]
+
+
+def _snap(g: FloorGraph, pt: np.ndarray) -> np.ndarray:
+    """The centre of the free cell nearest ``pt``: a robot parked there holds one
+    cell, not the four round a point between them."""
+    c = _cell_near(g, pt)
+    return pt if c is None else np.array(g.center(c))
+
+
+# -- the plan ---------------------------------------------------------------------
+
+
+def _cell_near(g: FloorGraph, pt: np.ndarray) -> int | None:
+    """The free cell whose centre is nearest ``pt`` (within two cells)."""
+    c = g.cell_at((float(pt[0]), float(pt[1])))
+    if c is not None and np.hypot(*(np.array(g.center(c)) - pt)) < 0.5 * g.resolution:
+        return c
+    ix, iy = int(pt[0] / g.resolution), int(pt[1] / g.resolution)
+    best, best_d = None, math.inf
+    for jy in range(max(0, iy - 2), min(g.ny, iy + 3)):
+        for jx in range(max(0, ix - 2), min(g.nx, ix + 3)):
+            k = jy * g.nx + jx
+            if g.is_free(k):
+                d = math.hypot(*(np.array(g.center(k)) - pt))
+                if d < best_d:
+                    best, best_d = k, d
+    return best
+
+
+def _cover(g: FloorGraph, pts: np.ndarray, reach_m: float) -> frozenset[int]:
+    """Cells whose centre lies within ``reach_m`` of a point of ``pts`` (one
+    ``(2,)`` or several ``(k, 2)``): bodies there keep robots out of them."""
+    pts = np.asarray(pts, dtype=float).reshape(-1, 2)
+    res = g.resolution
+    lo = np.maximum(((pts.min(axis=0) - reach_m) / res).astype(int), 0)
+    hi = ((pts.max(axis=0) + reach_m) / res).astype(int)
+    out = []
+    for jy in range(lo[1], min(g.ny, hi[1] + 1)):
+        for jx in range(lo[0], min(g.nx, hi[0] + 1)):
+            cx, cy = (jx + 0.5) * res, (jy + 0.5) * res
+            if float(np.hypot(pts[:, 0] - cx, pts[:, 1] - cy).min()) <= reach_m:
+                out.append(jy * g.nx + jx)
+    return frozenset(out)
+
+
+def _shape(rel: np.ndarray, cell: float, reach_m: float) -> tuple[tuple[int, int], ...]:
+    """A team's footprint as cell offsets: the cells within ``reach_m`` of a member
+    when the team's centre is on the middle cell (members at ``rel`` from it)."""
+    n = int((float(np.abs(rel).max()) + reach_m) / cell) + 1
+    out = []
+    for dy in range(-n, n + 1):
+        for dx in range(-n, n + 1):
+            d = np.hypot(rel[:, 0] - dx * cell, rel[:, 1] - dy * cell)
+            if float(d.min()) <= reach_m:
+                out.append((dx, dy))
+    return tuple(out)
+
+
+def _team_graph(ctx: Context, st: TrafficState, t: TaskRun) -> FloorGraph:
+    """The cells the team's shape fits on (its planner's grid, sensed included)."""
+    team = t.team
+    assert team is not None
+    key = round(team.reach, 3)
+    g = st.team_graphs.get(key)
+    if g is None:
+        wh = ctx.maps.warehouse
+        planner = ctx.maps.team_planner(team.formation)
+        g = FloorGraph(_free_cells(planner, wh.width, wh.height, st.cell_m), st.cell_m)
+        st.team_graphs[key] = g
+    return g
+
+
+def _own(
+    g: FloorGraph, bodies: list[tuple[str, np.ndarray, float, int]]
+) -> dict[str, frozenset[int]]:
+    """The cells each body holds where it stands: those within its reach of its
+    points, each cell to the nearest claimant (a team before a robot), so holds
+    never overlap."""
+    claims: dict[int, tuple[int, float, str]] = {}
+    for bid, pt, reach_m, rank in bodies:
+        pts = pt.reshape(-1, 2)
+        for c in _cover(g, pts, reach_m):
+            cx, cy = g.center(c)
+            d = float(np.hypot(pts[:, 0] - cx, pts[:, 1] - cy).min())
+            key = (rank, d, bid)
+            if c not in claims or key < claims[c]:
+                claims[c] = key
+    out: dict[str, set[int]] = {bid: set() for bid, _, _, _ in bodies}
+    for c, (_, _, bid) in claims.items():
+        out[bid].add(c)
+    return {bid: frozenset(cells) for bid, cells in out.items()}
+
+
+def _start(g: FloorGraph, pt: np.ndarray, own: frozenset[int]) -> int | None:
+    """The free cell of its own nearest a body's point (None: it holds none)."""
+    best, best_d = None, math.inf
+    for c in own:
+        if g.is_free(c):
+            cx, cy = g.center(c)
+            d = math.hypot(cx - pt[0], cy - pt[1])
+            if d < best_d:
+                best, best_d = c, d
+    return best
+
+
+def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
+    """Plan the whole fleet again from where it stands (one RHCR window)."""
+    fleet, p = ctx.fleet, ctx.params
+    st.planned_at = fleet.time
+    st.dirty = False
+    st.replans += 1
+    g = st.graph
+    hold_m = p.traffic_hold_m
+    groups: dict[str, str] = {}
+    zones: list[tuple[str, int, float, frozenset[int]]] = []
+    teams: list[tuple[str, TaskRun, np.ndarray]] = []
+    in_team: set[int] = set()
+    bodies: list[tuple[str, np.ndarray, float, int]] = []
+    for tid, t in fleet.tasks.items():
+        team = t.team
+        if team is None:
+            continue
+        if t.phase in (Phase.GATHERING, Phase.FORMING) and team.slots is not None:
+            centre = team.slots.mean(axis=0)
+            c = _cell_near(g, centre)
+            if c is not None:
+                zid = "zone:" + tid
+                groups[zid] = tid
+                cells = _cover(g, centre, team.reach + hold_m)
+                zones.append((zid, c, 0.0, cells))
+            for m in t.members:
+                groups[fleet.robots[m].id] = tid
+            if t.phase is Phase.FORMING:
+                in_team.update(t.members)
+        elif t.phase is Phase.CARRYING:
+            in_team.update(t.members)
+            aid = "team:" + tid
+            groups[aid] = tid
+            centre = pts[t.members].mean(axis=0)
+            teams.append((aid, t, centre))
+            bodies.append((aid, pts[t.members], p.traffic_team_hold_m, 0))
+    for r in fleet.robots:
+        if r.index not in in_team:
+            bodies.append((r.id, pts[r.index], hold_m, 1))
+    own = _own(g, bodies)
+    statics: list[tuple[str, int, frozenset[int]]] = []
+    movers: list[tuple[int, Agent, AgentPlan]] = []
+    graphs: dict[str, FloorGraph] = {}
+    st.fallback.clear()
+    for aid, t, centre in teams:
+        team = t.team
+        assert team is not None
+        tg = _team_graph(ctx, st, t)
+        mine = own[aid]
+        start = _start(tg, centre, mine)
+        drop = np.array(t.job.dropoff, dtype=float)
+        end = _cell_near(tg, drop)
+        if start is None or end is None or math.isinf(tg.distances_to(end)[start]):
+            statics.append((aid, _start(g, centre, mine) or min(mine, default=0), mine))
+            continue
+        rel = pts[t.members] - centre
+        shape = _shape(rel, st.cell_m, p.traffic_team_hold_m)
+        hold = Hold(mine, _cover(g, drop + rel, p.traffic_team_hold_m), end)
+        graphs[aid] = tg
+        plan = AgentPlan(aid, list(t.members), [], drop, t.job.task, end)
+        movers.append((0, Agent(aid, start, end, shape, hold), plan))
+    zone_cells = [cells for _, _, _, cells in zones]
+    for r in fleet.robots:
+        if r.index in in_team:
+            continue
+        pt = pts[r.index]
+        mine = own[r.id]
+        start = _start(g, pt, mine)
+        if not r.online or start is None:
+            if mine:
+                statics.append((r.id, start if start is not None else min(mine), mine))
+            if r.online:
+                st.fallback.add(r.index)
+            continue
+        group = groups.get(r.id, r.id)
+        run = fleet.task_of(r)
+        goal: int | None = None
+        goal_pt: np.ndarray | None = None
+        if r.goal is None:
+            agent = Agent(r.id, start, start, 0, Hold(mine), anywhere=True)
+            rank = 4
+        else:
+            goal_pt = r.goal.copy()
+            goal = _cell_near(g, goal_pt)
+            if goal is None or math.isinf(g.distances_to(goal)[start]):
+                # off the cells' graph (an aisle narrower than its cells line
+                # up with): the reactive rules drive it, the plan steers round it
+                st.fallback.add(r.index)
+                statics.append((r.id, start, mine))
+                if r.path is None or r.plan_limit is not None:
+                    r.plan_limit = None
+                    r.held = False
+                    route(ctx, r, (float(goal_pt[0]), float(goal_pt[1])))
+                continue
+            hold = Hold(mine, _cover(g, goal_pt, hold_m), goal)
+            agent = Agent(r.id, start, goal, 0, hold)
+            rank = 4 if run is None else (1 if run.phase is Phase.CARRYING else 2)
+        if any(mine & z for z in zone_cells) and not any(
+            z[0] == "zone:" + group for z in zones
+        ):
+            rank = -1  # stands on floor a team needs: planned out of it first
+        if r.id in st.promoted and not agent.anywhere:
+            rank = min(rank, -2)
+        movers.append(
+            (rank, agent, AgentPlan(r.id, [r.index], [], goal_pt, group, goal))
+        )
+    movers.sort(key=lambda m: m[0])
+    params = PlanParams(
+        horizon=p.traffic_horizon, commit=True, max_expansions=p.traffic_max_expansions
+    )
+    paths, stuck = _plan(g, groups, statics, zones, movers, graphs, params, set())
+    if stuck:
+        # again: those that found no way first, idle ones standing firm where they
+        # are (they could not be pushed aside), so nobody plans through them
+        first = {a.id for _, a, _ in movers if a.id in stuck and not a.anywhere}
+        movers.sort(key=lambda m: (m[1].id not in first, m[0]))
+        paths, stuck = _plan(
+            g, groups, statics, zones, movers, graphs, params, set(stuck)
+        )
+    st.promoted = stuck
+    plans: dict[str, AgentPlan] = {}
+    adg_paths: dict[str, Sequence[int]] = {}
+    radii: dict[str, Footprint] = {}
+    holds: dict[str, Hold] = {}
+    for _, a, plan in movers:
+        plan.cells = paths.get(a.id, [a.start])
+        plans[a.id] = plan
+        adg_paths[a.id] = plan.cells
+        radii[a.id] = a.radius
+        holds[a.id] = a.hold
+    for sid, cell, cover in statics:
+        adg_paths[sid] = [cell]
+        holds[sid] = Hold(cover)
+    st.plans = plans
+    st.adg = DependencyGraph(g, adg_paths, radii, 0, holds, groups)
+    for r in fleet.robots:
+        r.progress.clear()
+    for t in fleet.tasks.values():
+        if t.team is not None:
+            t.team.progress.clear()
+
+
+def _plan(
+    g: FloorGraph,
+    groups: dict[str, str],
+    statics: list[tuple[str, int, frozenset[int]]],
+    zones: list[tuple[str, int, float, frozenset[int]]],
+    movers: list[tuple[int, Agent, AgentPlan]],
+    graphs: dict[str, FloorGraph],
+    params: PlanParams,
+    firm: set[str],
+) -> tuple[dict[str, list[int]], list[str]]:
+    """Prioritized planning in ``movers`` order; robots ranked below 0 (standing on a
+    team's floor, or stuck last time) before the teams' floor is held."""
+    table = ReservationTable(g, groups)
+    for sid, cell, cover in statics:
+        with contextlib.suppress(ReservationConflict):
+            table.reserve(sid, [cell], 0, 0, hold=Hold(cover, cover, cell))
+    # who has not planned yet stands where it is for a step (those planned before
+    # it may make it give way), for the whole window if it could not move last time
+    window = (params.horizon or 1) + 1
+    for _, a, _ in movers:
+        stand = [a.start] * (window if a.id in firm else 2)
+        with contextlib.suppress(ReservationConflict):
+            table.reserve(a.id, stand, 0, a.radius, park=False, hold=a.hold)
+    paths: dict[str, list[int]] = {}
+    stuck: list[str] = []
+    zones_held = False
+    for rank, a, _ in movers:
+        if rank >= 0 and not zones_held:
+            _hold_zones(table, zones)
+            zones_held = True
+        table.release(a.id)
+        path = plan_path(graphs.get(a.id, g), table, a, 0, params)
+        if path is not None:
+            try:
+                table.reserve(a.id, path, 0, a.radius, hold=a.hold)
+            except ReservationConflict:
+                path = None
+        if path is None:
+            stuck.append(a.id)
+            for tail in ([a.start] * window, [a.start], [a.start, a.start]):
+                with contextlib.suppress(ReservationConflict):
+                    table.reserve(
+                        a.id, tail, 0, a.radius, park=len(tail) != 2, hold=a.hold
+                    )
+                    break
+            continue
+        paths[a.id] = path
+    if not zones_held:
+        _hold_zones(table, zones)
+    return paths, stuck
+
+
+def _hold_zones(
+    table: ReservationTable, zones: list[tuple[str, int, float, frozenset[int]]]
+) -> None:
+    """Teams gathering or forming hold their floor for good, from when the robots
+    planned off it have left."""
+    for zid, cell, _, cells in zones:
+        t = table.free_after(cells, zid)
+        if t is None:
+            continue
+        with contextlib.suppress(ReservationConflict):
+            table.reserve(zid, [cell], t, 0, hold=Hold(cells, cells, cell))
+
+
+# -- execution --------------------------------------------------------------------
+
+
+def _point(ctx: Context, plan: AgentPlan, pts: np.ndarray) -> np.ndarray:
+    return pts[plan.rows].mean(axis=0) if len(plan.rows) > 1 else pts[plan.rows[0]]
+
+
+def _complete_moves(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
+    """Every agent's moves it has made: its point is close to the cell moved to."""
+    adg = st.adg
+    if adg is None:
+        return
+    near = ctx.params.traffic_reach * st.cell_m
+    g = st.graph
+    for aid, plan in st.plans.items():
+        here = _point(ctx, plan, pts)
+        while True:
+            m = adg.next_move(aid)
+            if m is None or not adg.ready(aid):
+                break
+            cx, cy = g.center(m.dst)
+            if math.hypot(here[0] - cx, here[1] - cy) > near:
+                break
+            adg.complete(aid)
+
+
+def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
+    """Write each planned robot's and team's drive path: the cells ahead, as far as
+    the plan lets it go now."""
+    fleet, p = ctx.fleet, ctx.params
+    adg = st.adg
+    if adg is None:
+        return
+    g = st.graph
+    gate = p.traffic_gate_m
+    dt = fleet.world.dt
+    for aid, plan in st.plans.items():
+        here = _point(ctx, plan, pts)
+        moves = adg.moves[aid]
+        m0 = adg.next_move(aid)
+        k0 = len(moves) if m0 is None else m0.index
+        ahead = moves[k0:]
+        for i in range(1, len(ahead)):
+            if ahead[i].dst == ahead[i - 1].src:
+                ahead = ahead[:i]  # it turns back: reach the turn first
+                break
+        way = [np.array(g.center(m.dst)) for m in ahead]
+        full = (
+            plan.goal_point is not None
+            and bool(plan.cells)
+            and plan.cells[-1] == plan.goal_cell
+            and k0 + len(ahead) == len(moves)
+        )
+        if full and plan.goal_point is not None:
+            way.append(plan.goal_point)
+        allowed = 0
+        for m in ahead:
+            if not all(adg.moves[a][i].done for a, i in m.after if a != aid):
+                break
+            if allowed == 0 and not _gate_clear(
+                fleet, plan, g.center(m.dst), pts, gate, st
+            ):
+                break
+            allowed += 1
+        if allowed == len(ahead) and full:
+            allowed += 1
+        held = allowed == 0 and len(ahead) > 0
+        if allowed == 0 and len(plan.rows) == 1:
+            # waiting: onto the centre of its cell, so it holds that one only
+            cell = moves[k0].src if m0 is not None else plan.cells[-1]
+            if not (full and not ahead):
+                way, allowed = [np.array(g.center(cell))], 1
+        path = (
+            np.vstack([here[None, :], *(w[None, :] for w in way)])
+            if way
+            else here[None, :]
+        )
+        if len(plan.rows) == 1:
+            r = fleet.robots[plan.rows[0]]
+            if r.index in st.fallback:
+                continue
+            if r.goal is None and not ahead:
+                r.path = None
+                r.plan_limit = None
+                continue
+            r.path = path
+            r.seg = 0
+            r.plan_limit = allowed
+            r.held = held
+            if held and r.task is not None:
+                st.waiting_s += dt
+        else:
+            t = fleet.tasks.get(plan.group)
+            if t is None or t.team is None:
+                continue
+            team = t.team
+            team.path = path[: allowed + 1] if allowed else here[None, :]
+            team.seg = 0
+            team.path_full = full and allowed == len(way)
+            team.held = held
+            if held:
+                st.waiting_s += dt * len(plan.rows)
+
+
+def _gate_clear(
+    fleet: object,
+    plan: AgentPlan,
+    centre: tuple[float, float],
+    pts: np.ndarray,
+    gate: float,
+    st: TrafficState,
+) -> bool:
+    """No robot outside the agent's group stands on the cell it moves into (a body
+    the plan did not know of: the last guard against a stale plan)."""
+    d = np.hypot(pts[:, 0] - centre[0], pts[:, 1] - centre[1])
+    close = np.flatnonzero(d < gate)
+    if not len(close):
+        return True
+    own = set(plan.rows)
+    group = plan.group
+    for j in close:
+        if int(j) in own:
+            continue
+        r = fleet.robots[int(j)]  # type: ignore[attr-defined]
+        if r.task is not None and r.task == group:
+            continue
+        return False
+    return True

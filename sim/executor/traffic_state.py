@@ -1,0 +1,57 @@
+"""What planned traffic keeps between ticks: the floor graphs, the plan in force (each
+agent's reserved cells and the dependency graph of their passages), and its totals.
+The behaviour that fills it is :mod:`sim.executor.planned`."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim.traffic import DependencyGraph, FloorGraph
+
+__all__ = ["AgentPlan", "TrafficState"]
+
+
+@dataclass(eq=False)
+class AgentPlan:
+    """One agent's part of the plan in force: its robot rows (one, or a team's), its
+    reserved cells, the point it ends at if the plan reaches its goal, and the
+    group it shares floor with (a team and its members)."""
+
+    id: str
+    rows: list[int]
+    cells: list[int]
+    goal_point: np.ndarray | None
+    group: str
+    goal_cell: int | None = None
+
+
+@dataclass(eq=False)
+class TrafficState:
+    """The fleet's planned traffic: ``graph`` the robots' floor (cells of ``cell_m``),
+    ``team_graphs`` the cells each team shape fits on, by reach; the plan in
+    force and when it was made; what asks for a new one."""
+
+    graph: FloorGraph
+    cell_m: float
+    step_s: float
+    team_graphs: dict[float, FloorGraph] = field(default_factory=dict)
+    plans: dict[str, AgentPlan] = field(default_factory=dict)
+    adg: DependencyGraph | None = None
+    planned_at: float = -math.inf
+    dirty: bool = True
+    map_version: int = 0
+    promoted: list[str] = field(default_factory=list)
+    waiting_s: float = 0.0  # robot-seconds on tasks held back by the plan
+    replans: int = 0
+    fallback: set[int] = field(default_factory=set)
+    key: tuple[object, ...] = ()
+    home: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    parking: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    parked_at: dict[int, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, float | int]:
+        """The simulate JSON's ``traffic`` figures this layer keeps."""
+        return {"waiting_s": round(self.waiting_s, 1), "replans": self.replans}

@@ -1,0 +1,185 @@
+"""Planned traffic in the executor (``ExecutorParams(traffic="planned")``) and the
+library pieces it added: bodies that hold cells off the grid, team shapes as
+footprints, groups that share floor, idle robots pushed aside by the plan."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from app.simulation import Simulation
+from sim import World, generate_scenario, parse_scenario
+from sim.errors import SimError
+from sim.executor import ExecEvent, Executor, ExecutorParams, Job
+from sim.traffic import (
+    Agent,
+    DependencyGraph,
+    FloorGraph,
+    Hold,
+    ReservationConflict,
+    ReservationTable,
+    find_conflicts,
+    footprints,
+    plan_fleet,
+    plan_path,
+)
+
+PLANNED = ExecutorParams(traffic="planned")
+
+
+def _open(nx: int, ny: int) -> FloorGraph:
+    return FloorGraph(np.ones((ny, nx), dtype=bool), 1.0)
+
+
+def _cell(g: FloorGraph, ix: int, iy: int) -> int:
+    return iy * g.nx + ix
+
+
+# -- the library ---------------------------------------------------------------
+
+
+def test_a_hold_covers_the_start_then_the_cell_and_the_goal_after() -> None:
+    """A robot between cells holds both where it stands, its own once it has
+    driven onto its centre; at an off-grid goal it holds the cells round it as
+    well as its own, from when it arrives."""
+    g = _open(6, 1)
+    hold = Hold(frozenset({0, 1}), frozenset({5}), 4)
+    cover = footprints(g, [0, 0, 1, 2, 3, 4, 4], 0, hold)
+    assert cover[0] == {0, 1} and cover[1] == {0}
+    assert cover[2] == {1} and cover[4] == {3}
+    assert cover[5] == cover[6] == {4, 5}
+
+
+def test_a_team_shape_footprint_holds_only_its_members_cells() -> None:
+    """A two-robot team as offsets: it covers the two ends, not the disc round
+    them, so a robot may stand between... nowhere it covers."""
+    g = _open(7, 7)
+    shape = ((-1, 0), (1, 0))
+    table = ReservationTable(g)
+    table.reserve("team", [_cell(g, 3, 3)], 0, shape)
+    assert table.holder(_cell(g, 2, 3), 4) == "team"
+    assert table.holder(_cell(g, 4, 3), 4) == "team"
+    assert table.holder(_cell(g, 3, 4), 4) is None
+    with pytest.raises(ReservationConflict):
+        table.reserve("robot", [_cell(g, 4, 4), _cell(g, 4, 3)], 0)
+
+
+def test_a_group_shares_its_floor_and_keeps_others_out() -> None:
+    """Members may enter the floor their team holds; nobody else may."""
+    g = _open(5, 5)
+    table = ReservationTable(g, groups={"zone": "t1", "m1": "t1"})
+    table.reserve("zone", [_cell(g, 2, 2)], 0, 1.0)
+    table.reserve("m1", [_cell(g, 0, 2), _cell(g, 1, 2)], 0)  # into the zone
+    with pytest.raises(ReservationConflict):
+        table.reserve("other", [_cell(g, 0, 1), _cell(g, 1, 2)], 0)
+    assert table.free_after([_cell(g, 1, 2)], "other") is None  # parked for good
+
+
+def test_free_after_is_the_step_the_last_other_agent_leaves() -> None:
+    g = _open(4, 1)
+    table = ReservationTable(g)
+    table.reserve("a", [0, 1, 2], 0, park=False)
+    assert table.free_after([1], "b") == 2
+    assert table.free_after([3], "b") == 0
+
+
+def test_an_idle_robot_in_the_way_is_pushed_aside() -> None:
+    """An agent with nowhere to be (``anywhere``) planned after one that must pass
+    through its cell steps off the line and parks where nobody needs it."""
+    free = np.zeros((2, 6), dtype=bool)
+    free[0, :] = True
+    free[1, 3] = True  # a bay beside the aisle
+    g = FloorGraph(free, 1.0)
+    mover = Agent("m", _cell(g, 0, 0), _cell(g, 5, 0))
+    idle = Agent("i", _cell(g, 3, 0), _cell(g, 3, 0), anywhere=True)
+    paths, stuck = plan_fleet(g, [mover, idle])
+    assert stuck == []
+    assert paths["m"][-1] == _cell(g, 5, 0)
+    assert paths["i"][-1] == _cell(g, 3, 1)  # into the bay
+    assert not find_conflicts(g, paths)
+    assert not DependencyGraph(g, paths).has_cycle()
+
+
+def test_a_committed_window_ends_where_the_agent_may_wait() -> None:
+    """With ``commit``, a path is cut at the horizon, at a cell nobody planned
+    later needs (so holding it until the next plan is safe)."""
+    from sim.traffic import PlanParams
+
+    g = _open(20, 1)
+    table = ReservationTable(g)
+    path = plan_path(g, table, Agent("a", 0, 19), 0, PlanParams(horizon=5, commit=True))
+    assert path == [0, 1, 2, 3, 4, 5]
+
+
+# -- the executor --------------------------------------------------------------
+
+
+def _scenario(robots: list[tuple[str, list[float]]], racks: list[list[float]]) -> Any:
+    return parse_scenario(
+        {
+            "name": "planned",
+            "map": {"width": 30.0, "height": 12.0, "resolution": 0.25, "racks": racks},
+            "robots": [{"id": rid, "pose": pose} for rid, pose in robots],
+        }
+    )
+
+
+def _run(ex: Executor, max_time: float, done: int) -> list[ExecEvent]:
+    events: list[ExecEvent] = []
+    while ex.time < max_time:
+        events.extend(ex.step())
+        if sum(e.kind == "completed" for e in events) >= done:
+            break
+    return events
+
+
+def test_traffic_mode_is_validated() -> None:
+    with pytest.raises(SimError, match="traffic must be"):
+        ExecutorParams(traffic="fast")
+
+
+def test_a_planned_robot_picks_and_drops() -> None:
+    """One robot on planned cells: the same phases as ever, and it ends on the
+    dropoff point, off the grid's centres."""
+    world = World(_scenario([("a", [2.0, 2.0, 0.0])], []))
+    ex = Executor(world, PLANNED)
+    events = ex.assign(Job("t", ("a",), (10.3, 2.2), (20.1, 8.4)))
+    events += _run(ex, 200, 1)
+    assert [e.detail for e in events if e.kind == "phase"] == ["to_pickup", "carrying"]
+    assert events[-1].kind == "completed"
+    assert np.hypot(*(world.points[0] - (20.1, 8.4))) < 0.15
+    assert ex.replans >= 2  # a plan per goal at least
+
+
+def test_head_on_in_a_one_lane_aisle_resolves_without_a_give_up() -> None:
+    """Two robots swap ends through an aisle one robot wide: the plan sends one
+    through first while the other waits outside, no deadlock, no collision."""
+    racks = [[8.0, 0.0, 22.0, 4.8], [8.0, 6.45, 22.0, 12.0]]  # aisle 1.65 m wide
+    y = 5.625  # the row of cells through it
+    world = World(_scenario([("a", [3.0, y, 0.0]), ("b", [27.0, y, np.pi])], racks))
+    ex = Executor(world, PLANNED)
+    ex.assign(Job("ta", ("a",), (4.0, y), (26.0, y)))
+    ex.assign(Job("tb", ("b",), (26.0, y), (4.0, y)))
+    events = _run(ex, 400, 2)
+    done = {e.task for e in events if e.kind == "completed"}
+    assert done == {"ta", "tb"}
+    assert not [e for e in events if e.kind == "failed"]
+    assert ex.deadlocks == 0
+    assert world.collisions.robot_robot == 0 and world.collisions.robot_rack == 0
+
+
+def test_a_small_dense_warehouse_runs_to_the_end_on_planned_traffic() -> None:
+    """Every task posted at once in a small generated warehouse: all done, no
+    collision, no deadlock episode, and the simulate JSON's traffic keys."""
+    sc = generate_scenario(6, 12, 0.0, seed=1, rows=3, blocks=1, cross_aisle_m=3.5)
+    sim = Simulation(sc, seed=0, executor=PLANNED)
+    m = sim.run(1500).metrics
+    assert m["tasks_completed"] == m["tasks_total"] == 12
+    assert sum(m["collisions"].values()) == 0
+    assert m["deadlocks"]["detected"] == 0
+    traffic = m["traffic"]
+    assert traffic["mode"] == "planned"
+    assert traffic["replans"] > 0 and traffic["planned_travel_s"] > 0
+    assert traffic["waiting_s"] >= 0

@@ -277,7 +277,8 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
     st.replans += 1
     g = st.graph
     hold_m = p.traffic_hold_m
-    groups: dict[str, str] = {}
+    groups: dict[str, str] = {}  # each robot's (or team's) task group
+    shares: dict[str, str] = {}  # a gathering member may use its team's floor
     zones: list[tuple[str, int, float, frozenset[int]]] = []
     teams: list[tuple[str, TaskRun, np.ndarray]] = []
     in_team: set[int] = set()
@@ -291,7 +292,8 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
             c = _cell_near(g, centre)
             if c is not None:
                 zid = "zone:" + tid
-                groups[zid] = tid
+                for m in t.members:
+                    shares[fleet.robots[m].id] = zid
                 cells = _cover(g, centre, team.reach + hold_m)
                 zones.append((zid, c, 0.0, cells))
             for m in t.members:
@@ -301,7 +303,6 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
         elif t.phase is Phase.CARRYING:
             in_team.update(t.members)
             aid = "team:" + tid
-            groups[aid] = tid
             centre = pts[t.members].mean(axis=0)
             teams.append((aid, t, centre))
             bodies.append((aid, pts[t.members], p.traffic_team_hold_m, 0))
@@ -326,7 +327,7 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
             continue
         rel = pts[t.members] - centre
         shape = _shape(rel, st.cell_m, p.traffic_team_hold_m)
-        hold = Hold(mine, _cover(g, drop + rel, p.traffic_team_hold_m), end)
+        hold = Hold(mine, _cover(g, drop + rel, p.traffic_team_hold_m), end, True)
         graphs[aid] = tg
         plan = AgentPlan(aid, list(t.members), [], drop, t.job.task, end)
         movers.append((0, Agent(aid, start, end, shape, hold), plan))
@@ -379,14 +380,14 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
     params = PlanParams(
         horizon=p.traffic_horizon, commit=True, max_expansions=p.traffic_max_expansions
     )
-    paths, stuck = _plan(g, groups, statics, zones, movers, graphs, params, set())
+    paths, stuck = _plan(g, shares, statics, zones, movers, graphs, params, set())
     if stuck:
         # again: those that found no way first, idle ones standing firm where they
         # are (they could not be pushed aside), so nobody plans through them
         first = {a.id for _, a, _ in movers if a.id in stuck and not a.anywhere}
         movers.sort(key=lambda m: (m[1].id not in first, m[0]))
         paths, stuck = _plan(
-            g, groups, statics, zones, movers, graphs, params, set(stuck)
+            g, shares, statics, zones, movers, graphs, params, set(stuck)
         )
     st.promoted = stuck
     plans: dict[str, AgentPlan] = {}
@@ -403,7 +404,7 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
         adg_paths[sid] = [cell]
         holds[sid] = Hold(cover)
     st.plans = plans
-    st.adg = DependencyGraph(g, adg_paths, radii, 0, holds, groups)
+    st.adg = DependencyGraph(g, adg_paths, radii, 0, holds, shares)
     for r in fleet.robots:
         r.progress.clear()
     for t in fleet.tasks.values():
@@ -413,7 +414,7 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
 
 def _plan(
     g: FloorGraph,
-    groups: dict[str, str],
+    shares: dict[str, str],
     statics: list[tuple[str, int, frozenset[int]]],
     zones: list[tuple[str, int, float, frozenset[int]]],
     movers: list[tuple[int, Agent, AgentPlan]],
@@ -423,7 +424,7 @@ def _plan(
 ) -> tuple[dict[str, list[int]], list[str]]:
     """Prioritized planning in ``movers`` order; robots ranked below 0 (standing on a
     team's floor, or stuck last time) before the teams' floor is held."""
-    table = ReservationTable(g, groups)
+    table = ReservationTable(g, shares)
     for sid, cell, cover in statics:
         with contextlib.suppress(ReservationConflict):
             table.reserve(sid, [cell], 0, 0, hold=Hold(cover, cover, cell))
@@ -558,8 +559,13 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
             if r.index in st.fallback:
                 continue
             if r.goal is None and not ahead:
-                r.path = None
-                r.plan_limit = None
+                # idle: stand on the centre of its cell, holding that one only
+                c = np.array(g.center(plan.cells[-1]))
+                if float(np.hypot(*(here - c))) > 0.5 * p.arrive_m + 0.1:
+                    r.path, r.seg, r.plan_limit = np.vstack([here, c]), 0, 1
+                else:
+                    r.path, r.plan_limit = None, None
+                r.held = False
                 continue
             r.path = path
             r.seg = 0

@@ -44,11 +44,11 @@ class DependencyGraph:
         radii: dict[str, Footprint] | None = None,
         t0: int = 0,
         holds: dict[str, Hold] | None = None,
-        groups: dict[str, str] | None = None,
+        shares: dict[str, str] | None = None,
     ) -> None:
         radii = radii or {}
         holds = holds or {}
-        groups = groups or {}
+        shares = shares or {}
         self.moves: dict[str, list[Move]] = {}
         self._next: dict[str, int] = {}
         # per cell: (step, kind, agent, move index); kind 0 = leaves, 1 = enters
@@ -79,7 +79,7 @@ class DependencyGraph:
                     holder = (agent, index)
                 elif holder is not None and index is not None:
                     left_by, move = holder
-                    same = groups.get(left_by, left_by) == groups.get(agent, agent)
+                    same = shares.get(agent) == left_by or shares.get(left_by) == agent
                     if not same and move is not None:
                         self.moves[agent][index].after.append((left_by, move))
                     holder = None

@@ -117,7 +117,10 @@ def plan_path(
             state = (nxt, t + 1)
             if state in parent or math.isinf(dist[nxt]):
                 continue
-            cells = fp(nxt, agent.radius)
+            if hold.keep and nxt == cell == agent.start and moves == 0:
+                cells = start_cells
+            else:
+                cells = fp(nxt, agent.radius)
             if not table.free(cells, t + 1, agent.id):
                 continue
             if nxt != cell and not table.free(cells, t, agent.id):

@@ -38,6 +38,7 @@ class Hold:
     start: frozenset[int] = frozenset()
     goal_cells: frozenset[int] = frozenset()
     goal: int | None = None
+    keep: bool = False  # keep the start cells until the first move (a team)
 
 
 NO_HOLD = Hold()
@@ -48,16 +49,21 @@ def footprints(
 ) -> list[frozenset[int]]:
     """The cells the agent covers at each step of ``path``: its footprint about the
     cell, ``hold.start`` instead at the first step (if given: in the step that
-    follows, a robot off its cell's centre drives onto it), and ``hold.goal_cells``
-    too from when it reaches ``hold.goal`` for good."""
+    follows, a robot off its cell's centre drives onto it; with ``hold.keep``, until
+    its first move), and ``hold.goal_cells`` too from when it reaches ``hold.goal``
+    for good (at the last step, for one that starts on it)."""
     n = len(path)
     arrive = n - 1
     while arrive > 0 and path[arrive - 1] == path[-1]:
         arrive -= 1
+    if arrive == 0:
+        arrive = n - 1  # it starts on its goal: the goal's cells once it may
+    first_move = next((k for k in range(1, n) if path[k] != path[0]), n)
+    keep = first_move if hold.keep else 1
     at_goal = bool(hold.goal_cells) and n > 0 and path[-1] == hold.goal
     out = []
     for k, cell in enumerate(path):
-        if k == 0 and hold.start:
+        if k < keep and hold.start:
             cells = set(hold.start)
         else:
             cells = set(graph.disc(cell, radius))
@@ -92,10 +98,11 @@ class ReservationConflict(ValueError):
 class ReservationTable:
     """Cells held per step, edges crossed per step, and cells held for good."""
 
-    def __init__(self, graph: FloorGraph, groups: dict[str, str] | None = None) -> None:
+    def __init__(self, graph: FloorGraph, shares: dict[str, str] | None = None) -> None:
         self.graph = graph
-        # agents of one group (a team and its members) may share cells
-        self.groups: dict[str, str] = dict(groups or {})
+        # agent -> the agent whose cells it may use too (a member -> its team's
+        # floor); members stay apart from each other
+        self.shares: dict[str, str] = dict(shares or {})
         self._cells: dict[tuple[int, int], str] = {}
         self._edges: dict[tuple[int, int, int], str] = {}
         self._parked: dict[int, tuple[str, int]] = {}
@@ -108,8 +115,8 @@ class ReservationTable:
         """Whether ``who`` holding a cell keeps ``agent`` out of it."""
         if who is None or who == agent:
             return False
-        g = self.groups
-        return g.get(who, who) != g.get(agent, agent)
+        sh = self.shares
+        return sh.get(agent) != who and sh.get(who) != agent
 
     def holder(self, cell: int, t: int) -> str | None:
         """The agent holding ``cell`` at step ``t``, if any."""

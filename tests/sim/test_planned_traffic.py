@@ -1,6 +1,6 @@
 """Planned traffic in the executor (``ExecutorParams(traffic="planned")``) and the
 library pieces it added: bodies that hold cells off the grid, team shapes as
-footprints, groups that share floor, idle robots pushed aside by the plan."""
+footprints, members that share their team's floor, idle robots pushed aside."""
 
 from __future__ import annotations
 
@@ -66,14 +66,17 @@ def test_a_team_shape_footprint_holds_only_its_members_cells() -> None:
         table.reserve("robot", [_cell(g, 4, 4), _cell(g, 4, 3)], 0)
 
 
-def test_a_group_shares_its_floor_and_keeps_others_out() -> None:
-    """Members may enter the floor their team holds; nobody else may."""
+def test_members_share_their_teams_floor_and_keep_others_out() -> None:
+    """Members may enter the floor their team holds; nobody else may, and members
+    keep apart from each other."""
     g = _open(5, 5)
-    table = ReservationTable(g, groups={"zone": "t1", "m1": "t1"})
+    table = ReservationTable(g, shares={"m1": "zone", "m2": "zone"})
     table.reserve("zone", [_cell(g, 2, 2)], 0, 1.0)
     table.reserve("m1", [_cell(g, 0, 2), _cell(g, 1, 2)], 0)  # into the zone
     with pytest.raises(ReservationConflict):
         table.reserve("other", [_cell(g, 0, 1), _cell(g, 1, 2)], 0)
+    with pytest.raises(ReservationConflict):
+        table.reserve("m2", [_cell(g, 1, 1), _cell(g, 1, 2)], 0)  # m1's cell
     assert table.free_after([_cell(g, 1, 2)], "other") is None  # parked for good
 
 

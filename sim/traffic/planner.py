@@ -12,7 +12,7 @@ import contextlib
 import heapq
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -117,10 +117,11 @@ def plan_path(
             state = (nxt, t + 1)
             if state in parent or math.isinf(dist[nxt]):
                 continue
-            if hold.keep and nxt == cell == agent.start and moves == 0:
-                cells = start_cells
-            else:
-                cells = fp(nxt, agent.radius)
+            cells: Iterable[int] = (
+                start_cells
+                if hold.keep and nxt == cell == agent.start and moves == 0
+                else fp(nxt, agent.radius)
+            )
             if not table.free(cells, t + 1, agent.id):
                 continue
             if nxt != cell and not table.free(cells, t, agent.id):

@@ -86,10 +86,14 @@ def main() -> int:
         if args.action == "save":
             print(f"{name}: saved")
             continue
-        saved = (args.dir / f"{name}.json").read_text()
-        same = saved == text
+        saved = json.loads((args.dir / f"{name}.json").read_text())
+        new = json.loads(text)
+        # keys the old version did not print are additions, not changes
+        added = sorted(set(new) - set(saved))
+        same = saved == {k: v for k, v in new.items() if k in saved}
         changed += not same
-        print(f"{name}: {'same' if same else 'CHANGED'}")
+        extra = f" (new keys: {', '.join(added)})" if added else ""
+        print(f"{name}: {'same' if same else 'CHANGED'}{extra}")
     return 1 if changed else 0
 
 

@@ -523,7 +523,9 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
             if ahead[i].dst == ahead[i - 1].src:
                 ahead = ahead[:i]  # it turns back: reach the turn first
                 break
-        way = [np.array(g.center(m.dst)) for m in ahead]
+        if plan.way is None:
+            plan.way = np.array([g.center(m.dst) for m in moves]).reshape(-1, 2)
+        way = list(plan.way[k0 : k0 + len(ahead)])
         full = (
             plan.goal_point is not None
             and bool(plan.cells)
@@ -549,11 +551,7 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
             cell = moves[k0].src if m0 is not None else plan.cells[-1]
             if not (full and not ahead):
                 way, allowed = [np.array(g.center(cell))], 1
-        path = (
-            np.vstack([here[None, :], *(w[None, :] for w in way)])
-            if way
-            else here[None, :]
-        )
+        path = np.vstack([here[None, :], np.array(way).reshape(-1, 2)])
         if len(plan.rows) == 1:
             r = fleet.robots[plan.rows[0]]
             if r.index in st.fallback:

@@ -26,6 +26,7 @@ class AgentPlan:
     goal_point: np.ndarray | None
     group: str
     goal_cell: int | None = None
+    way: np.ndarray | None = None  # the centres its moves go to, made on first use
 
 
 @dataclass(eq=False)

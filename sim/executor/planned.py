@@ -343,6 +343,7 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
                 statics.append((r.id, start if start is not None else min(mine), mine))
             if r.online:
                 st.fallback.add(r.index)
+                _drive_reactive(ctx, r)
             continue
         group = groups.get(r.id, r.id)
         run = fleet.task_of(r)
@@ -359,12 +360,12 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
                 # up with): the reactive rules drive it, the plan steers round it
                 st.fallback.add(r.index)
                 statics.append((r.id, start, mine))
-                if r.path is None or r.plan_limit is not None:
-                    r.plan_limit = None
-                    r.held = False
-                    route(ctx, r, (float(goal_pt[0]), float(goal_pt[1])))
+                _drive_reactive(ctx, r)
                 continue
-            hold = Hold(mine, _cover(g, goal_pt, hold_m), goal)
+            # a member's slot lies in its team's floor, which keeps others out;
+            # its team-mates' slots are closer than a hold's reach
+            near = frozenset() if r.id in shares else _cover(g, goal_pt, hold_m)
+            hold = Hold(mine, near, goal)
             agent = Agent(r.id, start, goal, 0, hold)
             rank = 4 if run is None else (1 if run.phase is Phase.CARRYING else 2)
         if any(mine & z for z in zone_cells) and not any(
@@ -410,6 +411,16 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
     for t in fleet.tasks.values():
         if t.team is not None:
             t.team.progress.clear()
+
+
+def _drive_reactive(ctx: Context, r: RobotRun) -> None:
+    """A robot the cells cannot carry (it stands, or is bound, where no cell's
+    centre is free: an aisle narrower than the cells line up with) follows a path
+    of its own, under the reactive rules; the plan steers round where it is."""
+    if r.goal is not None and (r.path is None or r.plan_limit is not None):
+        r.plan_limit = None
+        r.held = False
+        route(ctx, r, (float(r.goal[0]), float(r.goal[1])))
 
 
 def _plan(

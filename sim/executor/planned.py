@@ -52,7 +52,9 @@ def build(ctx: Context) -> TrafficState:
     cell = p.traffic_cell_m if p.traffic_cell_m > 0 else 2 * radius + 0.25
     wh = ctx.maps.warehouse
     free = _free_cells(ctx.maps.planner, wh.width, wh.height, cell)
-    st = TrafficState(FloorGraph(free, cell), cell, cell / p.drive.cruise_speed)
+    st = TrafficState(
+        FloorGraph(free, cell, diagonal=True), cell, cell / p.drive.cruise_speed
+    )
     st.map_version = ctx.maps.planner.version
     st.home = ctx.fleet.points().copy()
     st.parking = _parking(ctx)
@@ -123,7 +125,7 @@ def _sensed(ctx: Context, st: TrafficState) -> None:
     wh = ctx.maps.warehouse
     st.map_version = ctx.maps.planner.version
     free = _free_cells(ctx.maps.planner, wh.width, wh.height, st.cell_m)
-    st.graph = FloorGraph(free, st.cell_m)
+    st.graph = FloorGraph(free, st.cell_m, diagonal=True)
     st.team_graphs.clear()
     st.dirty = True
     ctx.fleet.counts.replans += 1

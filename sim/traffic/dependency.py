@@ -52,7 +52,7 @@ class DependencyGraph:
         self.moves: dict[str, list[Move]] = {}
         self._next: dict[str, int] = {}
         # per cell: (step, kind, agent, move index); kind 0 = leaves, 1 = enters
-        passages: dict[int, list[tuple[int, int, str, int | None]]] = {}
+        passages: dict[int, list[tuple[float, int, str, int | None]]] = {}
         for agent, path in paths.items():
             cover = footprints(
                 graph, path, radii.get(agent, 0), holds.get(agent, NO_HOLD)
@@ -66,6 +66,12 @@ class DependencyGraph:
                         passages.setdefault(c, []).append((m.t, 0, agent, m.index))
                     for c in cover[k] - cover[k - 1]:
                         passages.setdefault(c, []).append((m.t, 1, agent, m.index))
+                    for c in set(graph.corners(m.src, m.dst)) - cover[k - 1] - cover[k]:
+                        # passed beside on a diagonal: entered and left in the move
+                        passages.setdefault(c, []).append((m.t, 1, agent, m.index))
+                        passages.setdefault(c, []).append(
+                            (m.t + 0.5, 0, agent, m.index)
+                        )
             self.moves[agent] = moves
             self._next[agent] = 0
             if path:

@@ -26,12 +26,14 @@ cells at those ``(dx, dy)`` offsets (a team's shape)."""
 
 @dataclass(frozen=True, eq=False)
 class FloorGraph:
-    """Free cells of a ``(ny, nx)`` grid of ``resolution`` m, 4-connected, less the
-    directed moves in ``blocked``."""
+    """Free cells of a ``(ny, nx)`` grid of ``resolution`` m, 4-connected (with
+    ``diagonal``, 8-connected where both cells beside a diagonal are free too),
+    less the directed moves in ``blocked``."""
 
     free: np.ndarray
     resolution: float
     blocked: frozenset[tuple[int, int]] = frozenset()
+    diagonal: bool = False
     _adjacent: tuple[tuple[int, ...], ...] = field(init=False, repr=False)
     _into: tuple[tuple[int, ...], ...] = field(init=False, repr=False)
     _distances: dict[int, np.ndarray] = field(init=False, repr=False)
@@ -46,12 +48,16 @@ class FloorGraph:
                 continue
             iy, ix = divmod(u, nx)
             out = []
-            for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            steps = _STEPS8 if self.diagonal else _STEPS4
+            for dx, dy in steps:
                 jx, jy = ix + dx, iy + dy
                 if 0 <= jx < nx and 0 <= jy < ny:
                     v = jy * nx + jx
-                    if flat[v] and (u, v) not in self.blocked:
-                        out.append(v)
+                    if not flat[v] or (u, v) in self.blocked:
+                        continue
+                    if dx and dy and not (flat[iy * nx + jx] and flat[jy * nx + ix]):
+                        continue  # no cutting a corner past a blocked cell
+                    out.append(v)
             adjacent.append(tuple(out))
         into: list[list[int]] = [[] for _ in range(nx * ny)]
         for u, outs in enumerate(adjacent):
@@ -79,6 +85,15 @@ class FloorGraph:
     def is_free(self, cell: int) -> bool:
         """Whether ``cell`` is a vertex."""
         return bool(self.free.ravel()[cell])
+
+    def corners(self, u: int, v: int) -> tuple[int, ...]:
+        """The two cells beside a diagonal move ``u -> v`` (none for a straight
+        one): a robot crossing passes closer to them than a cell apart."""
+        uy, ux = divmod(u, self.nx)
+        vy, vx = divmod(v, self.nx)
+        if ux == vx or uy == vy:
+            return ()
+        return (uy * self.nx + vx, vy * self.nx + ux)
 
     def neighbours(self, cell: int) -> tuple[int, ...]:
         """Cells one move away."""
@@ -129,11 +144,16 @@ class FloorGraph:
             x, y = self.center(u)
             if not (x0 <= x <= x1 and y0 <= y <= y1):
                 continue
-            iy, ix = divmod(u, self.nx)
-            jx, jy = ix - dx, iy - dy
-            if 0 <= jx < self.nx and 0 <= jy < self.ny:
-                against.add((u, jy * self.nx + jx))
-        return FloorGraph(self.free, self.resolution, frozenset(against))
+            uy, ux = divmod(u, self.nx)
+            for v in self.neighbours(u):
+                vy, vx = divmod(v, self.nx)
+                if (vx - ux) * dx + (vy - uy) * dy < 0:
+                    against.add((u, v))
+        return FloorGraph(self.free, self.resolution, frozenset(against), self.diagonal)
+
+
+_STEPS4 = ((1, 0), (-1, 0), (0, 1), (0, -1))
+_STEPS8 = (*_STEPS4, (1, 1), (1, -1), (-1, 1), (-1, -1))
 
 
 @lru_cache(maxsize=4096)

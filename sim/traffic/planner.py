@@ -126,11 +126,15 @@ def plan_path(
                 continue
             if nxt != cell and not table.free(cells, t, agent.id):
                 continue  # someone leaves it this step: no following into it
+            side = graph.corners(cell, nxt)
+            if side and not table.free(side, t, agent.id):
+                continue  # a diagonal passes close to the cells beside it
             if nxt != cell and table.swap(cell, nxt, t, agent.id):
                 continue
             parent[state] = (cell, t)
             g = t + 1 - t0
-            step = moves + (nxt != cell)
+            # ties go to the shorter way: a diagonal counts its length
+            step = moves + (0 if nxt == cell else (3 if side else 2))
             heapq.heappush(frontier, (g + dist[nxt], step, -g, next(tie), nxt, t + 1))
     return None
 

@@ -183,7 +183,7 @@ class ReservationTable:
         cover = footprints(self.graph, path, radius, hold)
         for k, cell in enumerate(path):
             t = t0 + k
-            for c in _held(cover, path, k):
+            for c in _held(self.graph, cover, path, k):
                 who = self.holder(c, t)
                 if self.foreign(who, agent):
                     assert who is not None
@@ -200,7 +200,7 @@ class ReservationTable:
         keys, edges = [], []
         for k, cell in enumerate(path):
             t = t0 + k
-            for c in _held(cover, path, k):
+            for c in _held(self.graph, cover, path, k):
                 self._cells[(c, t)] = agent
                 keys.append((c, t))
                 self._latest.setdefault(c, {})[agent] = t  # steps only grow
@@ -230,11 +230,14 @@ class ReservationTable:
                 del self._parked[c]
 
 
-def _held(cover: list[frozenset[int]], path: Sequence[int], k: int) -> frozenset[int]:
+def _held(
+    graph: FloorGraph, cover: list[frozenset[int]], path: Sequence[int], k: int
+) -> frozenset[int]:
     """What the agent holds at step ``k``: its cover there, and where it moves next
-    (nobody enters a cell in the step another leaves it)."""
+    (nobody enters a cell in the step another leaves it), and the cells beside a
+    diagonal move."""
     if k + 1 < len(path) and path[k + 1] != path[k]:
-        return cover[k] | cover[k + 1]
+        return cover[k] | cover[k + 1] | set(graph.corners(path[k], path[k + 1]))
     return cover[k]
 
 

@@ -186,3 +186,55 @@ def test_a_small_dense_warehouse_runs_to_the_end_on_planned_traffic() -> None:
     assert traffic["mode"] == "planned"
     assert traffic["replans"] > 0 and traffic["planned_travel_s"] > 0
     assert traffic["waiting_s"] >= 0
+
+
+# -- diagonal moves --------------------------------------------------------------
+
+
+def test_a_diagonal_move_holds_the_cells_beside_it() -> None:
+    """Crossing a 2 x 2 block diagonally passes closer than a cell to both other
+    cells: nobody may stand on them or cross the other diagonal in that step."""
+    g = FloorGraph(np.ones((2, 2), dtype=bool), 1.0, diagonal=True)
+    assert set(g.corners(0, 3)) == {1, 2} and g.corners(0, 1) == ()
+    table = ReservationTable(g)
+    table.reserve("a", [0, 3], 0, park=False)
+    assert table.holder(1, 0) == "a" and table.holder(2, 0) == "a"
+    with pytest.raises(ReservationConflict):
+        table.reserve("b", [1, 2], 0, park=False)  # the other diagonal
+
+
+def test_no_diagonal_cuts_past_a_blocked_cell() -> None:
+    free = np.ones((2, 2), dtype=bool)
+    free[0, 1] = False
+    g = FloorGraph(free, 1.0, diagonal=True)
+    assert 3 not in g.neighbours(0)
+    path = plan_path(g, ReservationTable(g), Agent("a", 0, 3))
+    assert path == [0, 2, 3]
+
+
+def test_diagonal_plans_keep_an_acyclic_order_and_robots_apart() -> None:
+    """Random agents on an 8-connected floor: the plan's order of passage (corners
+    included) has no cycle, and executing it move by move in random order never
+    puts two agents on one cell or one beside another's diagonal."""
+    import random
+
+    rng = random.Random(3)
+    g = FloorGraph(np.ones((6, 6), dtype=bool), 1.0, diagonal=True)
+    for trial in range(20):
+        cells = rng.sample(range(36), 10)
+        agents = [Agent(f"a{k}", cells[2 * k], cells[2 * k + 1]) for k in range(5)]
+        paths, _ = plan_fleet(g, agents)
+        adg = DependencyGraph(g, paths)
+        assert not adg.has_cycle(), trial
+        at = {a: p[0] for a, p in paths.items()}
+        for _ in range(500):
+            if adg.finished():
+                break
+            for a in rng.sample(list(paths), len(paths)):
+                if not adg.ready(a):
+                    continue
+                m = adg.complete(a)
+                beside = set(g.corners(m.src, m.dst)) | {m.dst}
+                assert not beside & {c for b, c in at.items() if b != a}, trial
+                at[a] = m.dst
+        assert adg.finished(), trial

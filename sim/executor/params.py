@@ -68,15 +68,15 @@ class ExecutorParams:
     # planned traffic ("reactive": the rules above alone, as round one had it)
     traffic: str = "reactive"
     traffic_cell_m: float = 0.0  # 0: two robot radii and a quarter metre
-    traffic_horizon: int = 12  # steps (cells) of each window
+    traffic_horizon: int = 8  # steps (cells) of each window
     traffic_replan_s: float = 3.0  # the window rolls this often
-    traffic_min_replan_s: float = 0.5  # least time between plans when a goal changes
+    traffic_min_replan_s: float = 1.0  # least time between plans when a goal changes
     traffic_hold_m: float = 1.2  # cells this close to a body are its own
     traffic_team_hold_m: float = 1.2  # the same about a carrying team's members
     traffic_reach: float = 0.4  # of a cell: this close to the next, the move is made
     traffic_gate_m: float = 1.0  # someone this close to a cell's centre: do not enter
     traffic_robot_safety: float = 1.05  # robot_safety when driving a planned path
-    traffic_max_expansions: int = 4000  # per agent and window
+    traffic_max_expansions: int = 1500  # per agent and window
 
     def __post_init__(self) -> None:
         for f in fields(self):

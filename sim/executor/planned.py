@@ -383,15 +383,17 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
     params = PlanParams(
         horizon=p.traffic_horizon, commit=True, max_expansions=p.traffic_max_expansions
     )
-    paths, stuck = _plan(g, shares, statics, zones, movers, graphs, params, set())
-    if stuck:
-        # again: those that found no way first, idle ones standing firm where they
-        # are (they could not be pushed aside), so nobody plans through them
-        first = {a.id for _, a, _ in movers if a.id in stuck and not a.anywhere}
+    firm = set(st.firm)
+    paths, stuck = _plan(g, shares, statics, zones, movers, graphs, params, firm)
+    first = {a.id for _, a, _ in movers if a.id in stuck and not a.anywhere}
+    if first:
+        # again, those that found no way first; idle ones that could not be pushed
+        # aside stand firm where they are, so nobody plans through them
         movers.sort(key=lambda m: (m[1].id not in first, m[0]))
-        paths, stuck = _plan(
-            g, shares, statics, zones, movers, graphs, params, set(stuck)
-        )
+        firm |= set(stuck)
+        paths, stuck = _plan(g, shares, statics, zones, movers, graphs, params, firm)
+    # idle robots that could not be pushed aside stand firm in the next plan too
+    st.firm = [a.id for _, a, _ in movers if a.id in stuck and a.anywhere]
     st.promoted = stuck
     plans: dict[str, AgentPlan] = {}
     adg_paths: dict[str, Sequence[int]] = {}

@@ -45,6 +45,7 @@ class TrafficState:
     dirty: bool = True
     map_version: int = 0
     promoted: list[str] = field(default_factory=list)
+    firm: list[str] = field(default_factory=list)
     waiting_s: float = 0.0  # robot-seconds on tasks held back by the plan
     replans: int = 0
     fallback: set[int] = field(default_factory=set)

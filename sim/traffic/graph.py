@@ -89,6 +89,9 @@ class FloorGraph:
     def corners(self, u: int, v: int) -> tuple[int, ...]:
         """The two cells beside a diagonal move ``u -> v`` (none for a straight
         one): a robot crossing passes closer to them than a cell apart."""
+        d = v - u
+        if d in (1, -1, self.nx, -self.nx, 0):
+            return ()
         uy, ux = divmod(u, self.nx)
         vy, vx = divmod(v, self.nx)
         if ux == vx or uy == vy:

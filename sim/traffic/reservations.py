@@ -130,7 +130,17 @@ class ReservationTable:
 
     def free(self, cells: Iterable[int], t: int, agent: str) -> bool:
         """Whether ``agent`` may hold ``cells`` at step ``t``."""
-        return all(not self.foreign(self.holder(c, t), agent) for c in cells)
+        held, parked = self._cells, self._parked
+        for c in cells:
+            who = held.get((c, t))
+            if who is None:
+                p = parked.get(c)
+                if p is None or p[1] > t:
+                    continue
+                who = p[0]
+            if who != agent and self.foreign(who, agent):
+                return False
+        return True
 
     def swap(self, u: int, v: int, t: int, agent: str) -> bool:
         """Whether another agent crosses ``v -> u`` during ``t -> t + 1``."""

@@ -238,3 +238,28 @@ def test_diagonal_plans_keep_an_acyclic_order_and_robots_apart() -> None:
                 assert not beside & {c for b, c in at.items() if b != a}, trial
                 at[a] = m.dst
         assert adg.finished(), trial
+
+
+def test_a_team_and_single_robots_crossing_keep_the_team_whole() -> None:
+    """A two-robot team carries across the floor while two robots cross its way:
+    every task is done, the team is never released short-handed or failed, and
+    nobody touches."""
+    world = World(
+        _scenario(
+            [
+                ("m1", [3.0, 5.0, 0.0]),
+                ("m2", [3.0, 7.5, 0.0]),
+                ("s1", [15.0, 1.5, np.pi / 2]),
+                ("s2", [17.5, 10.5, -np.pi / 2]),
+            ],
+            [],
+        )
+    )
+    ex = Executor(world, PLANNED)
+    ex.assign(Job("team", ("m1", "m2"), (5.0, 6.0), (26.0, 6.0), spacing=2.0))
+    ex.assign(Job("a", ("s1",), (15.0, 2.5), (15.0, 10.5)))
+    ex.assign(Job("b", ("s2",), (17.5, 9.5), (17.5, 1.5)))
+    events = _run(ex, 600, 3)
+    assert {e.task for e in events if e.kind == "completed"} == {"team", "a", "b"}
+    assert not [e for e in events if e.kind in ("failed", "released")]
+    assert world.collisions.robot_robot == 0

@@ -50,13 +50,29 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
 
+class OneWay(_Strict):
+    """A one-way lane: in ``rect`` ``[x_min, y_min, x_max, y_max]`` planned traffic
+    moves only along ``direction`` (or across it), never against it."""
+
+    rect: tuple[float, float, float, float]
+    direction: Literal["+x", "-x", "+y", "-y"]
+
+    @property
+    def step(self) -> tuple[int, int]:
+        """The direction as a grid step."""
+        sign = 1 if self.direction[0] == "+" else -1
+        return (sign, 0) if self.direction[1] == "x" else (0, sign)
+
+
 class MapSpec(_Strict):
-    """The known map: size, grid resolution, racks ``[x_min, y_min, x_max, y_max]``."""
+    """The known map: size, grid resolution, racks ``[x_min, y_min, x_max, y_max]``,
+    one-way lanes."""
 
     width: Positive
     height: Positive
     resolution: Positive = 0.25
     racks: list[tuple[float, float, float, float]] = Field(default_factory=list)
+    one_way: list[OneWay] = Field(default_factory=list)
 
     @model_validator(mode="after")
     def _check(self) -> MapSpec:
@@ -67,6 +83,12 @@ class MapSpec(_Strict):
                 raise ValueError(f"racks[{k}] needs x_min < x_max and y_min < y_max")
             if x0 < 0 or y0 < 0 or x1 > self.width or y1 > self.height:
                 raise ValueError(f"racks[{k}] extends beyond the map")
+        for k, lane in enumerate(self.one_way):
+            x0, y0, x1, y1 = lane.rect
+            if not (x0 < x1 and y0 < y1):
+                raise ValueError(f"one_way[{k}] needs x_min < x_max and y_min < y_max")
+            if x0 < 0 or y0 < 0 or x1 > self.width or y1 > self.height:
+                raise ValueError(f"one_way[{k}] extends beyond the map")
         return self
 
 

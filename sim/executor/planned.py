@@ -52,13 +52,19 @@ def build(ctx: Context) -> TrafficState:
     cell = p.traffic_cell_m if p.traffic_cell_m > 0 else 2 * radius + 0.25
     wh = ctx.maps.warehouse
     free = _free_cells(ctx.maps.planner, wh.width, wh.height, cell)
-    st = TrafficState(
-        FloorGraph(free, cell, diagonal=True), cell, cell / p.drive.cruise_speed
-    )
+    st = TrafficState(_graph(ctx, free, cell), cell, cell / p.drive.cruise_speed)
     st.map_version = ctx.maps.planner.version
     st.home = ctx.fleet.points().copy()
     st.parking = _parking(ctx)
     return st
+
+
+def _graph(ctx: Context, free: np.ndarray, cell: float) -> FloorGraph:
+    """The robots' cells, 8-connected, with the scenario's one-way lanes."""
+    g = FloorGraph(free, cell, diagonal=True)
+    for lane in ctx.fleet.world.scenario.map.one_way:
+        g = g.one_way(lane.rect, lane.step)
+    return g
 
 
 def _free_cells(
@@ -125,7 +131,7 @@ def _sensed(ctx: Context, st: TrafficState) -> None:
     wh = ctx.maps.warehouse
     st.map_version = ctx.maps.planner.version
     free = _free_cells(ctx.maps.planner, wh.width, wh.height, st.cell_m)
-    st.graph = FloorGraph(free, st.cell_m, diagonal=True)
+    st.graph = _graph(ctx, free, st.cell_m)
     st.team_graphs.clear()
     st.dirty = True
     ctx.fleet.counts.replans += 1

@@ -263,3 +263,53 @@ def test_a_team_and_single_robots_crossing_keep_the_team_whole() -> None:
     assert {e.task for e in events if e.kind == "completed"} == {"team", "a", "b"}
     assert not [e for e in events if e.kind in ("failed", "released")]
     assert world.collisions.robot_robot == 0
+
+
+# -- one-way lanes -------------------------------------------------------------
+
+
+def test_a_one_way_aisle_is_driven_only_its_way() -> None:
+    """Two one-robot aisles, the lower declared one-way +x: a robot going -x
+    takes the upper one, though the lower is its straight way."""
+    sc = parse_scenario(
+        {
+            "name": "one-way",
+            "map": {
+                "width": 30.0,
+                "height": 12.0,
+                "racks": [[8, 0, 22, 3.55], [8, 5.2, 22, 6.05], [8, 7.7, 22, 12]],
+                "one_way": [{"rect": [8, 3.55, 22, 5.2], "direction": "+x"}],
+            },
+            "robots": [{"id": "a", "pose": [26.0, 4.375, np.pi]}],
+        }
+    )
+    world = World(sc)
+    ex = Executor(world, PLANNED)
+    ex.assign(Job("t", ("a",), (25.0, 4.375), (4.0, 4.375)))
+    ys = []
+    events: list[ExecEvent] = []
+    while ex.time < 300 and not any(e.kind == "completed" for e in events):
+        events.extend(ex.step())
+        if 14.0 < world.points[0][0] < 16.0:
+            ys.append(float(world.points[0][1]))
+    assert any(e.kind == "completed" for e in events)
+    assert ys and min(ys) > 6.0  # through the upper aisle
+
+
+@pytest.mark.parametrize(
+    ("lane", "message"),
+    [
+        ({"rect": [8, 3, 22, 5], "direction": "x"}, "direction"),
+        ({"rect": [8, 3, 40, 5], "direction": "+x"}, r"one_way\[0\] extends beyond"),
+        ({"rect": [8, 5, 22, 3], "direction": "-y"}, r"one_way\[0\] needs x_min"),
+    ],
+)
+def test_one_way_lanes_are_validated(lane: dict[str, Any], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        parse_scenario(
+            {
+                "name": "bad",
+                "map": {"width": 30.0, "height": 12.0, "one_way": [lane]},
+                "robots": [{"id": "a", "pose": [1.0, 1.0, 0.0]}],
+            }
+        )

@@ -57,6 +57,7 @@ class TaskRecord:
     started_at: float | None = None
     ended_at: float | None = None
     estimated_s: float | None = None
+    free_flow_s: float | None = None
     reason: str = ""
     attempts: int = 0
     phase: str | None = None
@@ -68,6 +69,24 @@ class TaskRecord:
         if self.started_at is None or self.ended_at is None:
             return None
         return self.ended_at - self.started_at
+
+
+@dataclass
+class Pace:
+    """How much longer tasks take than the free-flow oracle says, learned from the
+    tasks completed lately (an exponential average of actual / free-flow time): the
+    congestion the estimates then allow for. ``weight`` is a new task's share."""
+
+    factor: float = 1.0
+    weight: float = 0.1
+    low: float = 0.5
+    high: float = 4.0
+
+    def learn(self, actual_s: float, free_flow_s: float) -> None:
+        """One completed task's actual and free-flow seconds."""
+        if free_flow_s > 0 and actual_s > 0:
+            ratio = min(self.high, max(self.low, actual_s / free_flow_s))
+            self.factor += self.weight * (ratio - self.factor)
 
 
 @dataclass
@@ -121,6 +140,7 @@ class Simulation:
         self.decisions: list[Decision] = []
         self.timers = {"allocation": 0.0}
         self._done: set[str] = set()
+        self.pace = Pace()
         # the newest executor events (a service runs for weeks: keep a window)
         self.log: deque[ExecEvent] = deque(maxlen=10_000)
         self._pickup_heading: dict[str, float | None] = {}
@@ -325,7 +345,8 @@ class Simulation:
             rec.robots = tuple(holders)
             rec.started_at = now
             rec.attempts += 1
-            rec.estimated_s = self._estimate(task, positions)
+            rec.free_flow_s = self._estimate(task, positions)
+            rec.estimated_s = rec.free_flow_s * self.pace.factor
             self._set(rec, TaskStatus.IN_PROGRESS, "")
             events = self.executor.assign(job)
             for ev in events:
@@ -371,6 +392,8 @@ class Simulation:
         elif ev.kind == "completed":
             rec.ended_at = now
             rec.phase = None
+            if rec.actual_s is not None and rec.free_flow_s:
+                self.pace.learn(rec.actual_s, rec.free_flow_s)
             self._done.add(ev.task)
             self.dispatcher.finish(ev.task, now)
             self._set(rec, TaskStatus.COMPLETED, "")

@@ -82,6 +82,15 @@ def plan_path(
         if math.isinf(dist[agent.start]):
             return None
     fp = graph.disc
+    point = isinstance(agent.radius, float | int) and agent.radius < 1
+    nx = graph.nx
+    # a diagonal step's offset -> the offsets of the two cells beside it
+    diagonal = (
+        {nx + 1: (1, nx), nx - 1: (-1, nx), 1 - nx: (1, -nx), -nx - 1: (-1, -nx)}
+        if graph.diagonal
+        else {}
+    )
+    narrow = graph.diagonal and nx <= 2  # there a diagonal's offset is ambiguous
     hold = agent.hold
     goal_cells = frozenset(fp(agent.goal, agent.radius)) | (
         hold.goal_cells if hold.goal == agent.goal else frozenset()
@@ -115,18 +124,24 @@ def plan_path(
             continue
         for nxt in (cell, *graph.neighbours(cell)):
             state = (nxt, t + 1)
-            if state in parent or math.isinf(dist[nxt]):
+            if state in parent or dist[nxt] == math.inf:
                 continue
-            cells: Iterable[int] = (
-                start_cells
-                if hold.keep and nxt == cell == agent.start and moves == 0
-                else fp(nxt, agent.radius)
-            )
+            cells: Iterable[int]
+            if hold.keep and nxt == cell == agent.start and moves == 0:
+                cells = start_cells
+            elif point:
+                cells = (nxt,)
+            else:
+                cells = fp(nxt, agent.radius)
             if not table.free(cells, t + 1, agent.id):
                 continue
             if nxt != cell and not table.free(cells, t, agent.id):
                 continue  # someone leaves it this step: no following into it
-            side = graph.corners(cell, nxt)
+            if narrow:
+                side = graph.corners(cell, nxt)
+            else:
+                off = diagonal.get(nxt - cell)
+                side = (cell + off[0], cell + off[1]) if off else ()
             if side and not table.free(side, t, agent.id):
                 continue  # a diagonal passes close to the cells beside it
             if nxt != cell and table.swap(cell, nxt, t, agent.id):

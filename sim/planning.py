@@ -170,6 +170,15 @@ class Planner:
         """Cells free of racks and of what has been sensed, ``(ny, nx)``."""
         return self._free
 
+    def free_at(self, points: np.ndarray) -> np.ndarray:
+        """Whether each point ``(m, 2)`` lies in free space, sensed obstacles
+        included ``(m,)`` bool."""
+        wh = self.warehouse
+        ok = wh.clear(points[:, 0], points[:, 1])
+        ix = np.clip((points[:, 0] / wh.resolution).astype(int), 0, wh.nx - 1)
+        iy = np.clip((points[:, 1] / wh.resolution).astype(int), 0, wh.ny - 1)
+        return ok & self._free[iy, ix]
+
     def add_points(
         self,
         points: np.ndarray,

@@ -325,18 +325,18 @@ class Executor:
         self.fleet.last_command = commands
         self.fleet.velocity = applied
         self.timers["world"] += _time.perf_counter() - tw
-        self._count_waiting(applied)
+        moving = (np.abs(applied[:, 0]) > 0.02) | (np.abs(applied[:, 1]) > 0.05)
+        self._count_waiting(~moving)
         if self.batteries is not None:
-            self._drain(applied)
+            self._drain(moving)
         self._progress()
         self.tick_s.append(_time.perf_counter() - t0)
         return self.log.events
 
-    def _count_waiting(self, applied: np.ndarray) -> None:
-        """Robot-seconds standing still on the way (to a pickup, a slot, or with
+    def _count_waiting(self, still: np.ndarray) -> None:
+        """Robot-seconds standing ``still`` on the way (to a pickup, a slot, or with
         the load on), not at the load while the shape forms: time lost to traffic."""
         fleet = self.fleet
-        still = (np.abs(applied[:, 0]) < 0.02) & (np.abs(applied[:, 1]) < 0.05)
         n = 0
         for t in fleet.tasks.values():
             if t.phase is Phase.FORMING:
@@ -348,12 +348,12 @@ class Executor:
             n += int(still[rows].sum())
         self.waiting_s += n * self.world.dt
 
-    def _drain(self, applied: np.ndarray) -> None:
-        """Batteries after the step; a robot that ran flat stops where it is, its
-        work handed back as a fault's is, and a ``flat`` event says so."""
+    def _drain(self, moving: np.ndarray) -> None:
+        """Batteries after the step (``moving``: who drove in it); a robot that ran
+        flat stops where it is, its work handed back as a fault's is, and a
+        ``flat`` event says so."""
         assert self.batteries is not None
         fleet = self.fleet
-        moving = (np.abs(applied[:, 0]) > 0.02) | (np.abs(applied[:, 1]) > 0.05)
         load = np.zeros(len(fleet.robots))
         for t in fleet.tasks.values():
             if t.phase is Phase.CARRYING:

@@ -27,7 +27,7 @@ import numpy as np
 
 from sim.executor.context import Context
 from sim.executor.routing import route
-from sim.executor.state import Phase, RobotRun, TaskRun
+from sim.executor.state import Fleet, Phase, RobotRun, TaskRun
 from sim.executor.traffic_state import AgentPlan, TrafficState
 from sim.planning import Planner
 from sim.traffic import (
@@ -52,7 +52,7 @@ def build(ctx: Context) -> TrafficState:
     cell = p.traffic_cell_m if p.traffic_cell_m > 0 else 2 * radius + 0.25
     wh = ctx.maps.warehouse
     free = _free_cells(ctx.maps.planner, wh.width, wh.height, cell)
-    st = TrafficState(_graph(ctx, free, cell), cell, cell / p.drive.cruise_speed)
+    st = TrafficState(_graph(ctx, free, cell), cell)
     st.map_version = ctx.maps.planner.version
     st.home = ctx.fleet.points().copy()
     st.parking = _parking(ctx)
@@ -75,11 +75,7 @@ def _free_cells(
     xs = (np.arange(nx) + 0.5) * cell
     ys = (np.arange(ny) + 0.5) * cell
     gx, gy = np.meshgrid(xs, ys)
-    wh = planner.warehouse
-    ok = wh.clear(gx.ravel(), gy.ravel())
-    ix = np.clip((gx.ravel() / wh.resolution).astype(int), 0, wh.nx - 1)
-    iy = np.clip((gy.ravel() / wh.resolution).astype(int), 0, wh.ny - 1)
-    return (ok & planner.free[iy, ix]).reshape(ny, nx)
+    return planner.free_at(np.column_stack([gx.ravel(), gy.ravel()])).reshape(ny, nx)
 
 
 def _parking(ctx: Context) -> np.ndarray:
@@ -287,7 +283,7 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
     hold_m = p.traffic_hold_m
     groups: dict[str, str] = {}  # each robot's (or team's) task group
     shares: dict[str, str] = {}  # a gathering member may use its team's floor
-    zones: list[tuple[str, int, float, frozenset[int]]] = []
+    zones: list[tuple[str, int, frozenset[int]]] = []
     teams: list[tuple[str, TaskRun, np.ndarray]] = []
     in_team: set[int] = set()
     bodies: list[tuple[str, np.ndarray, float, int]] = []
@@ -303,7 +299,7 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
                 for m in t.members:
                     shares[fleet.robots[m].id] = zid
                 cells = _cover(g, centre, team.reach + hold_m)
-                zones.append((zid, c, 0.0, cells))
+                zones.append((zid, c, cells))
             for m in t.members:
                 groups[fleet.robots[m].id] = tid
             if t.phase is Phase.FORMING:
@@ -331,7 +327,8 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
         drop = np.array(t.job.dropoff, dtype=float)
         end = _cell_near(tg, drop)
         if start is None or end is None or math.isinf(tg.distances_to(end)[start]):
-            statics.append((aid, _start(g, centre, mine) or min(mine, default=0), mine))
+            cell = _start(g, centre, mine)
+            statics.append((aid, min(mine, default=0) if cell is None else cell, mine))
             continue
         rel = pts[t.members] - centre
         shape = _shape(rel, st.cell_m, p.traffic_team_hold_m)
@@ -339,7 +336,7 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
         graphs[aid] = tg
         plan = AgentPlan(aid, list(t.members), [], drop, t.job.task, end)
         movers.append((0, Agent(aid, start, end, shape, hold), plan))
-    zone_cells = [cells for _, _, _, cells in zones]
+    zone_cells = [cells for _, _, cells in zones]
     for r in fleet.robots:
         if r.index in in_team:
             continue
@@ -437,7 +434,7 @@ def _plan(
     g: FloorGraph,
     shares: dict[str, str],
     statics: list[tuple[str, int, frozenset[int]]],
-    zones: list[tuple[str, int, float, frozenset[int]]],
+    zones: list[tuple[str, int, frozenset[int]]],
     movers: list[tuple[int, Agent, AgentPlan]],
     graphs: dict[str, FloorGraph],
     params: PlanParams,
@@ -486,11 +483,11 @@ def _plan(
 
 
 def _hold_zones(
-    table: ReservationTable, zones: list[tuple[str, int, float, frozenset[int]]]
+    table: ReservationTable, zones: list[tuple[str, int, frozenset[int]]]
 ) -> None:
     """Teams gathering or forming hold their floor for good, from when the robots
     planned off it have left."""
-    for zid, cell, _, cells in zones:
+    for zid, cell, cells in zones:
         t = table.free_after(cells, zid)
         if t is None:
             continue
@@ -501,7 +498,8 @@ def _hold_zones(
 # -- execution --------------------------------------------------------------------
 
 
-def _point(ctx: Context, plan: AgentPlan, pts: np.ndarray) -> np.ndarray:
+def _point(plan: AgentPlan, pts: np.ndarray) -> np.ndarray:
+    """Where an agent is: its robot's control point, or its team's centre."""
     return pts[plan.rows].mean(axis=0) if len(plan.rows) > 1 else pts[plan.rows[0]]
 
 
@@ -513,7 +511,7 @@ def _complete_moves(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
     near = ctx.params.traffic_reach * st.cell_m
     g = st.graph
     for aid, plan in st.plans.items():
-        here = _point(ctx, plan, pts)
+        here = _point(plan, pts)
         while True:
             m = adg.next_move(aid)
             if m is None or not adg.ready(aid):
@@ -533,9 +531,8 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
         return
     g = st.graph
     gate = p.traffic_gate_m
-    dt = fleet.world.dt
     for aid, plan in st.plans.items():
-        here = _point(ctx, plan, pts)
+        here = _point(plan, pts)
         moves = adg.moves[aid]
         m0 = adg.next_move(aid)
         k0 = len(moves) if m0 is None else m0.index
@@ -560,7 +557,7 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
             if not all(adg.moves[a][i].done for a, i in m.after if a != aid):
                 break
             if allowed == 0 and not _gate_clear(
-                fleet, plan, g.center(m.dst), pts, gate, st
+                fleet, plan, g.center(m.dst), pts, gate
             ):
                 break
             allowed += 1
@@ -590,8 +587,6 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
             r.seg = 0
             r.plan_limit = allowed
             r.held = held
-            if held and r.task is not None:
-                st.waiting_s += dt
         else:
             t = fleet.tasks.get(plan.group)
             if t is None or t.team is None:
@@ -601,17 +596,14 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
             team.seg = 0
             team.path_full = full and allowed == len(way)
             team.held = held
-            if held:
-                st.waiting_s += dt * len(plan.rows)
 
 
 def _gate_clear(
-    fleet: object,
+    fleet: Fleet,
     plan: AgentPlan,
     centre: tuple[float, float],
     pts: np.ndarray,
     gate: float,
-    st: TrafficState,
 ) -> bool:
     """No robot outside the agent's group stands on the cell it moves into (a body
     the plan did not know of: the last guard against a stale plan)."""
@@ -624,7 +616,7 @@ def _gate_clear(
     for j in close:
         if int(j) in own:
             continue
-        r = fleet.robots[int(j)]  # type: ignore[attr-defined]
+        r = fleet.robots[int(j)]
         if r.task is not None and r.task == group:
             continue
         return False

@@ -94,8 +94,4 @@ class SensedMap:
     def free(self, points: np.ndarray) -> np.ndarray:
         """Whether each point lies in free space of the fleet grid, sensed obstacles
         included ``(m,)`` bool."""
-        wh = self.warehouse
-        ok = wh.clear(points[:, 0], points[:, 1])
-        ix = np.clip((points[:, 0] / wh.resolution).astype(int), 0, wh.nx - 1)
-        iy = np.clip((points[:, 1] / wh.resolution).astype(int), 0, wh.ny - 1)
-        return ok & self.planner.free[iy, ix]
+        return self.planner.free_at(points)

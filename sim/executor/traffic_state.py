@@ -37,7 +37,6 @@ class TrafficState:
 
     graph: FloorGraph
     cell_m: float
-    step_s: float
     team_graphs: dict[float, FloorGraph] = field(default_factory=dict)
     plans: dict[str, AgentPlan] = field(default_factory=dict)
     adg: DependencyGraph | None = None
@@ -46,14 +45,9 @@ class TrafficState:
     map_version: int = 0
     promoted: list[str] = field(default_factory=list)
     firm: list[str] = field(default_factory=list)
-    waiting_s: float = 0.0  # robot-seconds on tasks held back by the plan
     replans: int = 0
     fallback: set[int] = field(default_factory=set)
     key: tuple[object, ...] = ()
     home: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     parking: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     parked_at: dict[int, int] = field(default_factory=dict)
-
-    def as_dict(self) -> dict[str, float | int]:
-        """The simulate JSON's ``traffic`` figures this layer keeps."""
-        return {"waiting_s": round(self.waiting_s, 1), "replans": self.replans}

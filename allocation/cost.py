@@ -10,12 +10,15 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from allocation.errors import InfeasibleTask, InvalidInput
 from allocation.problem import Robot, Task
+
+if TYPE_CHECKING:
+    from allocation.energy import EnergyBudget
 
 __all__ = ["CostMatrix", "EuclideanOracle", "Problem", "TravelTimeOracle"]
 
@@ -178,20 +181,31 @@ class QueueCosts(CostMatrix):
 
 @dataclass(frozen=True, eq=False)
 class Problem:
-    """Robots, tasks and the cost matrix between them: the input of every allocator."""
+    """Robots, tasks and the cost matrix between them: the input of every allocator.
+    ``energy``: what each robot may spend (None: batteries never run down)."""
 
     robots: tuple[Robot, ...]
     tasks: tuple[Task, ...]
     costs: CostMatrix
+    energy: EnergyBudget | None = None
 
     @classmethod
     def build(
-        cls, robots: Sequence[Robot], tasks: Sequence[Task], oracle: TravelTimeOracle
+        cls,
+        robots: Sequence[Robot],
+        tasks: Sequence[Task],
+        oracle: TravelTimeOracle,
+        energy: EnergyBudget | None = None,
     ) -> Problem:
         """Validate ids and team sizes, then build the cost matrix from ``oracle``."""
         robots, tasks = tuple(robots), tuple(tasks)
         cls._validate(robots, tasks)
-        return cls(robots, tasks, CostMatrix.build(robots, tasks, oracle))
+        if energy is not None and (
+            len(energy.budget_wh) != len(robots)
+            or len(energy.to_charger_s) != len(tasks)
+        ):
+            raise InvalidInput("energy: sizes do not match the robots and tasks")
+        return cls(robots, tasks, CostMatrix.build(robots, tasks, oracle), energy)
 
     @classmethod
     def from_costs(
@@ -229,6 +243,13 @@ class Problem:
     def required(self) -> np.ndarray:
         """L_j of every task, shape ``(m,)``."""
         return np.array([t.robots_required for t in self.tasks], dtype=np.int64)
+
+    @property
+    def deadlines(self) -> np.ndarray:
+        """Each task's deadline, ``inf`` where it has none, shape ``(m,)``."""
+        return np.array(
+            [math.inf if t.deadline is None else t.deadline for t in self.tasks]
+        )
 
     @property
     def available(self) -> np.ndarray:

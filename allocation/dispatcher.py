@@ -7,6 +7,12 @@ is allocated in one static batch from the ends of the robots' queues, by CNP, Ta
 seeded by CNP, or ``auto``, which searches only while the predicted gain pays for the
 compute it costs (Eq. 3.5-3.8, the trade-off of Fig. 3.16). Tasks a robot has
 started are never taken from it.
+
+A task with a deadline is urgent by its slack as well as its priority: once less
+than ``urgent_slack_s`` would be left after its carry, it is auctioned at once. With
+an energy model, robots report their state of charge (``set_charge``) and are given
+only work they can finish and still reach a charger with the reserve; work nobody
+can afford waits in the pool.
 """
 
 from __future__ import annotations
@@ -16,8 +22,11 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
+import numpy as np
+
 from allocation.contract_net import Award, CNPResult, contract_net
 from allocation.cost import Problem, QueueCosts, TravelTimeOracle
+from allocation.energy import EnergyBudget, EnergyModel
 from allocation.errors import InfeasibleTask, InvalidInput
 from allocation.problem import Objective, Objectives, Plan, Robot, Task
 from allocation.schedule import Schedule
@@ -184,6 +193,7 @@ class DispatcherParams:
     time_budget_s: float = 0.2
     seed: int = 0
     max_batch: int = 200
+    urgent_slack_s: float = 120.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.urgent_threshold <= 101:
@@ -196,6 +206,8 @@ class DispatcherParams:
             raise InvalidInput("time_budget_s: must be finite and >= 0")
         if self.max_batch < 1:
             raise InvalidInput("max_batch: must be at least 1")
+        if not (self.urgent_slack_s >= 0 and math.isfinite(self.urgent_slack_s)):
+            raise InvalidInput("urgent_slack_s: must be finite and >= 0")
         object.__setattr__(self, "objective", Objective(self.objective))
 
 
@@ -232,6 +244,7 @@ class _RobotState:
     online: bool = True
     queue: list[str] = field(default_factory=list)
     active: str | None = None
+    soc: float = 1.0
 
 
 class Dispatcher:
@@ -239,7 +252,8 @@ class Dispatcher:
 
     ``submit`` and ``tick`` allocate; ``start``, ``finish``, ``abort``, ``set_offline``
     and ``set_online`` keep the dispatcher's view of the fleet true. Times are the
-    caller's clock in seconds.
+    caller's clock in seconds. ``energy`` and ``chargers``: the batteries' model and
+    where robots charge (None: batteries never run down).
     """
 
     def __init__(
@@ -247,9 +261,13 @@ class Dispatcher:
         robots: Sequence[Robot],
         oracle: TravelTimeOracle,
         params: DispatcherParams | None = None,
+        energy: EnergyModel | None = None,
+        chargers: Sequence[Point] = (),
     ) -> None:
         self.params = params or DispatcherParams()
         self.oracle = oracle
+        self.energy = energy
+        self.chargers: tuple[Point, ...] = tuple(chargers)
         self._robots = {r.id: _RobotState(r.position, r.available_at) for r in robots}
         if len(self._robots) != len(robots):
             raise InvalidInput("robots: ids must be unique")
@@ -258,6 +276,7 @@ class Dispatcher:
         self._pool: list[str] = []
         self._legs: dict[tuple[float, float, float, float], float] = {}
         self._next_batch = -math.inf
+        self._next_slack = -math.inf  # pooled tasks' slack is checked once a second
 
     # -- views -------------------------------------------------------------------
 
@@ -308,13 +327,43 @@ class Dispatcher:
         self._tasks[task.id] = task
         return self._route(task.id, now)
 
+    def set_charge(self, robot_id: str, soc: float) -> None:
+        """The robot's state of charge now, in [0, 1]."""
+        if not 0.0 <= soc <= 1.0:
+            raise InvalidInput(f"robot {robot_id!r}: charge must lie in [0, 1]")
+        self._state(robot_id).soc = float(soc)
+
+    def set_chargers(self, chargers: Sequence[Point]) -> None:
+        """The chargers in service (one went offline or came back)."""
+        self.chargers = tuple(chargers)
+
+    def slack(self, task: Task, now: float) -> float:
+        """Seconds to spare if ``task`` were picked up now: its deadline less now
+        and its carry (inf without a deadline)."""
+        if task.deadline is None:
+            return math.inf
+        carry = self._leg(task.pickup, task.dropoff)
+        return task.deadline - now - carry
+
+    def _leg(self, a: Point, b: Point) -> float:
+        key = (a[0], a[1], b[0], b[1])
+        t = self._legs.get(key)
+        if t is None:
+            t = self._legs[key] = float(self.oracle.times([a], [b])[0, 0])
+        return t
+
+    def _urgent(self, task: Task, now: float) -> bool:
+        return (
+            task.priority >= self.params.urgent_threshold
+            or self.slack(task, now) < self.params.urgent_slack_s
+        )
+
     def _route(self, task_id: str, now: float) -> Decision | None:
         task = self._tasks[task_id]
-        if (
-            task.priority >= self.params.urgent_threshold
-            and task.robots_required <= len(self.online())
-        ):
-            return self._auction(task, now)
+        if self._urgent(task, now) and task.robots_required <= len(self.online()):
+            decision = self._auction(task, now)
+            if decision is not None:
+                return decision
         self._pool.append(task_id)
         return None
 
@@ -329,15 +378,29 @@ class Dispatcher:
             for rid in ids
         ]
 
-    def _auction(self, task: Task, now: float) -> Decision:
+    def _auction(self, task: Task, now: float) -> Decision | None:
+        """Level 1: CNP among the online robots, ahead of their queued work; None
+        when no robot (or team) has the charge for it."""
         ids = self.online()
         robots = self._free_robots(ids, now)
-        problem = Problem.build(robots, [task], self.oracle)
+        energy = None
+        if self.energy is not None:
+            # it goes before queued work, which must still fit after it
+            ends = self._queue_ends(ids, now)
+            energy = self._budget(robots, [task], ends)
+        problem = Problem.build(robots, [task], self.oracle, energy)
         res = contract_net(problem, self.params.objective)
         winners = res.plan.robots_of(task.id)
+        if not winners:
+            return None
         for rid in winners:
             self._robots[rid].queue.insert(0, task.id)
         self._holders[task.id] = list(winners)
+        why = (
+            f"priority {task.priority} >= {self.params.urgent_threshold}"
+            if task.priority >= self.params.urgent_threshold
+            else f"{self.slack(task, now):.0f} s of slack to its deadline"
+        )
         return Decision(
             1,
             now,
@@ -347,8 +410,29 @@ class Dispatcher:
             res.objectives,
             res.compute_s,
             res.awards,
-            f"urgent: priority {task.priority} >= "
-            f"{self.params.urgent_threshold}, auctioned at once",
+            f"urgent: {why}, auctioned at once",
+        )
+
+    def _budget(
+        self,
+        robots: Sequence[Robot],
+        tasks: Sequence[Task],
+        ends: Mapping[str, tuple[Point, float, float]],
+    ) -> EnergyBudget:
+        """What each robot may spend on new work after what it holds: its charge
+        above the reserve, less its started and queued work."""
+        model = self.energy
+        assert model is not None
+        budget = [
+            model.usable_wh(self._robots[r.id].soc) - ends[r.id][2] for r in robots
+        ]
+        return EnergyBudget.of(
+            model,
+            budget,
+            [t.dropoff for t in tasks],
+            [r.position for r in robots],
+            self.chargers,
+            self.oracle,
         )
 
     def assign(self, task: Task, now: float, robots: Sequence[str]) -> Decision:
@@ -415,6 +499,19 @@ class Dispatcher:
 
     def tick(self, now: float) -> Decision | None:
         """Run the level-2 batch if its period has passed and the pool holds work."""
+        for tid in list(self._pool) if now >= self._next_slack else ():
+            self._next_slack = now + 1.0
+            task = self._tasks[tid]
+            if (
+                task.deadline is not None
+                and self.slack(task, now) < self.params.urgent_slack_s
+                and task.robots_required <= len(self.online())
+            ):
+                self._pool.remove(tid)
+                decision = self._auction(task, now)
+                if decision is not None:
+                    return decision
+                self._pool.append(tid)
         if now < self._next_batch:
             return None
         self._next_batch = now + self.params.batch_period_s
@@ -433,7 +530,9 @@ class Dispatcher:
             todo = todo[: self.params.max_batch]
         ends = self._queue_ends(ids, now)
         robots = [Robot(rid, ends[rid][0], ends[rid][1]) for rid in ids]
-        problem = Problem.build(robots, [self._tasks[t] for t in todo], self.oracle)
+        tasks = [self._tasks[t] for t in todo]
+        energy = self._budget(robots, tasks, ends) if self.energy is not None else None
+        problem = Problem.build(robots, tasks, self.oracle, energy)
         res = allocate(
             problem,
             self.params.method,
@@ -448,6 +547,8 @@ class Dispatcher:
                 assignments.setdefault(tid, []).append(rid)
         for tid, rids in assignments.items():
             self._holders[tid] = rids
+        if not assignments:
+            return None  # nobody can afford any of it yet
         taken = set(assignments)
         self._pool = [t for t in self._pool if t not in taken]
         return Decision(
@@ -462,12 +563,17 @@ class Dispatcher:
             res.reason,
         )
 
-    def _queue_ends(self, ids: list[str], now: float) -> dict[str, tuple[Point, float]]:
-        """Where and when each robot finishes its queued work (estimated)."""
+    def _queue_ends(
+        self, ids: list[str], now: float
+    ) -> dict[str, tuple[Point, float, float]]:
+        """Where and when each robot finishes its queued work (estimated), and the
+        energy (Wh) its started and queued work will still take (0 without an
+        energy model)."""
         queued = sorted({t for rid in ids for t in self._robots[rid].queue})
         robots = self._free_robots(ids, now)
+        started = {r.id: self._started_wh(r.id, now) for r in robots}
         if not queued:
-            return {r.id: (r.position, r.available_at) for r in robots}
+            return {r.id: (r.position, r.available_at, started[r.id]) for r in robots}
         tasks = [self._tasks[t] for t in queued]
         index = {t: k for k, t in enumerate(queued)}
         queues = [[index[t] for t in self._robots[rid].queue] for rid in ids]
@@ -476,13 +582,30 @@ class Dispatcher:
         if len(self._legs) > 100_000:  # robots' positions make new keys each batch
             self._legs.clear()
         costs = QueueCosts.along(robots, tasks, queues, self.oracle, self._legs)
-        sched = Schedule(Problem(tuple(robots), tuple(tasks), costs), queues)
+        energy = None
+        if self.energy is not None:
+            # the work alone: no drive to a charger after it, no budget to keep to
+            energy = EnergyBudget(
+                self.energy,
+                np.full(len(robots), np.inf),
+                np.zeros(len(tasks)),
+                np.zeros(len(robots)),
+            )
+        sched = Schedule(Problem(tuple(robots), tuple(tasks), costs, energy), queues)
         out = {}
         for k, rid in enumerate(ids):
             q = self._robots[rid].queue
             pos = self._tasks[q[-1]].dropoff if q else robots[k].position
-            out[rid] = (pos, sched.end[k])
+            out[rid] = (pos, sched.end[k], started[rid] + sched.energy_wh[k])
         return out
+
+    def _started_wh(self, robot_id: str, now: float) -> float:
+        """An upper bound on what the started task still costs the robot: carrying
+        power until it is due to be free."""
+        st = self._robots[robot_id]
+        if self.energy is None or st.active is None:
+            return 0.0
+        return self.energy.carrying_w * max(0.0, st.available_at - now) / 3600.0
 
     # -- what the fleet reports --------------------------------------------------
 

@@ -10,7 +10,18 @@ from types import MappingProxyType
 
 from allocation.errors import InvalidInput
 
-__all__ = ["Objective", "Objectives", "Plan", "Robot", "Task", "priority_weight"]
+__all__ = [
+    "LATENESS_TIE",
+    "Objective",
+    "Objectives",
+    "Plan",
+    "Robot",
+    "Task",
+    "priority_weight",
+]
+
+LATENESS_TIE = 1e-3
+"""Weight of completion time in the ``lateness`` objective: it breaks ties only."""
 
 Point = tuple[float, float]
 
@@ -58,10 +69,13 @@ class Task:
     robots_required: int = 1
     priority: int = 50
     release_time: float = 0.0
+    deadline: float | None = None
 
     def __post_init__(self) -> None:
         if not self.id:
             raise InvalidInput("task.id: must not be empty")
+        if self.deadline is not None and not math.isfinite(self.deadline):
+            raise InvalidInput(f"task {self.id}.deadline: must be finite")
         object.__setattr__(
             self, "pickup", _point(self.pickup, f"task {self.id}.pickup")
         )
@@ -93,35 +107,45 @@ class Objective(StrEnum):
     ``travel``: Eq. 3.4, the sum over robots of travel to each pickup, carry to its
     dropoff, and waiting for team-mates. ``makespan``: when the last task ends.
     ``completion``: the priority-weighted sum of task completion times.
+    ``lateness``: the priority-weighted tardiness (how far each task ends past its
+    deadline), with completion times as the tie-break (``LATENESS_TIE``).
     """
 
     TRAVEL = "travel"
     MAKESPAN = "makespan"
     COMPLETION = "completion"
+    LATENESS = "lateness"
 
 
 @dataclass(frozen=True)
 class Objectives:
-    """All three objectives of one plan, in seconds (times from the plan's origin)."""
+    """The objectives of one plan, in seconds (times from the plan's origin);
+    ``lateness_s`` is the weighted tardiness alone."""
 
     travel_s: float
     completion_s: float
     makespan_s: float
+    lateness_s: float = 0.0
 
     def of(self, objective: Objective) -> float:
         """The value of ``objective``."""
+        objective = Objective(objective)
+        if objective is Objective.LATENESS:
+            return self.lateness_s + LATENESS_TIE * self.completion_s
         return {
             Objective.TRAVEL: self.travel_s,
             Objective.COMPLETION: self.completion_s,
             Objective.MAKESPAN: self.makespan_s,
-        }[Objective(objective)]
+        }[objective]
 
     def as_dict(self) -> dict[str, float]:
-        """``{"travel_s": ..., "completion_s": ..., "makespan_s": ...}``."""
+        """``{"travel_s": ..., "completion_s": ..., "makespan_s": ...,
+        "lateness_s": ...}``."""
         return {
             "travel_s": self.travel_s,
             "completion_s": self.completion_s,
             "makespan_s": self.makespan_s,
+            "lateness_s": self.lateness_s,
         }
 
 

@@ -11,6 +11,7 @@ task's other members only when that task's start actually moves.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping, Sequence
 from typing import NamedTuple
@@ -55,6 +56,7 @@ class Schedule:
         self._req: list[int] = problem.required.tolist()
         self._w: list[float] = problem.weights.tolist()
         self._avail: list[float] = problem.available.tolist()
+        self._dl: list[float] = problem.deadlines.tolist()
         self.queues: list[list[int]] = [list(q) for q in queues]
         self.members: list[list[int]] = [[] for _ in range(self.m)]
         for r, q in enumerate(self.queues):
@@ -91,6 +93,34 @@ class Schedule:
             self.end[r] = e
         self.travel = sum(self.end[r] - self._avail[r] for r in range(self.n))
         self.completion = sum(self._w[t] * self.finish[t] for t in range(self.m))
+        self.lateness = sum(self._late(t, self.finish[t]) for t in range(self.m))
+        self.energy_wh: list[float] = [
+            self._energy(r, q, self.end[r]) for r, q in enumerate(self.queues)
+        ]
+
+    def _late(self, t: int, finish: float) -> float:
+        """Weighted tardiness of task ``t`` if it ends at ``finish``."""
+        over = finish - self._dl[t]
+        return self._w[t] * over if over > 0 else 0.0
+
+    def _energy(self, r: int, queue: Sequence[int], end: float) -> float:
+        """Energy (Wh) robot ``r`` spends on ``queue`` ending at ``end``, then
+        driving to a charger; 0 without an energy budget."""
+        energy = self.problem.energy
+        if energy is None or not queue:
+            return 0.0
+        fn, m = self._fn, self.m
+        legs = [fn[m + r][queue[0]]]
+        legs.extend(fn[a][b] for a, b in itertools.pairwise(queue))
+        return energy.queue_wh(
+            r, queue, end, self._avail[r], legs, self._carry, self._req
+        )
+
+    def feasible(self, r: int) -> bool:
+        """Whether robot ``r``'s queue fits in its energy budget (always without
+        one)."""
+        energy = self.problem.energy
+        return energy is None or self.energy_wh[r] <= energy.budget_wh[r] + 1e-9
 
     # -- evaluation --------------------------------------------------------------
 
@@ -253,6 +283,10 @@ class Schedule:
         completion = self.completion + sum(
             w[t] * (f - stored_finish[t]) for t, f in out.finish.items()
         )
+        lateness = self.lateness + sum(
+            self._late(t, f) - self._late(t, stored_finish[t])
+            for t, f in out.finish.items()
+        )
         mk = 0.0
         for r in range(self.n):
             q = changes[r] if r in changes else self.queues[r]
@@ -260,15 +294,28 @@ class Schedule:
                 e = out.ends.get(r, end_old[r])
                 if e > mk:
                     mk = e
-        return out, Objectives(travel, completion, mk)
+        return out, Objectives(travel, completion, mk, lateness)
 
     def evaluate(self, changes: Mapping[int, list[int]]) -> Objectives | None:
-        """Objectives if the queues in ``changes`` were replaced; None if it deadlocks.
+        """Objectives if the queues in ``changes`` were replaced; None if it deadlocks
+        or leaves a robot more work than its energy budget allows (and more than it
+        had).
 
         The plan itself is unchanged; only what the change reaches is recomputed.
         """
         out = self._evaluate(changes)
-        return None if out is None else out[1]
+        if out is None:
+            return None
+        energy = self.problem.energy
+        if energy is not None:
+            for r, e in out[0].ends.items():
+                need = self._energy(r, changes.get(r, self.queues[r]), e)
+                if (
+                    need > energy.budget_wh[r] + 1e-9
+                    and need > self.energy_wh[r] + 1e-9
+                ):
+                    return None
+        return out[1]
 
     def apply(self, changes: Mapping[int, list[int]]) -> Objectives:
         """Replace the queues in ``changes``; :class:`InvalidPlan` on deadlock."""
@@ -287,11 +334,13 @@ class Schedule:
             self._pos[r] = {t: k for k, t in enumerate(q)}
         for r, e in run.ends.items():
             self.end[r] = e
+            self.energy_wh[r] = self._energy(r, self.queues[r], e)
         for t, s in run.start.items():
             self.start[t] = s
             self.finish[t] = run.finish[t]
         self.travel = objectives.travel_s
         self.completion = objectives.completion_s
+        self.lateness = objectives.lateness_s
         return objectives
 
     # -- results -----------------------------------------------------------------
@@ -303,8 +352,8 @@ class Schedule:
 
     @property
     def objectives(self) -> Objectives:
-        """All three objectives of the current plan."""
-        return Objectives(self.travel, self.completion, self.makespan)
+        """The objectives of the current plan."""
+        return Objectives(self.travel, self.completion, self.makespan, self.lateness)
 
     def value(self, objective: Objective) -> float:
         """The current value of ``objective``."""
@@ -350,5 +399,5 @@ def queues_of(problem: Problem, plan: Plan) -> list[list[int]]:
 
 
 def evaluate(problem: Problem, plan: Plan) -> Objectives:
-    """All three objectives of ``plan`` over ``problem``."""
+    """The objectives of ``plan`` over ``problem``."""
     return Schedule(problem, queues_of(problem, plan)).objectives

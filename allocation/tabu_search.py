@@ -30,7 +30,7 @@ import numpy as np
 from allocation.contract_net import contract_net
 from allocation.cost import Problem
 from allocation.errors import InvalidInput
-from allocation.problem import Objective, Objectives, Plan
+from allocation.problem import LATENESS_TIE, Objective, Objectives, Plan
 from allocation.schedule import Schedule, queues_of
 from allocation.stop import (
     FirstOf,
@@ -46,6 +46,7 @@ __all__ = ["SearchResult", "TabuParams", "default_stop", "local_search", "tabu_s
 
 _EPS = 1e-9
 _TIE = 1e-3  # weight of travel per robot that breaks makespan ties between moves
+_DUE_SOON_S = 30.0  # a task this close to its deadline is priced as if late
 
 
 def _score(obj: Objectives, objective: Objective, n: int) -> float:
@@ -150,13 +151,15 @@ def tabu_search(
     params = params or TabuParams()
     stop = stop or default_stop()
     rng = np.random.default_rng(seed)
+    # with an energy budget a task nobody can afford stays out of the plan
+    partial = problem.energy is not None
     if initial is None:
         sched = contract_net(problem, objective).schedule
-        sched = Schedule(problem, sched.queues)
+        sched = Schedule(problem, sched.queues, partial)
     elif isinstance(initial, Plan):
-        sched = Schedule(problem, queues_of(problem, initial))
+        sched = Schedule(problem, queues_of(problem, initial), partial)
     else:
-        sched = Schedule(problem, initial)
+        sched = Schedule(problem, initial, partial)
     seed_obj = sched.objectives
     m, n = sched.m, sched.n
     extra = params.extra_moves if params.extra_moves is not None else n // 4
@@ -212,7 +215,7 @@ def tabu_search(
             by_iteration.append((it, best_obj.of(objective)))
         else:
             since += 1
-    final = Schedule(problem, best_queues)
+    final = Schedule(problem, best_queues, partial)
     return SearchResult(
         final.plan(), best_obj, seed_obj, it, moves, time.perf_counter() - t0, final
     )
@@ -276,7 +279,9 @@ class _Neighbourhood:
         self.fn = costs.from_node
         self.fnT = np.ascontiguousarray(costs.from_node.T)
         self.carry = costs.carry
-        self.w = problem.weights
+        self.weights = problem.weights
+        self.w = self.weights
+        self.deadlines = problem.deadlines
         self.avail = problem.available
         self.req = problem.required
         self.m, self.n = len(problem.tasks), len(problem.robots)
@@ -393,6 +398,15 @@ class _Neighbourhood:
         self.member = np.zeros((m, n), dtype=bool)
         self.member[vt, vr] = True
 
+    def _lateness_weights(self, sched: Schedule) -> np.ndarray:
+        """What a second's delay of each task adds to ``lateness`` now: its weight
+        if it ends past its deadline or within ``_DUE_SOON_S`` of it, else only the
+        completion tie-break's share. Moves are priced with these as ``completion``
+        is with the plain weights; the exact evaluation has the last word."""
+        finish = np.asarray(sched.finish)
+        due = finish > self.deadlines - _DUE_SOON_S
+        return self.weights * (np.where(due, 1.0, 0.0) + LATENESS_TIE)
+
     def _team_shift(self, delta: np.ndarray, slot: np.ndarray) -> np.ndarray:
         """How far the first team task after ``slot`` moves when its queue shifts."""
         slack, gap = self.ahead.slack[slot], self.ahead.gap[slot]
@@ -482,7 +496,7 @@ class _Neighbourhood:
             eff = self._eff_travel
             reloc = cur + eff(rem[:, None], slot_a) + eff(ins, slot_s)
             swap = cur + eff(drow, slot_a) + eff(dcol, slot_b)
-        elif objective is Objective.COMPLETION:
+        elif objective in (Objective.COMPLETION, Objective.LATENESS):
             eff = self._eff_completion
             wv, vF = w[vt], self.visits.finish
             reloc = (
@@ -559,7 +573,7 @@ class _Neighbourhood:
         if objective is Objective.TRAVEL:
             eff = self._eff_travel
             return cur + eff(shift_a_tail, slot_a) + eff(shift_b_tail, slot_b), valid
-        if objective is Objective.COMPLETION:
+        if objective in (Objective.COMPLETION, Objective.LATENESS):
             eff = self._eff_completion
             return cur + eff(shift_a_tail, slot_a) + eff(shift_b_tail, slot_b), valid
         end = np.array(sched.end)
@@ -675,6 +689,8 @@ class _Neighbourhood:
         until an improving move turns up, and stops the search if none does.
         """
         now = _score(sched.objectives, objective, self.n)
+        if objective is Objective.LATENESS:
+            self.w = self._lateness_weights(sched)
         self._arrays(sched)
         reloc, r_valid, swap, s_valid, tails, t_valid = self._price(sched, objective)
         R = self.rows

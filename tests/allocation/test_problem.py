@@ -86,5 +86,10 @@ def test_plan_is_immutable_and_compares_by_queues() -> None:
 
 
 def test_objective_names() -> None:
-    """The three objectives are selectable by name."""
-    assert {o.value for o in Objective} == {"travel", "makespan", "completion"}
+    """The four objectives are selectable by name."""
+    assert {o.value for o in Objective} == {
+        "travel",
+        "makespan",
+        "completion",
+        "lateness",
+    }

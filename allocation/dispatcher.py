@@ -27,7 +27,7 @@ import numpy as np
 from allocation.contract_net import Award, CNPResult, contract_net
 from allocation.cost import Problem, QueueCosts, TravelTimeOracle
 from allocation.energy import EnergyBudget, EnergyModel
-from allocation.errors import InfeasibleTask, InvalidInput
+from allocation.errors import InfeasibleTask, InvalidInput, InvalidPlan
 from allocation.problem import Objective, Objectives, Plan, Robot, Task
 from allocation.schedule import Schedule
 from allocation.stop import FirstOf, MaxIterations, MaxRuntime, NetGain
@@ -184,7 +184,12 @@ def allocate(
 
 @dataclass(frozen=True)
 class DispatcherParams:
-    """Knobs of the two-level dispatcher (thesis §3.2)."""
+    """Knobs of the two-level dispatcher (thesis §3.2).
+
+    ``replan_queued``: each batch allocates the robots' queued, unstarted work
+    again together with the pool (a task due soon can then go ahead of work queued
+    before it), as long as both fit in ``max_batch``.
+    """
 
     urgent_threshold: int = 80
     batch_period_s: float = 5.0
@@ -194,6 +199,7 @@ class DispatcherParams:
     seed: int = 0
     max_batch: int = 200
     urgent_slack_s: float = 120.0
+    replan_queued: bool = False
 
     def __post_init__(self) -> None:
         if not 0 <= self.urgent_threshold <= 101:
@@ -268,6 +274,7 @@ class Dispatcher:
         self.oracle = oracle
         self.energy = energy
         self.chargers: tuple[Point, ...] = tuple(chargers)
+        self.pace = 1.0
         self._robots = {r.id: _RobotState(r.position, r.available_at) for r in robots}
         if len(self._robots) != len(robots):
             raise InvalidInput("robots: ids must be unique")
@@ -337,13 +344,27 @@ class Dispatcher:
         """The chargers in service (one went offline or came back)."""
         self.chargers = tuple(chargers)
 
+    def set_pace(self, factor: float) -> None:
+        """How much longer than the oracle's times work takes now (congestion): a
+        deadline is planned as if it were that much nearer."""
+        if not (factor > 0 and math.isfinite(factor)):
+            raise InvalidInput("pace: must be a positive number")
+        self.pace = float(factor)
+
     def slack(self, task: Task, now: float) -> float:
-        """Seconds to spare if ``task`` were picked up now: its deadline less now
-        and its carry (inf without a deadline)."""
+        """Seconds to spare, in the oracle's time, if ``task`` were picked up now:
+        its time to the deadline at the current pace, less its carry (inf
+        without a deadline)."""
         if task.deadline is None:
             return math.inf
         carry = self._leg(task.pickup, task.dropoff)
-        return task.deadline - now - carry
+        return (task.deadline - now) / self.pace - carry
+
+    def _planned(self, task: Task, now: float) -> Task:
+        """``task`` as plans see it: its deadline nearer by the pace."""
+        if task.deadline is None or self.pace == 1.0:
+            return task
+        return replace(task, deadline=now + (task.deadline - now) / self.pace)
 
     def _leg(self, a: Point, b: Point) -> float:
         key = (a[0], a[1], b[0], b[1])
@@ -388,7 +409,9 @@ class Dispatcher:
             # it goes before queued work, which must still fit after it
             ends = self._queue_ends(ids, now)
             energy = self._budget(robots, [task], ends)
-        problem = Problem.build(robots, [task], self.oracle, energy)
+        problem = Problem.build(
+            robots, [self._planned(task, now)], self.oracle, energy
+        )
         res = contract_net(problem, self.params.objective)
         winners = res.plan.robots_of(task.id)
         if not winners:
@@ -528,9 +551,20 @@ class Dispatcher:
             order = {t: k for k, t in enumerate(self._pool)}
             todo = sorted(todo, key=lambda t: (-self._tasks[t].priority, order[t]))
             todo = todo[: self.params.max_batch]
+        before: dict[str, tuple[str, ...]] = {}
+        if self.params.replan_queued:
+            queued = list(
+                dict.fromkeys(t for rid in ids for t in self._robots[rid].queue)
+            )
+            if queued and len(queued) + len(todo) <= self.params.max_batch:
+                for tid in queued:
+                    before[tid] = tuple(self._holders.get(tid, ()))
+                for rid in ids:
+                    self._robots[rid].queue.clear()
+                todo = queued + todo
         ends = self._queue_ends(ids, now)
         robots = [Robot(rid, ends[rid][0], ends[rid][1]) for rid in ids]
-        tasks = [self._tasks[t] for t in todo]
+        tasks = [self._planned(self._tasks[t], now) for t in todo]
         energy = self._budget(robots, tasks, ends) if self.energy is not None else None
         problem = Problem.build(robots, tasks, self.oracle, energy)
         res = allocate(
@@ -545,17 +579,27 @@ class Dispatcher:
             for tid in res.plan.queue(rid):
                 self._robots[rid].queue.append(tid)
                 assignments.setdefault(tid, []).append(rid)
+        for tid, holders in before.items():
+            if tid not in assignments:  # unaffordable now: it keeps its robots
+                for rid in holders:
+                    self._robots[rid].queue.append(tid)
+                assignments[tid] = list(holders)
         for tid, rids in assignments.items():
             self._holders[tid] = rids
-        if not assignments:
-            return None  # nobody can afford any of it yet
+        changed = {
+            t: tuple(r)
+            for t, r in assignments.items()
+            if t not in before or set(before[t]) != set(r)
+        }
         taken = set(assignments)
         self._pool = [t for t in self._pool if t not in taken]
+        if not changed:
+            return None  # nobody can afford any of it yet, or nothing moved
         return Decision(
             2,
             now,
             res.method,
-            {t: tuple(r) for t, r in assignments.items()},
+            changed,
             res.objectives,
             res.cnp_objectives,
             res.compute_s,
@@ -597,6 +641,31 @@ class Dispatcher:
             q = self._robots[rid].queue
             pos = self._tasks[q[-1]].dropoff if q else robots[k].position
             out[rid] = (pos, sched.end[k], started[rid] + sched.energy_wh[k])
+        return out
+
+    def finish_estimates(self, now: float) -> dict[str, float]:
+        """When each started or queued task should end, at free-flow speed (the
+        caller's clock); pooled tasks have no estimate yet."""
+        ids = self.online()
+        out = {
+            st.active: max(now, st.available_at)
+            for st in (self._robots[r] for r in ids)
+            if st.active is not None
+        }
+        queued = sorted({t for rid in ids for t in self._robots[rid].queue})
+        if not queued:
+            return out
+        robots = self._free_robots(ids, now)
+        tasks = [self._tasks[t] for t in queued]
+        index = {t: k for k, t in enumerate(queued)}
+        queues = [[index[t] for t in self._robots[rid].queue] for rid in ids]
+        costs = QueueCosts.along(robots, tasks, queues, self.oracle, self._legs)
+        try:
+            sched = Schedule(Problem(tuple(robots), tuple(tasks), costs), queues)
+        except InvalidPlan:  # a team task with a member offline: no estimate
+            return out
+        for t, k in index.items():
+            out[t] = sched.finish[k]
         return out
 
     def _started_wh(self, robot_id: str, now: float) -> float:

@@ -31,6 +31,7 @@ from sqlalchemy import (
     event,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, sessionmaker
+from sqlalchemy.sql.expression import false
 
 __all__ = [
     "AttemptRow",
@@ -108,6 +109,11 @@ class TaskRow(Base):
     load_heading: Mapped[float | None] = mapped_column(Float)
     estimated_s: Mapped[float | None] = mapped_column(Float)
     actual_s: Mapped[float | None] = mapped_column(Float)
+    deadline_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    at_risk: Mapped[bool] = mapped_column(
+        Boolean, default=False, server_default=false()
+    )
+    lateness_s: Mapped[float | None] = mapped_column(Float)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime())
     assigned_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime())

@@ -65,6 +65,11 @@ class ServiceMetrics:
             ["result"],
             registry=self.registry,
         )
+        self.tasks_late = Counter(
+            "dispatcher_tasks_late",
+            "Tasks completed after their deadline.",
+            registry=self.registry,
+        )
         self.admission_refused = Counter(
             "dispatcher_admission_refused_total",
             "Task submissions answered 503 because the backlog was full.",

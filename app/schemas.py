@@ -3,10 +3,19 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from datetime import datetime
+from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, model_validator
+from pydantic import (
+    AwareDatetime,
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    field_validator,
+    model_validator,
+)
 
 from app.webhooks import EventType
 from sim.scenario import Formation, LocationKind, TaskFields
@@ -120,6 +129,11 @@ class TaskIn(TaskFields):
                     "formation": {"spacing": 2.0},
                     "priority": 90,
                 },
+                {
+                    "pickup": {"location": "dock-1"},
+                    "dropoff": {"location": "rack0-3-south"},
+                    "deadline_in_s": 600,
+                },
             ]
         },
     )
@@ -132,6 +146,28 @@ class TaskIn(TaskFields):
     labels: dict[
         Annotated[str, Field(max_length=64)], Annotated[str, Field(max_length=256)]
     ] = Field(default_factory=dict, max_length=32)
+    deadline_at: AwareDatetime | None = Field(
+        None, description="When the task should be done (RFC 3339, with a zone)."
+    )
+    deadline_in_s: (
+        Annotated[float, Field(gt=0, le=7 * 86400, allow_inf_nan=False)] | None
+    ) = Field(None, description="Or: seconds from now it should be done in.")
+
+    @field_validator("deadline_at")
+    @classmethod
+    def _in_utc(cls, value: datetime | None) -> datetime | None:
+        if value is None:
+            return None
+        try:
+            return value.astimezone(UTC)
+        except OverflowError:
+            raise ValueError("is out of range") from None
+
+    @model_validator(mode="after")
+    def _one_deadline(self) -> TaskIn:
+        if self.deadline_at is not None and self.deadline_in_s is not None:
+            raise ValueError("give deadline_at or deadline_in_s, not both")
+        return self
 
     @model_validator(mode="after")
     def _assignees(self) -> TaskIn:
@@ -169,6 +205,13 @@ class TaskOut(BaseModel):
     finished_at: datetime | None
     estimated_duration_s: float | None
     actual_duration_s: float | None
+    deadline_at: datetime | None = None
+    at_risk: bool = Field(
+        False, description="Its estimated end is past its deadline (task.at_risk)."
+    )
+    lateness_s: float | None = Field(
+        None, description="How late it ended, in simulated seconds (0: on time)."
+    )
 
 
 class TaskPage(BaseModel):

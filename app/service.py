@@ -13,6 +13,7 @@ import json
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 from fastapi import HTTPException
@@ -33,6 +34,7 @@ from app.db import (
 )
 from app.metrics import ServiceMetrics
 from app.runtime import RobotView, Runtime
+from app.runtime.loop import sim_deadline
 from app.schemas import LocationRef, Point, PointOut, TaskIn, TaskOut, clean_loc
 from app.simulation import FINAL, Simulation, TaskStatus
 from app.webhooks import Subscriptions, WebhookEvent, write_deliveries
@@ -75,6 +77,9 @@ def task_out(row: TaskRow) -> TaskOut:
         finished_at=row.finished_at,
         estimated_duration_s=row.estimated_s,
         actual_duration_s=row.actual_s,
+        deadline_at=row.deadline_at,
+        at_risk=bool(row.at_risk),
+        lateness_s=row.lateness_s,
     )
 
 
@@ -95,10 +100,32 @@ def resolve(
     return place.point, place.name
 
 
+def deadline_of(body: TaskIn, now: datetime, loc: Loc = ("body",)) -> datetime | None:
+    """When the task is due (UTC), from ``deadline_at`` or ``deadline_in_s``; 422
+    naming the field for a time already past."""
+    if body.deadline_in_s is not None:
+        return now + timedelta(seconds=body.deadline_in_s)
+    if body.deadline_at is None:
+        return None
+    due = body.deadline_at.astimezone(UTC)
+    if due <= now:
+        raise _invalid(
+            [*loc, "deadline_at"],
+            f"{due.isoformat()} is in the past",
+            "value_error.deadline",
+        )
+    return due
+
+
 def spec_of(
-    task_id: str, body: TaskIn, scenario: Scenario, loc: Loc = ("body",)
+    task_id: str,
+    body: TaskIn,
+    scenario: Scenario,
+    loc: Loc = ("body",),
+    deadline: float | None = None,
 ) -> TaskSpec:
-    """The simulation's task for an API body, its places resolved."""
+    """The simulation's task for an API body, its places resolved; ``deadline``
+    in simulated seconds."""
     pickup, pickup_name = resolve(scenario, body.pickup, (*loc, "pickup"))
     dropoff, dropoff_name = resolve(scenario, body.dropoff, (*loc, "dropoff"))
     return TaskSpec.model_validate(
@@ -114,6 +141,7 @@ def spec_of(
             "formation": body.formation.model_dump(exclude_none=True)
             if body.formation
             else None,
+            "deadline": deadline,
         }
     )
 
@@ -193,7 +221,10 @@ class TaskService:
     def spec(self, task_id: str, body: TaskIn, loc: Loc = ("body",)) -> TaskSpec:
         """The task ``body`` describes, its places resolved and checked against the
         map and the fleet; 422 naming the field otherwise."""
-        spec = spec_of(task_id, body, self.runtime.scenario, loc)
+        now = datetime.now(UTC)
+        rt = self.runtime
+        due = sim_deadline(deadline_of(body, now, loc), now, rt.sim.time, rt.speed)
+        spec = spec_of(task_id, body, rt.scenario, loc, due)
         try:
             self.runtime.sim.validate(spec)
         except (SimError, InfeasibleTask) as exc:
@@ -444,6 +475,12 @@ def _row_values(spec: TaskSpec, body: TaskIn, at: Any) -> dict[str, Any]:
         "reason": "",
         "attempts": 0,
         "created_at": at,
+        "deadline_at": at + timedelta(seconds=body.deadline_in_s)
+        if body.deadline_in_s is not None
+        else body.deadline_at.astimezone(UTC)
+        if body.deadline_at is not None
+        else None,
+        "at_risk": False,
     }
 
 

@@ -19,6 +19,8 @@ from typing import IO, Any
 import numpy as np
 
 from allocation import Decision, Dispatcher, DispatcherParams, InvalidInput, Task
+from allocation.energy import EnergyModel
+from app.charging import ChargePolicy, Charging
 from app.world import World as Fleet
 from app.world import build_world, task_of
 from sim import Noise, Scenario, TaskSpec
@@ -62,6 +64,17 @@ class TaskRecord:
     attempts: int = 0
     phase: str | None = None
     phases: list[tuple[float, str]] = field(default_factory=list)
+    deadline: float | None = None
+    at_risk_since: float | None = None  # when task.at_risk last fired, if it holds
+    at_risk_first: float | None = None  # when it first fired
+
+    @property
+    def lateness_s(self) -> float | None:
+        """How far past its deadline it ended (0 on time; None: no deadline or
+        not ended)."""
+        if self.deadline is None or self.ended_at is None:
+            return None
+        return max(0.0, self.ended_at - self.deadline)
 
     @property
     def actual_s(self) -> float | None:
@@ -111,6 +124,7 @@ class Simulation:
         retry_budget: int = 0,
         poses: Mapping[str, tuple[float, float, float]] | None = None,
         charge: Mapping[str, float] | None = None,
+        charging: ChargePolicy | None = None,
     ) -> None:
         if poses or charge:
             poses, charge = poses or {}, charge or {}
@@ -131,9 +145,37 @@ class Simulation:
         self.world = World(scenario, dt, noise, seed)
         self.executor = Executor(self.world, executor, noise.localisation_m)
         params = dispatcher or DispatcherParams(seed=seed)
-        self.dispatcher = Dispatcher(self.fleet.robots, self.fleet.oracle, params)
+        battery = scenario.robot_model.battery
+        policy = charging or ChargePolicy()
+        places = [loc for loc in scenario.locations if loc.kind == "charger"]
+        energy = None
+        self.charging: Charging | None = None
+        if battery is not None:
+            energy = EnergyModel(
+                battery.capacity_wh,
+                battery.idle_w,
+                battery.moving_w,
+                battery.carrying_w,
+                policy.reserve,
+            )
+            self.charging = Charging(
+                tuple(loc.name for loc in places),
+                np.array([loc.point for loc in places]),
+                energy,
+                self.fleet.oracle,
+                policy,
+            )
+        self.dispatcher = Dispatcher(
+            self.fleet.robots,
+            self.fleet.oracle,
+            params,
+            energy,
+            [loc.point for loc in places],
+        )
         self.specs = {t.id: t for t in scenario.tasks}
-        self.records = {t.id: TaskRecord(t.id) for t in scenario.tasks}
+        self.records = {
+            t.id: TaskRecord(t.id, deadline=t.deadline) for t in scenario.tasks
+        }
         self._tasks = {t.id: t for t in self.fleet.tasks}
         self._releases = sorted(self.fleet.tasks, key=lambda t: (t.release_time, t.id))
         self._events = sorted(scenario.events, key=lambda e: e.time)
@@ -144,6 +186,7 @@ class Simulation:
         # the newest executor events (a service runs for weeks: keep a window)
         self.log: deque[ExecEvent] = deque(maxlen=10_000)
         self._pickup_heading: dict[str, float | None] = {}
+        self._next_watch = 0.0  # when charges and deadlines are looked at next
 
     # -- the loop ----------------------------------------------------------------
 
@@ -200,7 +243,7 @@ class Simulation:
         task = replace(self.validate(spec), release_time=self.time)
         self.specs[spec.id] = spec
         self._tasks[spec.id] = task
-        rec = self.records[spec.id] = TaskRecord(spec.id)
+        rec = self.records[spec.id] = TaskRecord(spec.id, deadline=spec.deadline)
         if assign_to:
             self._set(rec, TaskStatus.QUEUED, "")
             decision = self.dispatcher.assign(task, self.time, tuple(assign_to))
@@ -272,19 +315,85 @@ class Simulation:
             self._submit(self._releases.pop(0), now)
         while self._events and self._events[0].time <= now + 1e-9:
             fault = self._events.pop(0)
-            self._fault(fault.robot, fault.type, now)
+            if fault.charger is not None:
+                self.set_charger(fault.charger, fault.type == "charger_online")
+            elif fault.robot is not None:
+                self._fault(fault.robot, fault.type, now)
+        watch = now >= self._next_watch
+        if watch:
+            self._next_watch = now + 1.0
+            self._report_charge()
         t0 = time.perf_counter()
         decision = self.dispatcher.tick(now)
         self.timers["allocation"] += time.perf_counter() - t0
         if decision is not None:
             self._decided(decision)
         self._start_ready(now)
+        if self.charging is not None:
+            self.charging.step(now, self.executor, self.dispatcher)
+        if watch:
+            self._watch_deadlines(now)
         for ev in self.executor.step():
             if ev.kind == "flat":  # the executor stops it; the dispatcher hears first
                 self._robot_gone(ev.robots[0], now, ev.detail)
             else:
                 self._report(ev)
         self._fail_hopeless()
+
+    def set_charger(self, name: str, on: bool) -> None:
+        """Take the charger called ``name`` out of service (its robot goes to
+        another) or put it back; :class:`InvalidInput` if there is none."""
+        if self.charging is None or name not in self.charging.names:
+            raise InvalidInput(f"charger: no charger {name!r}")
+        self.charging.set_in_service(name, on, self.executor)
+        self.dispatcher.set_chargers(self.charging.in_service_points())
+
+    def _report_charge(self) -> None:
+        """The dispatcher hears every online robot's state of charge."""
+        if self.executor.batteries is None:
+            return
+        soc = self.executor.batteries.soc
+        for k, rid in enumerate(self.world.ids):
+            self.dispatcher.set_charge(rid, float(soc[k]))
+
+    def _watch_deadlines(self, now: float) -> None:
+        """``at_risk`` when an open task's estimated end passes its deadline, once
+        until the estimate is back within it. The estimate: the dispatcher's
+        free-flow finish, scaled by the learned pace; for a pooled task, now plus
+        its carry at that pace."""
+        due = [
+            r
+            for r in self.records.values()
+            if r.deadline is not None
+            and r.status not in FINAL
+            and r.status is not TaskStatus.PENDING
+        ]
+        if not due:
+            return
+        finish = self.dispatcher.finish_estimates(now)
+        pace = self.pace.factor
+        for rec in due:
+            assert rec.deadline is not None
+            end = finish.get(rec.id)
+            if end is None:
+                task = self._tasks[rec.id]
+                end = now + self.fleet.oracle.time(task.pickup, task.dropoff)
+            eta = now + max(0.0, end - now) * pace
+            if rec.status is TaskStatus.IN_PROGRESS and rec.started_at is not None:
+                eta = max(eta, rec.started_at + (rec.estimated_s or 0.0))
+            if eta > rec.deadline and rec.at_risk_since is None:
+                rec.at_risk_since = now
+                if rec.at_risk_first is None:
+                    rec.at_risk_first = now
+                if self.listener is not None:
+                    self.listener(
+                        rec,
+                        "at_risk",
+                        f"estimated to end at {eta:.0f} s, after its deadline "
+                        f"{rec.deadline:.0f} s",
+                    )
+            elif eta <= rec.deadline and rec.at_risk_since is not None:
+                rec.at_risk_since = None
 
     def _submit(self, task: Task, now: float) -> None:
         rec = self.records[task.id]
@@ -394,8 +503,12 @@ class Simulation:
             rec.phase = None
             if rec.actual_s is not None and rec.free_flow_s:
                 self.pace.learn(rec.actual_s, rec.free_flow_s)
+                self.dispatcher.set_pace(self.pace.factor)
             self._done.add(ev.task)
             self.dispatcher.finish(ev.task, now)
+            late = rec.lateness_s
+            if late and self.listener is not None:
+                self.listener(rec, "late", f"ended {late:.0f} s after its deadline")
             self._set(rec, TaskStatus.COMPLETED, "")
             if self.dispatcher.pool:
                 self._batch_now(now)  # the freed robots take pooled work at once
@@ -480,6 +593,38 @@ class Simulation:
                 ]
             )
 
+    def _deadline_metrics(self) -> dict[str, Any]:
+        """scenario-format.md's ``deadlines`` key, when some task has one; ``warned``
+        counts the late tasks that raised ``at_risk`` first, ``warning_lead_s`` how
+        long before their deadline it came (the smallest, the median)."""
+        due = [r for r in self.records.values() if r.deadline is not None]
+        if not due:
+            return {}
+        ended = [r for r in due if r.status is TaskStatus.COMPLETED]
+        late = [r for r in ended if (r.lateness_s or 0.0) > 0]
+        leads = [
+            r.deadline - r.at_risk_first
+            for r in late
+            if r.at_risk_first is not None and r.deadline is not None
+        ]
+        return {
+            "deadlines": {
+                "tasks": len(due),
+                "on_time": len(ended) - len(late),
+                "late": len(late),
+                "max_lateness_s": round(max((r.lateness_s or 0.0) for r in late), 1)
+                if late
+                else 0.0,
+                "warned": len(leads),
+                "warning_lead_s": {
+                    "min": round(min(leads), 1),
+                    "median": round(float(np.median(leads)), 1),
+                }
+                if leads
+                else None,
+            }
+        }
+
     def metrics(self, wall_s: float) -> dict[str, Any]:
         """The keys of scenario-format.md, and more."""
         recs = self.records.values()
@@ -541,6 +686,7 @@ class Simulation:
                 if ex.batteries is not None
                 else {}
             ),
+            **self._deadline_metrics(),
             "traffic": {
                 "mode": ex.params.traffic,
                 "waiting_s": round(ex.waiting_s, 1),

@@ -67,6 +67,8 @@ EventType = Literal[
     "task.failed",
     "task.canceled",
     "task.requeued",
+    "task.at_risk",
+    "task.late",
     "robot.offline",
     "robot.online",
 ]
@@ -79,6 +81,8 @@ EVENT_TYPES: dict[str, str] = {
     "task.failed": "it ended without being done (data.detail says why)",
     "task.canceled": "it was canceled by request",
     "task.requeued": "it went back to the queue (a robot went offline, a retry)",
+    "task.at_risk": "its estimated end passed its deadline (once until it recovers)",
+    "task.late": "it was completed after its deadline (data.detail says by how much)",
     "robot.offline": "a robot was taken out of service",
     "robot.online": "a robot was returned to service",
 }

@@ -86,4 +86,5 @@ def task_of(world: World, spec: TaskSpec, what: str | None = None) -> Task:
         spec.robots_required,
         spec.priority,
         spec.release_time,
+        spec.deadline,
     )

@@ -18,7 +18,7 @@ from sim.scenario import BatterySpec, Scenario
 
 __all__ = ["Batteries", "BatteryReport"]
 
-CHARGER_REACH_M = 0.5
+CHARGER_REACH_M = 0.8
 """How close to a charger place a robot's centre must stand to charge."""
 
 
@@ -48,13 +48,18 @@ class Batteries:
     spec: BatterySpec
     soc: np.ndarray
     chargers: np.ndarray  # (k, 2) charger places (m)
+    names: tuple[str, ...] = ()  # the chargers' location names
     report: BatteryReport = field(default_factory=BatteryReport)
+    in_service: np.ndarray = field(init=False, repr=False)  # (k,) bool
     _charging: np.ndarray = field(init=False, repr=False)
     _flat: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.soc = np.asarray(self.soc, dtype=float).copy()
         self.chargers = np.asarray(self.chargers, dtype=float).reshape(-1, 2)
+        if not self.names:
+            self.names = tuple(f"charger-{k}" for k in range(len(self.chargers)))
+        self.in_service = np.ones(len(self.chargers), dtype=bool)
         self._charging = np.zeros(len(self.soc), dtype=bool)
         self._flat = self.soc <= 0.0
         self.report.min_soc = float(self.soc.min()) if len(self.soc) else 1.0
@@ -65,10 +70,21 @@ class Batteries:
         spec = scenario.robot_model.battery
         if spec is None:
             return None
-        chargers = [loc.point for loc in scenario.locations if loc.kind == "charger"]
+        places = [loc for loc in scenario.locations if loc.kind == "charger"]
         return cls(
-            spec, np.array([r.battery for r in scenario.robots]), np.array(chargers)
+            spec,
+            np.array([r.battery for r in scenario.robots]),
+            np.array([loc.point for loc in places]),
+            tuple(loc.name for loc in places),
         )
+
+    def set_in_service(self, name: str, on: bool) -> None:
+        """Take the charger called ``name`` out of service, or put it back."""
+        try:
+            k = self.names.index(name)
+        except ValueError:
+            raise KeyError(f"no charger {name!r}") from None
+        self.in_service[k] = on
 
     def power(self, moving: np.ndarray, load: np.ndarray) -> np.ndarray:
         """Draw (W) per robot: ``moving`` ``(N,)`` bool, ``load`` ``(N,)`` the share
@@ -114,7 +130,7 @@ class Batteries:
         if not len(self.chargers):
             return out
         d = np.hypot(*(positions[:, None, :] - self.chargers[None]).transpose(2, 0, 1))
-        for j in range(len(self.chargers)):
+        for j in np.flatnonzero(self.in_service):
             here = np.flatnonzero((d[:, j] < CHARGER_REACH_M) & ~moving & ~out)
             if len(here):
                 out[here[0]] = True  # one robot per charger

@@ -209,8 +209,18 @@ class TaskSpec(TaskFields):
     pickup: Point
     dropoff: Point
     release_time: Annotated[float, Field(ge=0)] = 0.0
+    deadline: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
     pickup_location: str | None = None
     dropoff_location: str | None = None
+
+    @model_validator(mode="after")
+    def _deadline_after_release(self) -> TaskSpec:
+        if self.deadline is not None and self.deadline <= self.release_time:
+            raise ValueError(
+                f"deadline {self.deadline:g} s is not after the release time "
+                f"{self.release_time:g} s: it would be in the past"
+            )
+        return self
 
 
 LocationKind = Literal["dock", "station", "rack_face", "charger", "parking", "spot"]
@@ -233,11 +243,22 @@ class Location(_Strict):
 
 
 class Event(_Strict):
-    """A fault or maintenance event: a robot going offline or back online."""
+    """A fault or maintenance event: a robot going offline or back online, or a
+    charger (a ``charger`` location, by name) taken out of service or back."""
 
     time: Annotated[float, Field(ge=0)]
-    robot: str
-    type: Literal["offline", "online"]
+    type: Literal["offline", "online", "charger_offline", "charger_online"]
+    robot: str | None = None
+    charger: str | None = None
+
+    @model_validator(mode="after")
+    def _subject(self) -> Event:
+        if self.type.startswith("charger_"):
+            if self.charger is None:
+                raise ValueError(f"a {self.type} event needs a charger")
+        elif self.robot is None:
+            raise ValueError(f"an {self.type} event needs a robot")
+        return self
 
 
 class Scenario(_Strict):
@@ -294,9 +315,12 @@ class Scenario(_Strict):
                     f"locations[{k}] {loc.name!r} ({loc.x:g}, {loc.y:g}) is off the map"
                 )
         known = {r.id for r in self.robots}
+        chargers = {loc.name for loc in self.locations if loc.kind == "charger"}
         for k, e in enumerate(self.events):
-            if e.robot not in known:
+            if e.robot is not None and e.robot not in known:
                 raise ValueError(f"events[{k}].robot: unknown robot {e.robot!r}")
+            if e.charger is not None and e.charger not in chargers:
+                raise ValueError(f"events[{k}].charger: no charger {e.charger!r}")
         for k, r in enumerate(self.robots):
             x, y, _ = r.pose
             if not (0 <= x <= self.map.width and 0 <= y <= self.map.height):

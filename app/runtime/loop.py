@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from contextlib import AbstractContextManager
+from datetime import UTC, datetime
 from typing import Any, TypeVar
 
 from sqlalchemy import delete, func, select
@@ -57,13 +58,28 @@ PRUNE_EVERY_S = 60.0  # simulated seconds between prunes of the event log
 T = TypeVar("T")
 
 
-def spec_of_row(row: TaskRow) -> TaskSpec:
-    """The scenario-format task of a stored row (where its load now lies)."""
+def sim_deadline(
+    due: datetime | None, now: datetime, sim_now: float, speed: float
+) -> float | None:
+    """A wall-clock deadline on the simulation's clock, which runs ``speed`` times
+    faster; one already past falls due at once."""
+    if due is None:
+        return None
+    ahead = (due - now).total_seconds() * max(speed, 1e-9)
+    return sim_now + max(ahead, 1e-3)
+
+
+def spec_of_row(
+    row: TaskRow, sim_now: float = 0.0, speed: float = 1.0, now: datetime | None = None
+) -> TaskSpec:
+    """The scenario-format task of a stored row (where its load now lies); its
+    deadline on the simulation's clock, from ``sim_now`` at ``speed``."""
     pickup = (
         (row.load_x, row.load_y)
         if row.load_x is not None and row.load_y is not None
         else (row.pickup_x, row.pickup_y)
     )
+    due = sim_deadline(row.deadline_at, now or datetime.now(UTC), sim_now, speed)
     return TaskSpec.model_validate(
         {
             "id": row.id,
@@ -73,6 +89,7 @@ def spec_of_row(row: TaskRow) -> TaskSpec:
             "robots_required": row.robots_required,
             "priority": row.priority,
             "formation": row.formation,
+            "deadline": due,
         }
     )
 
@@ -161,7 +178,7 @@ class Runtime:
                 .order_by(TaskRow.seq)
             ).all()
         for row in rows:
-            spec = spec_of_row(row)
+            spec = spec_of_row(row, self.sim.time, self.speed)
             try:
                 self.sim.add_task(spec, row.assign_to or None)
             except Exception as exc:  # the fleet changed under it: fail, say why
@@ -343,6 +360,8 @@ class Runtime:
         change = TaskChange.of_record(rec, kind)
         if rec.status in FINAL and rec.actual_s is not None and self.metrics:
             self.metrics.task_duration.labels(status=rec.status).observe(rec.actual_s)
+        if kind == "late" and self.metrics:
+            self.metrics.tasks_late.inc()
         if kind == TaskStatus.QUEUED:
             with contextlib.suppress(InvalidInput):  # not handed over yet
                 change = change.with_load(self.sim.dispatcher.task(rec.id).pickup)
@@ -459,8 +478,11 @@ _TASK_HOOKS: dict[str, str] = {
     TaskStatus.COMPLETED: "task.completed",
     TaskStatus.FAILED: "task.failed",
     TaskStatus.CANCELED: "task.canceled",
+    "at_risk": "task.at_risk",
+    "late": "task.late",
 }
-"""The webhook event each status change sends (a phase change sends none)."""
+"""The webhook event each status change sends (a phase change sends none), and
+the deadline warnings."""
 
 
 def _task_hook(

@@ -60,7 +60,10 @@ class TaskChange:
             "reason": rec.reason,
             "attempts": rec.attempts,
             "estimated_s": rec.estimated_s,
+            "at_risk": rec.at_risk_since is not None,
         }
+        if rec.lateness_s is not None:
+            columns["lateness_s"] = rec.lateness_s
         if rec.status in FINAL and rec.actual_s is not None:
             columns["actual_s"] = rec.actual_s
         return cls(rec.id, rec.status, kind, columns)

@@ -46,7 +46,7 @@ def move_aside(ctx: Context) -> None:
         return
     fleet = ctx.fleet
     for r in fleet.robots:
-        if r.online and r.task is None and not r.aside:
+        if r.online and r.task is None and not r.aside and r.errand is None:
             c = fleet.estimate[r.index, :2]
             if any(
                 r.index not in who and polyline_distance(c[None, :], path)[0] < need

@@ -160,6 +160,8 @@ class Executor:
             return "offline"
         t = self.fleet.task_of(r)
         if t is None:
+            if self.charging(robot_id):
+                return "charging"
             return "aside" if r.aside else "idle"
         if t.team is not None and t.phase in (Phase.FORMING, Phase.CARRYING):
             return t.team.stage or "S1"
@@ -222,6 +224,7 @@ class Executor:
         for r in robots:
             r.task = job.task
             r.aside = False
+            r.errand = None
             r.clear_motion()
         members = [r.index for r in robots]
         if len(robots) == 1:
@@ -253,6 +256,7 @@ class Executor:
         why = reason or f"robot {r.id} went offline"
         r.online = False
         r.aside = False
+        r.errand = None
         r.clear_motion()
         out.append(self.log.task("offline", None, "", robots=(r.id,)))
         t = self.fleet.task_of(r)
@@ -273,6 +277,32 @@ class Executor:
         for ev in out:
             self.log.take(ev)
         return out
+
+    def send(self, robot_id: str, point: Point) -> None:
+        """Send an idle robot to ``point`` to stay there (a charger) until it is
+        given a job or :meth:`recall` ed; it is not moved aside or parked."""
+        r = self.fleet.robot(robot_id)
+        if not r.online or r.task is not None:
+            raise ValueError(f"robot {robot_id!r}: not idle")
+        r.errand = np.array(point, dtype=float)
+        r.clear_motion()
+        r.aside = True
+        route(self._ctx, r, point)
+
+    def recall(self, robot_id: str) -> None:
+        """The robot is no longer kept at its errand's point."""
+        self.fleet.robot(robot_id).errand = None
+
+    def errand(self, robot_id: str) -> Point | None:
+        """Where the robot was sent to stay, if anywhere."""
+        e = self.fleet.robot(robot_id).errand
+        return None if e is None else (float(e[0]), float(e[1]))
+
+    def set_charger(self, name: str, on: bool) -> None:
+        """Take a charger out of service or put it back (KeyError: no such one)."""
+        if self.batteries is None:
+            raise KeyError("no battery model: nothing charges")
+        self.batteries.set_in_service(name, on)
 
     def set_online(self, robot_id: str) -> ExecEvent:
         """The robot is back, idle where it stands."""
@@ -445,5 +475,10 @@ class Executor:
                 and arrived(self._ctx, r, p, self.params.aside_arrive_m)
             )
         ):
+            stuck = r.stuck
             r.aside = False
             r.clear_motion()
+            e = r.errand
+            if e is not None and not stuck and float(np.hypot(*(p - e))) > 0.5:
+                r.aside = True  # sent aside on the way: on to the errand again
+                route(self._ctx, r, (float(e[0]), float(e[1])))

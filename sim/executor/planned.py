@@ -142,8 +142,11 @@ def _park_idle(ctx: Context, st: TrafficState) -> None:
             continue
         if pts is None:
             pts = fleet.points()
-        spot = _snap(st.graph, _spot(ctx, st, r))
-        if float(np.hypot(*(pts[r.index] - spot))) > st.cell_m:
+        if r.errand is not None:  # kept at a charger: back onto it
+            spot, near = r.errand, 0.5
+        else:
+            spot, near = _snap(st.graph, _spot(ctx, st, r)), st.cell_m
+        if float(np.hypot(*(pts[r.index] - spot))) > near:
             r.goal = spot.copy()
             r.aside = True
             r.path = None

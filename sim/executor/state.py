@@ -158,6 +158,7 @@ class RobotRun:
     blocked_since: float | None = None
     plan_limit: int | None = None  # planned traffic: waypoints it may drive to now
     held: bool = False  # planned traffic: waiting for robots planned before it
+    errand: np.ndarray | None = None  # idle, sent to stay at this point (a charger)
 
     def clear_motion(self) -> None:
         """Stop following anything: no route, no recovery under way."""
@@ -204,6 +205,7 @@ class TeamRun:
     load_heading: float = 0.0
     path_full: bool = True  # the path ends at the dropoff (not where the plan stops)
     held: bool = False  # planned traffic: waiting for robots planned before it
+    errand: np.ndarray | None = None  # idle, sent to stay at this point (a charger)
 
     @property
     def reach(self) -> float:

@@ -50,7 +50,12 @@ def test_allocate_json(capsys: pytest.CaptureFixture[str], method: str) -> None:
     ):
         assert key in doc
     assert doc["scenario"] == "warehouse-demo" and doc["objective"] == "travel"
-    assert set(doc["objectives"]) == {"travel_s", "completion_s", "makespan_s"}
+    assert set(doc["objectives"]) == {
+        "travel_s",
+        "completion_s",
+        "makespan_s",
+        "lateness_s",
+    }
     assert doc["objective_s"] == doc["objectives"]["travel_s"]
     assert doc["objective_s"] <= doc["cnp_objective_s"]
     held = [t for queue in doc["plan"].values() for t in queue]

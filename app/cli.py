@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import scenarios
-from allocation import AllocationError, Objective, allocate
+from allocation import AllocationError, DispatcherParams, Objective, allocate
 from app.settings import MAX_SPEED
 from app.world import build_world
 from sim import Noise, SimError, load_scenario
@@ -109,6 +109,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         scenario,
         seed=args.seed,
         noise=noise,
+        dispatcher=DispatcherParams(
+            seed=args.seed,
+            objective=Objective(args.objective),
+            replan_queued=args.replan_queued,
+        ),
         executor=ExecutorParams(traffic=args.traffic),
     )
     if args.trace is not None:
@@ -310,6 +315,18 @@ def _parser() -> argparse.ArgumentParser:
         default="reactive",
         help="reactive give-way rules (default), or paths reserved in space and "
         "time, executed in their planned order (experimental)",
+    )
+    p.add_argument(
+        "--objective",
+        choices=[o.value for o in Objective],
+        default=Objective.COMPLETION.value,
+        help="what the batch allocation minimises (default completion; lateness "
+        "for tasks with deadlines)",
+    )
+    p.add_argument(
+        "--replan-queued",
+        action="store_true",
+        help="each batch allocates queued, unstarted work again with the pool",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_simulate)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from functools import cached_property
+from typing import TYPE_CHECKING
 
 from sim.drive import DriveParams
 from sim.executor.events import EventLog
@@ -12,6 +13,9 @@ from sim.executor.params import ExecutorParams
 from sim.executor.sensed import SensedMap
 from sim.executor.state import Fleet
 from sim.executor.traffic_state import TrafficState
+
+if TYPE_CHECKING:
+    from sim.executor.parking import Parking
 
 __all__ = ["Context"]
 
@@ -25,6 +29,7 @@ class Context:
     maps: SensedMap
     log: EventLog
     traffic: TrafficState | None = None
+    parking: Parking | None = None
 
     @cached_property
     def planned_drive(self) -> DriveParams:

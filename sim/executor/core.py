@@ -16,6 +16,7 @@ from sim.executor.context import Context
 from sim.executor.endings import finish, release
 from sim.executor.events import EventLog, ExecEvent
 from sim.executor.params import ExecutorParams, noise_aware
+from sim.executor.parking import Parking, park_idle
 from sim.executor.recovery import watch_progress
 from sim.executor.routing import arrived, route
 from sim.executor.sensed import SensedMap
@@ -72,10 +73,15 @@ class Executor:
         self.maps = SensedMap(self.warehouse)
         self.log = EventLog(self.fleet)
         self._ctx = Context(self.fleet, params, self.maps, self.log)
-        if params.traffic == "planned":
-            self._ctx = Context(
-                self.fleet, params, self.maps, self.log, planned.build(self._ctx)
-            )
+        self.parking = Parking.of(self._ctx)
+        self._ctx = Context(
+            self.fleet,
+            params,
+            self.maps,
+            self.log,
+            planned.build(self._ctx) if params.traffic == "planned" else None,
+            self.parking,
+        )
         self.batteries = Batteries.of(world.scenario)
         self._filtered = localisation_sigma_m > 0
         self._last_aside = -math.inf
@@ -226,6 +232,7 @@ class Executor:
             r.aside = False
             r.errand = None
             r.clear_motion()
+            self.parking.release(r.index)
         members = [r.index for r in robots]
         if len(robots) == 1:
             t = TaskRun(job, members, Phase.TO_PICKUP, fleet.time)
@@ -290,8 +297,16 @@ class Executor:
         route(self._ctx, r, point)
 
     def recall(self, robot_id: str) -> None:
-        """The robot is no longer kept at its errand's point."""
-        self.fleet.robot(robot_id).errand = None
+        """The robot is no longer kept at its errand's point; an idle one there
+        moves aside, so the place (a charger) is free for the next robot."""
+        r = self.fleet.robot(robot_id)
+        if r.errand is None:
+            return
+        r.errand = None
+        if r.online and r.task is None:
+            r.clear_motion()
+            r.aside = False
+            aside.send_aside(self._ctx, r)
 
     def errand(self, robot_id: str) -> Point | None:
         """Where the robot was sent to stay, if anywhere."""
@@ -346,6 +361,7 @@ class Executor:
             if self.time - self._last_aside >= p.aside_check_s:
                 self._last_aside = self.time
                 aside.move_aside(ctx)
+                park_idle(ctx, self.parking, self.time)
         tc = _time.perf_counter()
         self.timers["planning"] += tc - tp
         commands = self._commands(seen)

@@ -56,6 +56,7 @@ class ExecutorParams:
     aside_ring_points: int = 16
     aside_spacing_m: float = 1.8  # from other robots and others' aside goals
     aside_arrive_m: float = 0.3
+    park_after_s: float = 10.0  # idle this long, a robot goes to a parking place
     path_clearance_m: float = 0.3  # beyond robot_safety, what a path in use needs
     # recovery
     stuck_window_s: float = 4.0

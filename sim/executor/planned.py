@@ -55,7 +55,6 @@ def build(ctx: Context) -> TrafficState:
     st = TrafficState(_graph(ctx, free, cell), cell)
     st.map_version = ctx.maps.planner.version
     st.home = ctx.fleet.points().copy()
-    st.parking = _parking(ctx)
     return st
 
 
@@ -76,14 +75,6 @@ def _free_cells(
     ys = (np.arange(ny) + 0.5) * cell
     gx, gy = np.meshgrid(xs, ys)
     return planner.free_at(np.column_stack([gx.ravel(), gy.ravel()])).reshape(ny, nx)
-
-
-def _parking(ctx: Context) -> np.ndarray:
-    """The scenario's parking places ``(k, 2)`` (none: robots go back to where they
-    started, off the routes in a generated warehouse)."""
-    locs = getattr(ctx.fleet.world.scenario, "locations", None) or []
-    pts = [(loc.x, loc.y) for loc in locs if loc.kind == "parking"]
-    return np.array(pts, dtype=float).reshape(-1, 2)
 
 
 # -- one tick -------------------------------------------------------------------
@@ -154,23 +145,10 @@ def _park_idle(ctx: Context, st: TrafficState) -> None:
 
 
 def _spot(ctx: Context, st: TrafficState, r: RobotRun) -> np.ndarray:
-    """Where ``r`` parks: the nearest parking place nobody else has, else home."""
-    if len(st.parking):
-        taken = st.parked_at
-        mine = taken.get(r.index)
-        if mine is None:
-            used = set(taken.values())
-            here = ctx.fleet.points()[r.index]
-            d = np.hypot(*(st.parking - here).T)
-            for k in np.argsort(d):
-                if int(k) not in used:
-                    mine = int(k)
-                    break
-            if mine is not None:
-                taken[r.index] = mine
-        if mine is not None:
-            return st.parking[mine]
-    return st.home[r.index]
+    """Where ``r`` parks: its parking place, else where it started."""
+    assert ctx.parking is not None
+    spot = ctx.parking.place_of(r.index, ctx.fleet.points()[r.index])
+    return st.home[r.index] if spot is None else spot
 
 
 def _snap(g: FloorGraph, pt: np.ndarray) -> np.ndarray:

@@ -49,5 +49,3 @@ class TrafficState:
     fallback: set[int] = field(default_factory=set)
     key: tuple[object, ...] = ()
     home: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
-    parking: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
-    parked_at: dict[int, int] = field(default_factory=dict)

@@ -1,0 +1,78 @@
+"""Parking: idle robots with nothing to do wait at the scenario's ``parking``
+places, each robot on its own, so they stand off the routes.
+
+Both traffic modes use it: planned traffic drives an idle robot to its place in the
+plan; the reactive rules send a robot idle for ``park_after_s`` there as they send
+robots aside. A place is a robot's until it is given work. With every place taken,
+or none in the scenario, idle robots keep off the routes as before (aside, or
+pushed by the plan).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim.executor.context import Context
+from sim.executor.routing import route
+
+__all__ = ["Parking", "park_idle"]
+
+
+@dataclass
+class Parking:
+    """The parking places ``(k, 2)`` and which robot (by index) holds each."""
+
+    places: np.ndarray
+    claims: dict[int, int] = field(default_factory=dict)  # robot -> place
+    idle_since: dict[int, float] = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, ctx: Context) -> Parking:
+        """The scenario's parking places."""
+        locs = ctx.fleet.world.scenario.locations
+        pts = [(loc.x, loc.y) for loc in locs if loc.kind == "parking"]
+        return cls(np.array(pts, dtype=float).reshape(-1, 2))
+
+    def place_of(self, robot: int, here: np.ndarray) -> np.ndarray | None:
+        """The robot's place: the one it holds, else the nearest free one (now
+        its); None when every place is taken."""
+        mine = self.claims.get(robot)
+        if mine is None and len(self.places):
+            used = set(self.claims.values())
+            d = np.hypot(*(self.places - here).T)
+            for k in np.argsort(d):
+                if int(k) not in used:
+                    mine = self.claims[robot] = int(k)
+                    break
+        return None if mine is None else self.places[mine]
+
+    def release(self, robot: int) -> None:
+        """The robot has work: its place is free for others."""
+        self.claims.pop(robot, None)
+        self.idle_since.pop(robot, None)
+
+
+def park_idle(ctx: Context, parking: Parking, now: float) -> None:
+    """Reactive traffic: robots idle for ``park_after_s`` drive to their place."""
+    if not len(parking.places):
+        return
+    fleet = ctx.fleet
+    pts = fleet.points()
+    wait = ctx.params.park_after_s
+    for r in fleet.robots:
+        if not r.online or r.task is not None or r.errand is not None:
+            parking.idle_since.pop(r.index, None)
+            continue
+        since = parking.idle_since.setdefault(r.index, now)
+        if r.aside or now - since < wait:
+            continue
+        spot = parking.place_of(r.index, pts[r.index])
+        if spot is None or float(np.hypot(*(pts[r.index] - spot))) < 1.0:
+            continue
+        r.clear_motion()
+        if route(ctx, r, (float(spot[0]), float(spot[1]))):
+            r.aside = True
+        else:
+            r.clear_motion()

@@ -1,0 +1,210 @@
+"""Operations in whole runs: charging as planned work, charger queues and outages,
+parking, deadlines with their at-risk warnings, and their bad input."""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import pytest
+
+from app.simulation import Simulation, TaskRecord
+from app.world import build_world
+from sim import MapError, ScenarioError, parse_scenario
+
+BATTERY = {
+    "capacity_wh": 20.0,
+    "idle_w": 10.0,
+    "moving_w": 60.0,
+    "carrying_w": 100.0,
+    "charge_w": 2000.0,  # a full charge in 36 s
+}
+
+
+def _doc(**extra: Any) -> dict[str, Any]:
+    doc: dict[str, Any] = {
+        "name": "ops",
+        "map": {"width": 40.0, "height": 20.0, "resolution": 0.5, "racks": []},
+        "robot_model": {"battery": dict(BATTERY)},
+        "robots": [
+            {"id": "r1", "pose": [10.0, 10.0, 0.0], "battery": 0.2},
+            {"id": "r2", "pose": [12.0, 13.0, 0.0], "battery": 0.2},
+        ],
+        "locations": [
+            {"name": "charger-1", "kind": "charger", "x": 4.0, "y": 10.0},
+            {"name": "charger-2", "kind": "charger", "x": 36.0, "y": 10.0},
+            {"name": "park-1", "kind": "parking", "x": 20.0, "y": 18.0},
+        ],
+        "tasks": [],
+    }
+    doc.update(extra)
+    return doc
+
+
+def _advance(sim: Simulation, until: float) -> None:
+    """Tick to ``until`` simulated seconds (``run`` stops once no task is open)."""
+    while sim.time < until - 1e-9:
+        sim.tick()
+
+
+def _watch(sim: Simulation) -> list[tuple[str, str, float]]:
+    seen: list[tuple[str, str, float]] = []
+
+    def listen(rec: TaskRecord, kind: str, detail: str) -> None:
+        seen.append((rec.id, str(kind), sim.time))
+
+    sim.listener = listen
+    return seen
+
+
+def test_two_robots_queue_for_one_charger() -> None:
+    """Both robots are low and one charger is in service: one charges while the
+    other waits in the queue; then the second one charges. Never two at once."""
+    doc = _doc()
+    doc["events"] = [{"time": 0.0, "type": "charger_offline", "charger": "charger-2"}]
+    sim = Simulation(parse_scenario(doc))
+    ch, ex = sim.charging, sim.executor
+    assert ch is not None and ex.batteries is not None
+    queued_at = None
+    both = False
+    for _ in range(int(200 / sim.world.dt)):
+        sim.tick()
+        if ch.queue and queued_at is None:
+            queued_at = sim.time
+        both |= ex.charging("r1") and ex.charging("r2")
+    assert queued_at is not None and queued_at < 5.0
+    assert not both
+    assert ex.batteries.report.charges >= 2
+    assert min(ex.charge("r1") or 0, ex.charge("r2") or 0) > 0.9
+
+
+def test_a_charger_going_offline_sends_its_robot_to_another() -> None:
+    """r1 charges at the nearer charger; it goes out of service and r1 drives on to
+    the other one and charges there."""
+    doc = _doc(robots=[{"id": "r1", "pose": [8.0, 10.0, 0.0], "battery": 0.15}])
+    doc["events"] = [{"time": 15.0, "type": "charger_offline", "charger": "charger-1"}]
+    sim = Simulation(parse_scenario(doc))
+    ch = sim.charging
+    assert ch is not None
+    _advance(sim, 14.0)
+    assert ch.charger_of("r1") == "charger-1" and sim.executor.charging("r1")
+    _advance(sim, 16.0)
+    assert ch.charger_of("r1") == "charger-2"
+    _advance(sim, 60.0)
+    assert sim.executor.charging("r1")
+    assert sim.executor.position("r1")[0] > 30.0
+
+
+def test_a_robot_short_of_charge_charges_before_a_long_task() -> None:
+    """r1 has too little charge for the long carry: it is not given the task but
+    goes to charge, then takes it; it never runs flat."""
+    doc = _doc(
+        robots=[{"id": "r1", "pose": [8.0, 10.0, 0.0], "battery": 0.15}],
+        tasks=[{"id": "long", "pickup": [6.0, 4.0], "dropoff": [36.0, 4.0]}],
+    )
+    sim = Simulation(parse_scenario(doc))
+    seen = _watch(sim)
+    res = sim.run(max_time=400.0)
+    assert res.metrics["tasks_completed"] == 1
+    assert res.metrics["battery"]["ran_flat"] == 0
+    assert res.metrics["battery"]["charges"] >= 1
+    assigned = next(t for tid, kind, t in seen if kind == "assigned")
+    assert assigned > 10.0  # not before it had charged
+    # what it would have been given at once without the check
+    blind = copy.deepcopy(doc)
+    del blind["robot_model"]["battery"]
+    sim2 = Simulation(parse_scenario(blind))
+    seen2 = _watch(sim2)
+    sim2.run(max_time=30.0)
+    assert any(kind == "assigned" and t < 1.0 for _, kind, t in seen2)
+
+
+def test_an_idle_robot_parks() -> None:
+    """With nothing to do and a full battery, a robot drives to the parking place."""
+    doc = _doc(robots=[{"id": "r1", "pose": [8.0, 10.0, 0.0], "battery": 1.0}])
+    sim = Simulation(parse_scenario(doc))
+    _advance(sim, 60.0)
+    x, y = sim.executor.position("r1")
+    assert abs(x - 20.0) < 1.0 and abs(y - 18.0) < 1.0
+
+
+def test_at_risk_fires_once_before_the_deadline_then_late() -> None:
+    """A task due sooner than it can be done raises task.at_risk once, before its
+    deadline; it is completed late, and the metrics count it."""
+    doc = _doc(
+        robots=[{"id": "r1", "pose": [4.0, 4.0, 0.0]}],
+        tasks=[
+            {"id": "t", "pickup": [6.0, 4.0], "dropoff": [36.0, 4.0], "deadline": 20.0}
+        ],
+    )
+    del doc["robot_model"]
+    sim = Simulation(parse_scenario(doc))
+    seen = _watch(sim)
+    res = sim.run(max_time=200.0)
+    risk = [t for tid, kind, t in seen if kind == "at_risk"]
+    assert len(risk) == 1 and risk[0] < 20.0
+    assert [kind for _, kind, _ in seen].count("late") == 1
+    d = res.metrics["deadlines"]
+    assert d["tasks"] == 1 and d["late"] == 1 and d["on_time"] == 0
+    assert d["max_lateness_s"] > 0 and d["warned"] == 1
+
+
+def test_a_task_on_time_raises_nothing() -> None:
+    doc = _doc(
+        robots=[{"id": "r1", "pose": [4.0, 4.0, 0.0]}],
+        tasks=[
+            {"id": "t", "pickup": [6.0, 4.0], "dropoff": [12.0, 4.0], "deadline": 300.0}
+        ],
+    )
+    del doc["robot_model"]
+    sim = Simulation(parse_scenario(doc))
+    seen = _watch(sim)
+    res = sim.run(max_time=200.0)
+    assert not [k for _, k, _ in seen if k in ("at_risk", "late")]
+    assert res.metrics["deadlines"]["on_time"] == 1
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        (lambda d: d["robots"][0].update(battery=1.5), "robots[0].battery"),
+        (
+            lambda d: d["tasks"].append(
+                {
+                    "id": "t",
+                    "pickup": [6, 4],
+                    "dropoff": [9, 4],
+                    "release_time": 50,
+                    "deadline": 40,
+                }
+            ),
+            "tasks[0]",
+        ),
+        (
+            lambda d: d["events"].append(
+                {"time": 1, "type": "charger_offline", "charger": "park-1"}
+            ),
+            "events[0].charger",
+        ),
+        (
+            lambda d: d["events"].append({"time": 1, "type": "charger_offline"}),
+            "events[0]",
+        ),
+    ],
+)
+def test_bad_operations_input_names_the_field(change: Any, field: str) -> None:
+    """A charge outside [0, 1], a deadline before the release, a charger event on
+    something that is no charger: the error names the field."""
+    doc = _doc(events=[])
+    change(doc)
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(doc)
+    assert field in str(exc.value)
+
+
+def test_a_charger_inside_a_rack_is_refused() -> None:
+    doc = _doc()
+    doc["map"]["racks"] = [[2.0, 8.0, 6.0, 12.0]]
+    with pytest.raises(MapError) as exc:
+        build_world(parse_scenario(doc))
+    assert "charger-1" in str(exc.value)

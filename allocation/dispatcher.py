@@ -409,9 +409,7 @@ class Dispatcher:
             # it goes before queued work, which must still fit after it
             ends = self._queue_ends(ids, now)
             energy = self._budget(robots, [task], ends)
-        problem = Problem.build(
-            robots, [self._planned(task, now)], self.oracle, energy
-        )
+        problem = Problem.build(robots, [self._planned(task, now)], self.oracle, energy)
         res = contract_net(problem, self.params.objective)
         winners = res.plan.robots_of(task.id)
         if not winners:

@@ -183,12 +183,27 @@ def fleet_markdown(snap: Snapshot) -> str:
     return "\n".join(lines)
 
 
+def _due(row: TaskRow) -> str:
+    """A task's deadline as the table shows it: late by how much, at risk, or the
+    time it is due (UTC)."""
+    if row.deadline_at is None:
+        return ""
+    if row.lateness_s:
+        return f"**late** {row.lateness_s:.0f} s"
+    if row.at_risk:
+        return f"**at risk** ({row.deadline_at:%H:%M:%S})"
+    return f"{row.deadline_at:%H:%M:%S}"
+
+
 def tasks_markdown(rows: Sequence[TaskRow]) -> str:
-    """Recent tasks, newest first: id, status, phase, priority, robots."""
+    """Recent tasks, newest first: id, status, phase, priority, robots, and
+    deadline (late or at risk in bold). A task at risk or late is listed first."""
     if not rows:
         return "No tasks yet."
+    flagged = [r for r in rows if r.at_risk or r.lateness_s]
+    rest = [r for r in rows if not (r.at_risk or r.lateness_s)]
     return _table(
-        ("task", "status", "phase", "prio", "robots"),
+        ("task", "status", "phase", "prio", "robots", "due"),
         (
             (
                 r.id if len(r.id) <= 12 else r.id[:12] + "…",
@@ -196,8 +211,9 @@ def tasks_markdown(rows: Sequence[TaskRow]) -> str:
                 r.phase or "",
                 r.priority,
                 ", ".join(r.robots or []) or "-",
+                _due(r),
             )
-            for r in rows
+            for r in flagged + rest
         ),
     )
 
@@ -815,10 +831,19 @@ class Dashboard:
 
     def _draw_tasks(self) -> None:
         with self.sessions() as s:
-            rows = s.scalars(
+            risky = s.scalars(
+                select(TaskRow)
+                .where(TaskRow.at_risk.is_(True))
+                .order_by(TaskRow.seq.desc())
+                .limit(6)
+            ).all()
+            recent = s.scalars(
                 select(TaskRow).order_by(TaskRow.seq.desc()).limit(12)
             ).all()
-        self.md_tasks.content = tasks_markdown(rows)
+        shown = {r.id for r in risky}
+        self.md_tasks.content = tasks_markdown(
+            [*risky, *(r for r in recent if r.id not in shown)]
+        )
 
     def _draw_plot(self) -> None:
         assert self.server is not None

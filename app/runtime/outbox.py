@@ -60,7 +60,7 @@ class TaskChange:
             "reason": rec.reason,
             "attempts": rec.attempts,
             "estimated_s": rec.estimated_s,
-            "at_risk": rec.at_risk_since is not None,
+            "at_risk": rec.at_risk_since is not None and rec.status not in FINAL,
         }
         if rec.lateness_s is not None:
             columns["lateness_s"] = rec.lateness_s

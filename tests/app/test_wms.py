@@ -290,3 +290,67 @@ def test_robots_show_their_battery_and_keep_it_across_a_restart(db_url: str) -> 
 
 def test_robots_have_no_battery_without_a_model(client: TestClient) -> None:
     assert client.get("/v1/robots/r1", headers=READ).json()["battery"] is None
+
+
+# -- deadlines through the service ------------------------------------------
+
+
+def test_deadlines_through_the_api_and_a_restart(db_url: str) -> None:
+    """deadline_in_s and deadline_at are stored as a UTC time and shown; a task
+    that cannot make it raises task.at_risk in the event stream; a restarted
+    service still knows the deadline."""
+    from datetime import UTC, datetime, timedelta
+
+    settings = make_settings(db_url)
+    far = {"pickup": {"x": 46.0, "y": 2.0}, "dropoff": {"x": 2.0, "y": 30.0}}
+    with TestClient(create_app(settings, threaded=False)) as c:
+        before = datetime.now(UTC)
+        r = c.post("/v1/tasks", json={**far, "deadline_in_s": 5}, headers=AUTH)
+        assert r.status_code == 201, r.text
+        t1 = r.json()
+        due = datetime.fromisoformat(t1["deadline_at"])
+        assert before + timedelta(seconds=5) <= due <= before + timedelta(seconds=9)
+        at = (datetime.now(UTC) + timedelta(hours=2)).isoformat()
+        r = c.post("/v1/tasks", json={**SINGLE, "deadline_at": at}, headers=AUTH)
+        assert r.status_code == 201, r.text
+        t2 = r.json()
+        run_until(c, t1["id"], {"completed"}, 300.0)
+        text = c.get("/v1/events?follow=false", headers=AUTH).text
+        kinds = [
+            b.split("\n")[1].removeprefix("event: ")
+            for b in text.split("\n\n")
+            if b.strip() and t1["id"] in b
+        ]
+        assert kinds.count("at_risk") == 1 and "late" in kinds
+        done = c.get(f"/v1/tasks/{t1['id']}", headers=READ).json()
+        assert done["lateness_s"] > 0 and done["at_risk"] is False
+        assert "dispatcher_tasks_late_total 1.0" in c.get("/metrics").text
+        runtime = c.app.state.runtime  # type: ignore[attr-defined]
+        runtime.paused = True
+    with TestClient(create_app(settings, threaded=False)) as c:
+        runtime = c.app.state.runtime  # type: ignore[attr-defined]
+        rec = runtime.sim.records.get(t2["id"])
+        if rec is not None:  # not yet done before the restart
+            assert rec.deadline is not None and rec.deadline > 7000 * 0.9
+        got = c.get(f"/v1/tasks/{t2['id']}", headers=READ).json()
+        assert got["deadline_at"] is not None
+
+
+@pytest.mark.parametrize(
+    ("extra", "field"),
+    [
+        ({"deadline_at": "2020-01-01T00:00:00Z"}, "deadline_at"),
+        ({"deadline_in_s": -3}, "deadline_in_s"),
+        ({"deadline_at": "2099-01-01T00:00:00"}, "deadline_at"),  # no zone
+        (
+            {"deadline_at": "2099-01-01T00:00:00Z", "deadline_in_s": 60},
+            "body",
+        ),
+    ],
+)
+def test_bad_deadlines_are_refused(client: TestClient, extra: Any, field: str) -> None:
+    """A deadline in the past, a negative one, one without a zone, or both kinds
+    at once: 422 naming the field."""
+    r = client.post("/v1/tasks", json={**SINGLE, **extra}, headers=AUTH)
+    assert r.status_code == 422, r.text
+    assert field in str(r.json()), r.json()

@@ -284,6 +284,7 @@ class Dispatcher:
         self._legs: dict[tuple[float, float, float, float], float] = {}
         self._next_batch = -math.inf
         self._next_slack = -math.inf  # pooled tasks' slack is checked once a second
+        self._starved: set[str] = set()
 
     # -- views -------------------------------------------------------------------
 
@@ -291,6 +292,11 @@ class Dispatcher:
     def pool(self) -> tuple[str, ...]:
         """Ids of tasks waiting for the next batch, in arrival order."""
         return tuple(self._pool)
+
+    @property
+    def starved(self) -> tuple[str, ...]:
+        """Pooled tasks the last batch left because no robot had the charge."""
+        return tuple(t for t in self._pool if t in self._starved)
 
     def queue(self, robot_id: str) -> tuple[str, ...]:
         """Tasks assigned to ``robot_id`` and not started, in order."""
@@ -591,6 +597,7 @@ class Dispatcher:
         }
         taken = set(assignments)
         self._pool = [t for t in self._pool if t not in taken]
+        self._starved = {t for t in todo if t not in taken}
         if not changed:
             return None  # nobody can afford any of it yet, or nothing moved
         return Decision(

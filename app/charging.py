@@ -3,8 +3,8 @@
 Once a second the policy looks at the idle robots (nothing started, nothing queued):
 - below ``charge_below`` a robot books the nearest free charger in service and drives
   there; with none free it joins the queue, lowest charge served first;
-- a robot the dispatcher left idle while work waits in the pool (it cannot afford
-  any of it) does the same;
+- a robot left idle while the last batch left work in the pool that nobody could
+  afford does the same;
 - above that, an idle robot below ``top_up_below`` tops up where a charger is free.
 
 A robot leaves its charger when the dispatcher gives it work (which it does only
@@ -21,6 +21,7 @@ import numpy as np
 
 from allocation import Dispatcher, TravelTimeOracle
 from allocation.energy import EnergyModel
+from sim import MapError
 from sim.executor import Executor
 
 __all__ = ["ChargePolicy", "Charging"]
@@ -52,6 +53,7 @@ class Charging:
     model: EnergyModel
     oracle: TravelTimeOracle
     policy: ChargePolicy = field(default_factory=ChargePolicy)
+    speed: float = 1.0  # m/s, for straight-line times where the oracle has none
     in_service: list[bool] = field(init=False)
     booked: dict[int, str] = field(default_factory=dict)  # charger -> robot
     queue: list[str] = field(default_factory=list)
@@ -114,7 +116,7 @@ class Charging:
                 if (ex.charge(rid) or 0.0) >= p.top_up_below:
                     del self.booked[k]
                     ex.recall(rid)
-        pool_waits = bool(dispatcher.pool)
+        pool_waits = bool(dispatcher.starved)
         booked = set(self.booked.values())
         for rid in sorted(idle - booked, key=lambda r: ex.charge(r) or 1.0):
             charge = ex.charge(rid)
@@ -147,7 +149,11 @@ class Charging:
         if not free:
             return None
         # from the chargers: their searches are kept, a robot's position is new
-        t = np.asarray(self.oracle.times(self.points[free].tolist(), [where]))[:, 0]
+        pts = self.points[free]
+        try:
+            t = np.asarray(self.oracle.times(pts.tolist(), [where]))[:, 0]
+        except MapError:  # pushed too near a rack for the grid: straight lines
+            t = np.hypot(*(pts - np.asarray(where)).T) / self.speed
         k = int(np.argmin(t))
         need = self.model.drive_wh(float(t[k])) / self.model.capacity_wh
         return free[k] if need < charge else None

@@ -164,6 +164,7 @@ class Simulation:
                 energy,
                 self.fleet.oracle,
                 policy,
+                self.fleet.oracle.speed,
             )
         self.dispatcher = Dispatcher(
             self.fleet.robots,

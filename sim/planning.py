@@ -60,6 +60,17 @@ class TravelTimes:
         """Free cells of ``points``; :class:`MapError` names the first bad one."""
         return [self.warehouse.cell_of(p, what) for p in points]
 
+    def _source_cell(self, p: Sequence[float]) -> int:
+        """The cell of a source point; a robot pushed closer to a rack or wall
+        than the grid allows starts from the nearest free cell within 2 m."""
+        try:
+            return self.warehouse.cell_of(p)
+        except MapError:
+            c = self.warehouse.nearest_free(p, 2.0)
+            if c is None:
+                raise
+            return c
+
     def distances(
         self, sources: Sequence[Sequence[float]], targets: Sequence[Sequence[float]]
     ) -> np.ndarray:
@@ -69,7 +80,7 @@ class TravelTimes:
         """
         src = np.asarray(sources, dtype=float).reshape(-1, 2)
         tgt = np.asarray(targets, dtype=float).reshape(-1, 2)
-        sc = np.array(self.cells(src.tolist()), dtype=np.int64)
+        sc = np.array([self._source_cell(p) for p in src.tolist()], dtype=np.int64)
         tc = np.array(self.cells(tgt.tolist()), dtype=np.int64)
         self._search(sc.tolist())
         out = np.empty((len(sc), len(tc)))

@@ -193,6 +193,26 @@ class Warehouse:
             raise MapError((x, y), "has no free grid cell nearby", what)
         return best
 
+    def nearest_free(self, point: Sequence[float], within_m: float) -> int | None:
+        """The free cell whose centre is nearest ``point``, within ``within_m``."""
+        x, y = float(point[0]), float(point[1])
+        k = math.ceil(within_m / self.resolution)
+        ix = min(max(int(x / self.resolution), 0), self.nx - 1)
+        iy = min(max(int(y / self.resolution), 0), self.ny - 1)
+        y0, y1 = max(0, iy - k), min(self.ny, iy + k + 1)
+        x0, x1 = max(0, ix - k), min(self.nx, ix + k + 1)
+        free = self.free[y0:y1, x0:x1]
+        if not free.any():
+            return None
+        jy, jx = np.nonzero(free)
+        cx = (jx + x0 + 0.5) * self.resolution
+        cy = (jy + y0 + 0.5) * self.resolution
+        d = np.hypot(cx - x, cy - y)
+        best = int(np.argmin(d))
+        if d[best] > within_m:
+            return None
+        return int((jy[best] + y0) * self.nx + jx[best] + x0)
+
     def reachable(self, a: int, b: int) -> bool:
         """Whether free cells ``a`` and ``b`` lie in the same connected region."""
         return bool(self.component[a] >= 0 and self.component[a] == self.component[b])

@@ -422,6 +422,16 @@ class HomeOut(BaseModel):
     theta: float
 
 
+class ChargerOut(BaseModel):
+    """A charger: where, whether in service, and the robot booked on it."""
+
+    name: str
+    x: float
+    y: float
+    in_service: bool
+    robot: str | None
+
+
 class LayoutOut(BaseModel):
     """What a client needs to draw the warehouse and pick valid points."""
 

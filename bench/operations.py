@@ -145,7 +145,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hours", type=float, default=8.0)
     ap.add_argument("--robots", type=int, default=40)
-    ap.add_argument("--tasks-per-hour", type=float, default=500.0)
+    ap.add_argument("--tasks-per-hour", type=float, default=850.0)
     ap.add_argument(
         "--runs",
         nargs="+",

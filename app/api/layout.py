@@ -1,14 +1,19 @@
 """``/v1/layout``: the map, its named places, the robots' homes and their model, so a
-client can draw the warehouse and pick valid points."""
+client can draw the warehouse and pick valid points; ``/v1/chargers``: the chargers
+in service and who is on them."""
 
 from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, HTTPException, Query
 
-from app.api.deps import Reader, RuntimeDep
-from app.schemas import HomeOut, LayoutOut, MapOut, PlaceOut
+from allocation import InvalidInput
+from app.api.deps import Reader, RuntimeDep, Writer
+from app.api.errors import error_docs
+from app.runtime import Runtime
+from app.schemas import ChargerOut, HomeOut, LayoutOut, MapOut, PlaceOut
+from app.simulation import Simulation
 from sim.scenario import LocationKind
 
 __all__ = ["router"]
@@ -47,3 +52,57 @@ def layout(
         ],
         robot_model=sc.robot_model.model_dump(),
     )
+
+
+def _chargers(sim: Simulation) -> list[ChargerOut]:
+    ch = sim.charging
+    if ch is None:
+        return []
+    return [
+        ChargerOut(
+            name=name,
+            x=float(ch.points[k][0]),
+            y=float(ch.points[k][1]),
+            in_service=ch.in_service[k],
+            robot=ch.booked.get(k),
+        )
+        for k, name in enumerate(ch.names)
+    ]
+
+
+@router.get("/v1/chargers", response_model=list[ChargerOut])
+def chargers(_: Reader, runtime: RuntimeDep) -> list[ChargerOut]:
+    """The chargers (with a battery model), whether in service, and the robot
+    booked on each."""
+    return runtime.call(_chargers)
+
+
+def _set(runtime: Runtime, name: str, on: bool) -> ChargerOut:
+    def act(sim: Simulation) -> ChargerOut:
+        try:
+            sim.set_charger(name, on)
+        except InvalidInput:
+            raise HTTPException(404, f"no charger {name!r}") from None
+        return next(c for c in _chargers(sim) if c.name == name)
+
+    return runtime.call(act)
+
+
+@router.post(
+    "/v1/chargers/{name}/offline",
+    response_model=ChargerOut,
+    responses=error_docs(404),
+)
+def charger_offline(name: str, _: Writer, runtime: RuntimeDep) -> ChargerOut:
+    """Take a charger out of service: its robot goes to another one, or queues."""
+    return _set(runtime, name, False)
+
+
+@router.post(
+    "/v1/chargers/{name}/online",
+    response_model=ChargerOut,
+    responses=error_docs(404),
+)
+def charger_online(name: str, _: Writer, runtime: RuntimeDep) -> ChargerOut:
+    """Put a charger back in service."""
+    return _set(runtime, name, True)

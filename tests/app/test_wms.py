@@ -354,3 +354,22 @@ def test_bad_deadlines_are_refused(client: TestClient, extra: Any, field: str) -
     r = client.post("/v1/tasks", json={**SINGLE, **extra}, headers=AUTH)
     assert r.status_code == 422, r.text
     assert field in str(r.json()), r.json()
+
+
+def test_chargers_through_the_api(db_url: str) -> None:
+    """GET /v1/chargers lists the chargers; an operator takes one out of service
+    and back; an unknown one is a 404, and a read-only key may not."""
+    settings = make_settings(db_url)
+    with TestClient(
+        create_app(settings, threaded=False, scenario=_battery_demo())
+    ) as c:
+        got = c.get("/v1/chargers", headers=READ).json()
+        assert len(got) == 4 and all(ch["in_service"] for ch in got)
+        name = got[0]["name"]
+        r = c.post(f"/v1/chargers/{name}/offline", headers=AUTH)
+        assert r.status_code == 200 and r.json()["in_service"] is False
+        advance(c, 1.0)
+        assert not c.get("/v1/chargers", headers=READ).json()[0]["in_service"]
+        assert c.post(f"/v1/chargers/{name}/online", headers=AUTH).json()["in_service"]
+        assert c.post("/v1/chargers/nope/offline", headers=AUTH).status_code == 404
+        assert c.post(f"/v1/chargers/{name}/offline", headers=READ).status_code == 403

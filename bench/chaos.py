@@ -405,7 +405,12 @@ def _check(
             )
     robots = httpx.get(f"{base}/v1/robots", headers=AUTH, timeout=10).json()
     for r in robots:
-        if r["task"] is not None or r["queue"] or r["state"] != "idle":
+        # an idle robot may still be on its way to a parking place
+        if (
+            r["task"] is not None
+            or r["queue"]
+            or r["state"] not in ("idle", "moving_aside")
+        ):
             report.problems.append(
                 f"robot {r['id']} is {r['state']} with task {r['task']} and queue "
                 f"{r['queue']} after every task ended"

@@ -19,6 +19,8 @@ from sim.executor.routing import route
 
 __all__ = ["Parking", "park_idle"]
 
+_RETRY_S = 60.0  # a robot that did not reach its place tries again after this
+
 
 @dataclass
 class Parking:
@@ -27,6 +29,7 @@ class Parking:
     places: np.ndarray
     claims: dict[int, int] = field(default_factory=dict)  # robot -> place
     idle_since: dict[int, float] = field(default_factory=dict)
+    sent_at: dict[int, float] = field(default_factory=dict)  # last drive there
 
     @classmethod
     def of(cls, ctx: Context) -> Parking:
@@ -68,9 +71,12 @@ def park_idle(ctx: Context, parking: Parking, now: float) -> None:
         since = parking.idle_since.setdefault(r.index, now)
         if r.aside or now - since < wait:
             continue
+        if now - parking.sent_at.get(r.index, -np.inf) < _RETRY_S:
+            continue  # it did not get there last time: not again at once
         spot = parking.place_of(r.index, pts[r.index])
         if spot is None or float(np.hypot(*(pts[r.index] - spot))) < 1.0:
             continue
+        parking.sent_at[r.index] = now
         r.clear_motion()
         if route(ctx, r, (float(spot[0]), float(spot[1]))):
             r.aside = True

@@ -5,17 +5,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from functools import cached_property
-from typing import TYPE_CHECKING
 
 from sim.drive import DriveParams
 from sim.executor.events import EventLog
 from sim.executor.params import ExecutorParams
+from sim.executor.parking_state import Parking
 from sim.executor.sensed import SensedMap
 from sim.executor.state import Fleet
 from sim.executor.traffic_state import TrafficState
-
-if TYPE_CHECKING:
-    from sim.executor.parking import Parking
 
 __all__ = ["Context"]
 

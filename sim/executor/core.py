@@ -73,7 +73,7 @@ class Executor:
         self.maps = SensedMap(self.warehouse)
         self.log = EventLog(self.fleet)
         self._ctx = Context(self.fleet, params, self.maps, self.log)
-        self.parking = Parking.of(self._ctx)
+        self.parking = Parking.of(world.scenario)
         self._ctx = Context(
             self.fleet,
             params,

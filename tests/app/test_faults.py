@@ -29,7 +29,8 @@ def test_random_maintenance_loses_nothing(tmp_path: Path) -> None:
         ids.append(c.post("/v1/tasks", json=TEAM, headers=AUTH).json()["id"])
         robots = [r["id"] for r in c.get("/v1/robots", headers=AUTH).json()]
         down: set[str] = set()
-        for step in range(600):
+        # 400 s: idle robots drive off to the parking row and come back for work
+        for step in range(800):
             if step < 240 and step % 15 == 0:
                 rid = rng.choice(robots)
                 verb = "online" if rid in down else "offline"

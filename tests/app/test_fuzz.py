@@ -11,7 +11,10 @@ import pytest
 import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, settings
-from schemathesis.specs.openapi.checks import positive_data_acceptance
+from schemathesis.specs.openapi.checks import (
+    negative_data_rejection,
+    positive_data_acceptance,
+)
 
 from app.api import create_app
 from tests.app.conftest import AUTH, make_settings
@@ -51,7 +54,13 @@ def test_api_conforms(case: schemathesis.Case) -> None:
     # positive_data_acceptance expects every schema-valid body to be accepted; ours
     # are also checked against the map and fleet (a pickup inside a rack is a 422
     # naming the field), which no schema can say
-    case.call_and_validate(headers=AUTH, excluded_checks=[positive_data_acceptance])
+    response = case.call(headers=AUTH)
+    excluded = [positive_data_acceptance]
+    if response.status_code == 413:
+        # a body over the size bound is refused before it is parsed: a rejection,
+        # though not one of the statuses negative_data_rejection looks for
+        excluded.append(negative_data_rejection)
+    case.validate_response(response, excluded_checks=excluded)
 
 
 def test_api_conforms_along_links() -> None:

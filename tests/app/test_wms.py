@@ -252,7 +252,7 @@ def test_the_sqlite_file_shrinks_after_pruning(tmp_path: Path) -> None:
 # -- batteries through the service ------------------------------------------
 
 
-def _battery_demo() -> Any:
+def _battery_demo(chargers: bool = False) -> Any:
     import json
 
     from sim import parse_scenario
@@ -268,6 +268,10 @@ def _battery_demo() -> Any:
         }
     }
     doc["robots"][1]["battery"] = 0.5  # r1
+    if not chargers:  # no chargers nor parking: the robots stand idle where they are
+        doc["locations"] = [
+            p for p in doc["locations"] if p["kind"] not in ("parking", "charger")
+        ]
     return parse_scenario(doc)
 
 
@@ -361,7 +365,7 @@ def test_chargers_through_the_api(db_url: str) -> None:
     and back; an unknown one is a 404, and a read-only key may not."""
     settings = make_settings(db_url)
     with TestClient(
-        create_app(settings, threaded=False, scenario=_battery_demo())
+        create_app(settings, threaded=False, scenario=_battery_demo(chargers=True))
     ) as c:
         got = c.get("/v1/chargers", headers=READ).json()
         assert len(got) == 4 and all(ch["in_service"] for ch in got)

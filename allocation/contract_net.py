@@ -145,8 +145,12 @@ def contract_net(
             elif objective is Objective.COMPLETION:
                 bid = weights[j] * done
             elif objective is Objective.LATENESS:
-                bid = weights[j] * (
-                    np.maximum(done - deadlines[j], 0.0) + LATENESS_TIE * done
+                with np.errstate(invalid="ignore"):  # inf - inf: a robot that can't
+                    late = np.maximum(done - deadlines[j], 0.0)
+                bid = np.where(
+                    np.isfinite(done),
+                    weights[j] * (late + LATENESS_TIE * done),
+                    np.inf,
                 )
             else:
                 bid = np.maximum(done - makespan, 0.0) + 1e-6 * (done - end)

@@ -18,7 +18,17 @@ import numpy as np
 
 from control import DiffDrive
 
-__all__ = ["DriveParams", "closest_velocity", "drive_command", "lookahead_point"]
+__all__ = [
+    "OBSTACLE",
+    "RACK",
+    "ROBOT",
+    "DriveParams",
+    "closest_velocities",
+    "closest_velocity",
+    "drive_command",
+    "drive_commands",
+    "lookahead_point",
+]
 
 
 @dataclass(frozen=True)
@@ -194,3 +204,192 @@ def drive_command(
     v = c * pdot[0] + s * pdot[1]
     omega = (-s * pdot[0] + c * pdot[1]) / model.offset
     return np.array([v, omega])
+
+
+# -- the fleet at once --------------------------------------------------------------
+
+OBSTACLE, RACK, ROBOT = 0, 1, 2  # what a constraint point is, for its safety distance
+
+
+def closest_velocities(
+    wanted: np.ndarray, normals: np.ndarray, bounds: np.ndarray, valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`closest_velocity` for many robots at once: ``wanted`` ``(n, 2)``, rows
+    ``normals`` ``(n, k, 2)`` and ``bounds`` ``(n, k)`` where ``valid``; returns the
+    velocities ``(n, 2)`` and which problems were feasible ``(n,)``.
+
+    Most robots want a velocity that is already feasible; of the rest, most end on
+    one violated constraint, whose projection is then optimal (the problem with that
+    constraint alone relaxes this one). Only robots left over try every pair.
+    """
+    x0 = np.asarray(wanted, dtype=float)
+    out = x0.copy()
+    ok = np.ones(len(x0), dtype=bool)
+    ax0 = np.einsum("nkj,nj->nk", normals, x0)
+    infeasible = ((ax0 < bounds - 1e-12) & valid).any(axis=1)
+    rows = np.flatnonzero(infeasible)
+    if not len(rows):
+        return out, ok
+    a, b, v, x = normals[rows], bounds[rows], valid[rows], x0[rows]
+    norm2 = np.einsum("mkj,mkj->mk", a, a)
+    usable = v & (norm2 > 0)
+    step = (b - ax0[rows]) / np.where(usable, norm2, 1.0)
+    proj = x[:, None, :] + step[..., None] * a
+    feas = _feasible(proj, a, b, v) & usable
+    violated = feas & (ax0[rows] < b - 1e-12)
+    best, got = _nearest(proj, x, violated)
+    out[rows[got]] = best[got]
+    rest = np.flatnonzero(~got)
+    if not len(rest):
+        return out, ok
+    # two constraints active: every projection and every meeting point, as one does
+    a, b, v, x = a[rest], b[rest], v[rest], x[rest]
+    i, j = np.triu_indices(a.shape[1], 1)
+    det = a[:, i, 0] * a[:, j, 1] - a[:, i, 1] * a[:, j, 0]
+    pair = v[:, i] & v[:, j] & (np.abs(det) > 1e-12)
+    safe = np.where(pair, det, 1.0)
+    px = (b[:, i] * a[:, j, 1] - b[:, j] * a[:, i, 1]) / safe
+    py = (a[:, i, 0] * b[:, j] - a[:, j, 0] * b[:, i]) / safe
+    meet = np.stack([px, py], axis=-1)
+    cands = np.concatenate([proj[rest], meet], axis=1)
+    allowed = np.concatenate([usable[rest], pair], axis=1)
+    feas = _feasible(cands, a, b, v) & allowed
+    best, got = _nearest(cands, x, feas)
+    out[rows[rest[got]]] = best[got]
+    ok[rows[rest[~got]]] = False
+    return out, ok
+
+
+def _feasible(c: np.ndarray, a: np.ndarray, b: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Which candidates ``(m, c, 2)`` meet every valid row ``(m, k)`` (to 1e-9)."""
+    lhs = np.einsum("mcj,mkj->mck", c, a)
+    return ((lhs >= b[:, None, :] - 1e-9) | ~v[:, None, :]).all(axis=2)
+
+
+def _nearest(
+    c: np.ndarray, x: np.ndarray, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per problem, the candidate in ``mask`` nearest ``x``, and whether there was
+    one."""
+    d = np.hypot(c[..., 0] - x[:, None, 0], c[..., 1] - x[:, None, 1])
+    d = np.where(mask, d, np.inf)
+    k = np.argmin(d, axis=1)
+    return c[np.arange(len(c)), k], np.isfinite(d[np.arange(len(c)), k])
+
+
+def _param_table(params: list[DriveParams]) -> np.ndarray:
+    """One row per parameter set, in the columns :func:`drive_commands` reads."""
+    return np.array(
+        [
+            [
+                p.cruise_speed,
+                p.turn_gain,
+                p.stop_gain,
+                p.avoid_gain,
+                p.keep_right,
+                p.obstacle_safety,
+                p.rack_safety,
+                p.robot_safety,
+            ]
+            for p in params
+        ],
+        dtype=float,
+    ).reshape(-1, 8)
+
+
+def drive_commands(
+    poses: np.ndarray,
+    targets: np.ndarray,
+    final: np.ndarray,
+    model: DiffDrive,
+    params: list[DriveParams],
+    which: np.ndarray,
+    owner: np.ndarray,
+    points: np.ndarray,
+    kind: np.ndarray,
+) -> np.ndarray:
+    """:func:`drive_command` for every robot in one vectorised pass: ``[v, omega]``
+    ``(n, 2)``.
+
+    ``targets`` ``(n, 2)`` (NaN: hold still), ``final`` ``(n,)``; robot ``i`` drives
+    with ``params[which[i]]``. The points to keep clear of are one flat list:
+    ``points[m]`` belongs to robot ``owner[m]`` and is an obstacle, rack or robot
+    centre by ``kind[m]`` (:data:`OBSTACLE`, :data:`RACK`, :data:`ROBOT`).
+    """
+    poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+    n = len(poses)
+    if not n:
+        return np.zeros((0, 2))
+    tab = _param_table(params)[np.asarray(which, dtype=int)]
+    cruise, turn, stop, avoid, keep = (tab[:, c] for c in range(5))
+    theta = poses[:, 2]
+    c, s = np.cos(theta), np.sin(theta)
+    off = model.offset
+    p = poses[:, :2] + off * np.column_stack([c, s])
+    targets = np.asarray(targets, dtype=float).reshape(-1, 2)
+    final = np.asarray(final, dtype=bool)
+    has = ~np.isnan(targets[:, 0])
+    d = np.where(has[:, None], targets - p, 0.0)
+    dist = np.hypot(d[:, 0], d[:, 1])
+    alpha = np.arctan2(d[:, 1], d[:, 0]) - theta
+    alpha = np.arctan2(np.sin(alpha), np.cos(alpha))
+    speed = np.where(final, np.minimum(cruise, stop * dist), cruise)
+    v = speed * np.maximum(0.0, np.cos(alpha))
+    omega = turn * alpha
+    wanted = np.column_stack([v * c - off * omega * s, v * s + off * omega * c])
+    point_in = final & (dist < 0.3)
+    wanted[point_in] = d[point_in] * np.minimum(1.0, stop[point_in])[:, None]
+    wanted[~(has & (dist > 1e-6))] = 0.0
+
+    owner = np.asarray(owner, dtype=int)
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    kind = np.asarray(kind, dtype=int)
+    rob = np.flatnonzero((kind == ROBOT) & has[owner] & (keep[owner] > 0))
+    if len(rob):
+        # traffic rule: pass robots ahead on their left (see drive_command)
+        o = owner[rob]
+        rel = pts[rob] - p[o]
+        ahead = rel[:, 0] * c[o] + rel[:, 1] * s[o]
+        lateral = rel[:, 0] * s[o] - rel[:, 1] * c[o]
+        rd = np.hypot(rel[:, 0], rel[:, 1])
+        near = (ahead > 0) & (np.abs(lateral) < 1.5) & (rd < 3.0)
+        push = np.zeros(n)
+        np.maximum.at(push, o[near], 1.0 - rd[near] / 3.0)
+        wanted += (keep * push)[:, None] * np.column_stack([s, -c])
+
+    # constraint rows, padded per robot; the four wheel rows last
+    order = np.argsort(owner, kind="stable")
+    owner, pts, kind = owner[order], pts[order], kind[order]
+    counts = np.bincount(owner, minlength=n)
+    k = int(counts.max()) if len(owner) else 0
+    slot = np.arange(len(owner)) - np.repeat(np.cumsum(counts) - counts, counts)
+    normals = np.zeros((n, k + 4, 2))
+    bounds = np.full((n, k + 4), -1.0)
+    valid = np.zeros((n, k + 4), dtype=bool)
+    if len(owner):
+        diff = p[owner] - pts
+        dd = np.hypot(diff[:, 0], diff[:, 1])
+        normals[owner, slot] = diff / np.maximum(dd, 1e-9)[:, None]
+        bounds[owner, slot] = -avoid[owner] * (dd - tab[owner, 5 + kind])
+        valid[owner, slot] = True
+    v_row = np.column_stack([c, s])
+    w_row = np.column_stack([-s, c]) / off
+    half = model.wheel_base / 2
+    limit = model.wheel_radius * model.max_wheel_speed
+    for q, sign in enumerate((1.0, -1.0)):
+        wheel = v_row + sign * half * w_row
+        normals[:, k + 2 * q] = -wheel
+        normals[:, k + 2 * q + 1] = wheel
+    bounds[:, k:] = -limit
+    valid[:, k:] = True
+    pdot, ok = closest_velocities(wanted, normals, bounds, valid)
+    bad = np.flatnonzero(~ok)
+    if len(bad):
+        # inside some margins already: ask only not to go deeper
+        relaxed = bounds[bad].copy()
+        relaxed[:, :k] = np.minimum(relaxed[:, :k], 0.0)
+        again, ok2 = closest_velocities(wanted[bad], normals[bad], relaxed, valid[bad])
+        pdot[bad] = np.where(ok2[:, None], again, 0.0)
+    v_out = c * pdot[:, 0] + s * pdot[:, 1]
+    w_out = (-s * pdot[:, 0] + c * pdot[:, 1]) / off
+    return np.column_stack([v_out, w_out])

@@ -30,7 +30,8 @@ from sim.executor.state import (
     RobotState,
     TaskRun,
 )
-from sim.geometry import closest_on_rects
+from sim.executor.surroundings import Surroundings
+from sim.neighbours import RackIndex
 from sim.warehouse import Warehouse
 from sim.world import World
 
@@ -83,6 +84,11 @@ class Executor:
             self.parking,
         )
         self.batteries = Batteries.of(world.scenario)
+        self._racks = RackIndex(
+            world.rack_rects,
+            max(params.sensing_range_m, params.controller.obstacle_range),
+        )
+        self._near: Surroundings | None = None
         self._filtered = localisation_sigma_m > 0
         self._last_aside = -math.inf
         self._zone_key: tuple[str, ...] = ()
@@ -427,16 +433,20 @@ class Executor:
         fleet.estimate = pred
 
     def _commands(self, seen: list[np.ndarray]) -> np.ndarray:
-        """Every robot's ``[v, omega]`` ``(N, 2)``: formed teams first, then each
-        robot not in one."""
+        """Every robot's ``[v, omega]`` ``(N, 2)``: formed teams through their HQP,
+        then every robot not in one, all in one vectorised pass."""
         fleet = self.fleet
         commands = np.zeros((len(fleet.robots), 2))
-        nearby = fleet.distances()
-        points = offset_points(fleet.estimate, fleet.model.offset)
-        rack_pts = closest_on_rects(points, self.world.rack_rects)
+        near = self._near = Surroundings(
+            fleet.estimate[:, :2],
+            offset_points(fleet.estimate, fleet.model.offset),
+            self._racks,
+            self.params.sensing_range_m,
+        )
         for t in list(fleet.tasks.values()):
             if t.team is not None and t.phase in (Phase.FORMING, Phase.CARRYING):
-                team.command(self._ctx, t, commands, seen, rack_pts)
+                team.command(self._ctx, t, commands, seen, near)
+        rows = []
         for r in fleet.robots:
             if not r.online:
                 continue
@@ -447,15 +457,15 @@ class Executor:
                 and run.phase is not Phase.GATHERING
             ):
                 continue
-            commands[r.index] = single.command(
-                self._ctx, r, seen, rack_pts, nearby, points
-            )
+            rows.append(r.index)
+        commands[rows] = single.commands(self._ctx, rows, seen, near)
         return commands
 
     def _progress(self) -> None:
         ctx, fleet = self._ctx, self.fleet
         pts = fleet.points()
-        nearby = fleet.distances()
+        near = self._near  # the estimate has not moved since the commands
+        assert near is not None
         for r in fleet.robots:
             if not r.online:
                 continue
@@ -466,9 +476,9 @@ class Executor:
             if t is None:
                 self._aside_progress(r, p)
             elif t.team is None:
-                single.progress(ctx, t, r, p, nearby)
+                single.progress(ctx, t, r, p, near)
             elif t.phase is Phase.GATHERING:
-                team.gather_progress(ctx, t, r, p, nearby)
+                team.gather_progress(ctx, t, r, p, near)
         timeout = self.params.task_timeout_s
         for t in list(fleet.tasks.values()):
             if t.team is not None and t.phase in (Phase.FORMING, Phase.CARRYING):

@@ -11,6 +11,7 @@ from sim.executor.context import Context
 from sim.executor.endings import finish
 from sim.executor.routing import remaining, route
 from sim.executor.state import Point, RobotRun, TaskRun
+from sim.executor.surroundings import Surroundings
 
 __all__ = ["stuck_check", "unstick", "watch_progress"]
 
@@ -46,7 +47,7 @@ def stuck_check(
     r: RobotRun,
     p: np.ndarray,
     goal: Point,
-    nearby: np.ndarray,
+    near: Surroundings,
 ) -> None:
     """A stuck robot on task ``t``: give up after ``give_up_s`` blocked, else try to
     get unstuck."""
@@ -61,16 +62,16 @@ def stuck_check(
             retry=True,
         )
         return
-    unstick(ctx, r, p, nearby)
+    unstick(ctx, r, p, near)
 
 
-def unstick(ctx: Context, r: RobotRun, p: np.ndarray, nearby: np.ndarray) -> None:
+def unstick(ctx: Context, r: RobotRun, p: np.ndarray, near: Surroundings) -> None:
     """A stuck robot: yield to a robot in the way (replan around it or back off),
-    or replan around what it has sensed. ``nearby`` is the ``(N, N)`` distances."""
+    or replan around what it has sensed (``near``: this tick's neighbours)."""
     fleet, params = ctx.fleet, ctx.params
     k = r.index
     close = params.drive.robot_safety + params.blocker_m
-    blockers = [j for j in np.flatnonzero(nearby[k] < close) if j != k]
+    blockers = [int(j) for j in near.robots_within(k, close)]
     r.progress.clear()
     r.stuck = False
     if r.goal is None:

@@ -1,5 +1,5 @@
 """One robot on its own: along its planned path to the pickup, then to the dropoff
-(:func:`sim.drive.drive_command`); also how any robot not in a formed team drives."""
+(:func:`sim.drive.drive_commands`); also how any robot not in a formed team drives."""
 
 from __future__ import annotations
 
@@ -7,65 +7,91 @@ import math
 
 import numpy as np
 
-from sim.drive import drive_command, lookahead_point
+from sim.drive import OBSTACLE, RACK, ROBOT, drive_commands, lookahead_point
 from sim.executor.context import Context
 from sim.executor.endings import finish
 from sim.executor.recovery import stuck_check
 from sim.executor.routing import arrived, route
 from sim.executor.state import Phase, RobotRun, TaskRun
+from sim.executor.surroundings import Surroundings
 
-__all__ = ["command", "progress"]
+__all__ = ["commands", "progress", "target"]
 
 
-def command(
-    ctx: Context,
-    r: RobotRun,
-    seen: list[np.ndarray],
-    rack_pts: np.ndarray,
-    nearby: np.ndarray,
-    points: np.ndarray,
-) -> np.ndarray:
-    """``[v, omega]`` for ``r``: back off, follow its path, or hold still and keep
-    clear of what is within sensing range (obstacle points ``seen``, the closest
-    rack points, robots ``nearby``)."""
+def target(
+    ctx: Context, r: RobotRun, p: np.ndarray
+) -> tuple[np.ndarray | None, bool, int]:
+    """Where ``r`` (control point ``p``) heads this tick: back off, the lookahead
+    point of its path, or nowhere (None: hold still, keeping clear); whether that
+    is its goal; and which drive it uses (0: its own path, 1: a planned one)."""
     fleet, params = ctx.fleet, ctx.params
-    k = r.index
-    p = points[k]
-    reach = params.sensing_range_m
-    racks = rack_pts[k]
-    if len(racks):
-        racks = racks[np.hypot(racks[:, 0] - p[0], racks[:, 1] - p[1]) < reach]
-    close = np.flatnonzero(nearby[k] < reach)
-    robots = fleet.estimate[close[close != k], :2]
-    target: np.ndarray | None = None
-    final = False
+    which = 0 if r.plan_limit is None else 1
     if r.backoff_until > fleet.time and r.backoff_dir is not None:
-        target = p + r.backoff_dir
-    elif r.path is not None and r.plan_limit != 0:
+        return p + r.backoff_dir, False, which
+    if r.path is not None and r.plan_limit != 0:
         path = r.path if r.plan_limit is None else r.path[: r.plan_limit + 1]
         look = params.drive.lookahead_m
-        target, r.seg = lookahead_point(path, p, r.seg, look)
+        goal, r.seg = lookahead_point(path, p, r.seg, look)
         end = path[-1]
-        final = math.hypot(p[0] - end[0], p[1] - end[1]) < look + 1e-9
-        if final:
-            target = end
-    elif not (len(seen[k]) or len(racks) or len(robots)):
-        return np.zeros(2)
-    drive = params.drive if r.plan_limit is None else ctx.planned_drive
-    return drive_command(
-        fleet.estimate[k],
-        target,
+        if math.hypot(p[0] - end[0], p[1] - end[1]) < look + 1e-9:
+            return end, True, which
+        return goal, False, which
+    return None, False, which
+
+
+def commands(
+    ctx: Context,
+    rows: list[int],
+    seen: list[np.ndarray],
+    near: Surroundings,
+) -> np.ndarray:
+    """``[v, omega]`` ``(len(rows), 2)`` for robots ``rows``, each on its own, in one
+    vectorised pass (:func:`sim.drive.drive_commands`): it keeps clear of the
+    obstacle points it has ``seen``, the racks and the robots within sensing range."""
+    fleet, params = ctx.fleet, ctx.params
+    m = len(rows)
+    if not m:
+        return np.zeros((0, 2))
+    reach = params.sensing_range_m
+    targets = np.full((m, 2), np.nan)
+    final = np.zeros(m, dtype=bool)
+    which = np.zeros(m, dtype=int)
+    for i, k in enumerate(rows):
+        goal, final[i], which[i] = target(ctx, fleet.robots[k], near.points[k])
+        if goal is not None:
+            targets[i] = goal
+    local = np.full(len(fleet.robots), -1)
+    local[rows] = np.arange(m)
+    owners, pts, kinds = [], [], []
+    for k in rows:
+        if len(seen[k]):
+            owners.append(np.full(len(seen[k]), local[k]))
+            pts.append(seen[k])
+            kinds.append(np.full(len(seen[k]), OBSTACLE))
+    sel = local[near.rack_owner] >= 0
+    sel &= near.rack_d < reach
+    owners.append(local[near.rack_owner[sel]])
+    pts.append(near.rack_pts[sel])
+    kinds.append(np.full(int(sel.sum()), RACK))
+    sel = local[near.robot_i] >= 0
+    owners.append(local[near.robot_i[sel]])
+    pts.append(fleet.estimate[near.robot_j[sel], :2])
+    kinds.append(np.full(int(sel.sum()), ROBOT))
+    return drive_commands(
+        fleet.estimate[rows],
+        targets,
         final,
         fleet.model,
-        drive,
-        seen[k],
-        racks,
-        robots,
+        [params.drive, ctx.planned_drive],
+        which,
+        np.concatenate(owners),
+        np.vstack(pts),
+        np.concatenate(kinds),
     )
 
 
 def progress(
-    ctx: Context, t: TaskRun, r: RobotRun, p: np.ndarray, nearby: np.ndarray
+    ctx: Context, t: TaskRun, r: RobotRun, p: np.ndarray, near: Surroundings
 ) -> None:
     """After the world moved: at the pickup, load on and off to the dropoff; at the
     dropoff, done; stuck, recovery."""
@@ -79,4 +105,4 @@ def progress(
             finish(ctx, t, "completed", "")
         return
     if r.stuck:
-        stuck_check(ctx, t, r, p, goal, nearby)
+        stuck_check(ctx, t, r, p, goal, near)

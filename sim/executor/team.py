@@ -17,6 +17,7 @@ from sim.executor.recovery import stuck_check
 from sim.executor.routing import arrived, plan_team, route
 from sim.executor.state import FormationRecord, Job, Phase, RobotRun, TaskRun, TeamRun
 from sim.executor.state import reach as reach_of
+from sim.executor.surroundings import Surroundings
 
 __all__ = [
     "command",
@@ -112,7 +113,7 @@ def _assign_slots(ctx: Context, t: TaskRun) -> None:
 
 
 def gather_progress(
-    ctx: Context, t: TaskRun, r: RobotRun, p: np.ndarray, nearby: np.ndarray
+    ctx: Context, t: TaskRun, r: RobotRun, p: np.ndarray, near: Surroundings
 ) -> None:
     """After the world moved, a gathering member: at its slot (or boxed in by its
     team-mates there), it waits; once all wait, the team starts forming."""
@@ -129,7 +130,7 @@ def gather_progress(
             team.at_slot.add(r.index)
             r.clear_motion()
         elif r.stuck:
-            stuck_check(ctx, t, r, p, (float(slot[0]), float(slot[1])), nearby)
+            stuck_check(ctx, t, r, p, (float(slot[0]), float(slot[1])), near)
     if len(team.at_slot) == len(t.members) and t.phase is Phase.GATHERING:
         _start_forming(ctx, t)
 
@@ -189,7 +190,7 @@ def command(
     t: TaskRun,
     commands: np.ndarray,
     seen: list[np.ndarray],
-    rack_pts: np.ndarray,
+    near: Surroundings,
 ) -> None:
     """Write a formed team's ``[v, omega]`` rows into ``commands`` ``(N, 2)``: the
     HQP's answer for the goal ahead on its path, with sensed points, racks and
@@ -218,25 +219,15 @@ def command(
             ctl.navigation.set_target(float(target[0]), float(target[1]), None)
     obstacles = []
     reach = params.controller.obstacle_range
-    for i, m in enumerate(t.members):
-        parts = [seen[m]]
-        if rack_pts.shape[1]:
-            rp = rack_pts[m]
-            parts.append(rp[np.hypot(*(rp - pts[i]).T) < reach])
-        obstacles.append(np.vstack(parts))
-    outside = [j for j in range(len(fleet.robots)) if j not in t.members]
+    for m in t.members:
+        obstacles.append(np.vstack([seen[m], near.racks_of(m, reach)]))
     others = None
-    if outside:
-        c = fleet.estimate[outside, :2]
-        near = (
-            np.hypot(*(c[:, None] - pts[None]).transpose(2, 0, 1)).min(axis=1) < reach
-        )
-        if near.any():
-            idx = np.array(outside)[near]
-            v = fleet.velocity[idx, 0]
-            th = fleet.estimate[idx, 2]
-            vel = np.column_stack([v * np.cos(th), v * np.sin(th)])
-            others = (fleet.estimate[idx, :2], vel)
+    idx = near.robots_near(pts, reach, t.members)
+    if len(idx):
+        v = fleet.velocity[idx, 0]
+        th = fleet.estimate[idx, 2]
+        vel = np.column_stack([v * np.cos(th), v * np.sin(th)])
+        others = (fleet.estimate[idx, :2], vel)
     u, rep = ctl.step(poses, fleet.world.dt, obstacles, others)
     team.last_report = rep
     commands[t.members] = u

@@ -1,0 +1,100 @@
+"""What is near what, without all pairs: robots through a k-d tree
+(:class:`scipy.spatial.cKDTree`), racks through a grid hash built once per map.
+
+At 500 robots the all-pairs distance matrix is 250,000 entries a tick, several times
+over; the trees find the few pairs within a few metres directly.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = ["RackIndex", "pairs_within", "within"]
+
+
+def pairs_within(centres: np.ndarray, radius: float) -> tuple[np.ndarray, ...]:
+    """Every ordered pair ``(i, j)``, ``i != j``, of ``centres`` ``(n, 2)`` closer
+    than ``radius``, and their distance: arrays ``i``, ``j``, ``d``, sorted by ``i``
+    then ``j``."""
+    c = np.asarray(centres, dtype=float).reshape(-1, 2)
+    if len(c) < 2:
+        empty = np.zeros(0, dtype=int)
+        return empty, empty, np.zeros(0)
+    pairs = cKDTree(c).query_pairs(radius, output_type="ndarray")
+    i = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    j = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    d = np.hypot(c[i, 0] - c[j, 0], c[i, 1] - c[j, 1])
+    keep = d < radius  # the tree's test is <=; every caller here means <
+    i, j, d = i[keep], j[keep], d[keep]
+    order = np.lexsort((j, i))
+    return i[order], j[order], d[order]
+
+
+def within(centres: np.ndarray, point: np.ndarray, radius: float) -> np.ndarray:
+    """Indices of ``centres`` closer than ``radius`` to ``point``, ascending."""
+    c = np.asarray(centres, dtype=float).reshape(-1, 2)
+    d = np.hypot(c[:, 0] - point[0], c[:, 1] - point[1])
+    return np.flatnonzero(d < radius)
+
+
+class RackIndex:
+    """Axis-aligned racks ``(R, 4)`` (x0, y0, x1, y1) and, per grid cell, the racks
+    within ``reach`` of some point of it, so a point's near racks are one lookup."""
+
+    def __init__(self, rects: np.ndarray, reach: float, cell: float = 2.0) -> None:
+        self.rects = np.asarray(rects, dtype=float).reshape(-1, 4)
+        self.reach = reach
+        self.cell = cell
+        r = self.rects
+        if not len(r):
+            self._table = np.full((1, 0), -1, dtype=int)
+            self._nx = self._ny = 1
+            self._origin = np.zeros(2)
+            return
+        lo = r[:, :2].min(axis=0) - reach - cell
+        hi = r[:, 2:].max(axis=0) + reach + cell
+        self._origin = lo
+        self._nx = max(1, math.ceil((hi[0] - lo[0]) / cell))
+        self._ny = max(1, math.ceil((hi[1] - lo[1]) / cell))
+        lists: list[list[int]] = [[] for _ in range(self._nx * self._ny)]
+        for k, (x0, y0, x1, y1) in enumerate(r):
+            # every cell with a point within reach of the rack
+            ix0 = int((x0 - reach - lo[0]) // cell)
+            ix1 = int((x1 + reach - lo[0]) // cell)
+            iy0 = int((y0 - reach - lo[1]) // cell)
+            iy1 = int((y1 + reach - lo[1]) // cell)
+            for iy in range(max(0, iy0), min(self._ny, iy1 + 1)):
+                for ix in range(max(0, ix0), min(self._nx, ix1 + 1)):
+                    lists[iy * self._nx + ix].append(k)
+        width = max(1, max(len(c) for c in lists))
+        table = np.full((len(lists), width), -1, dtype=int)
+        for c, ks in enumerate(lists):
+            table[c, : len(ks)] = ks
+        self._table = table
+
+    def near(
+        self, points: np.ndarray, reach: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each rack closer than ``reach`` (at most the index's) to each of
+        ``points`` ``(n, 2)``: the point's index, the rack's closest point
+        ``(m, 2)`` and its distance, sorted by point then rack."""
+        reach = self.reach if reach is None else min(reach, self.reach)
+        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        if not len(self.rects) or not len(p):
+            return np.zeros(0, dtype=int), np.zeros((0, 2)), np.zeros(0)
+        cell = ((p - self._origin) // self.cell).astype(int)
+        ix = np.clip(cell[:, 0], 0, self._nx - 1)
+        iy = np.clip(cell[:, 1], 0, self._ny - 1)
+        cand = self._table[iy * self._nx + ix]  # (n, width)
+        owner, col = np.nonzero(cand >= 0)
+        rack = cand[owner, col]
+        r = self.rects[rack]
+        q = p[owner]
+        x = np.clip(q[:, 0], r[:, 0], r[:, 2])
+        y = np.clip(q[:, 1], r[:, 1], r[:, 3])
+        d = np.hypot(x - q[:, 0], y - q[:, 1])
+        keep = d < reach
+        return owner[keep], np.column_stack([x, y])[keep], d[keep]

@@ -77,14 +77,15 @@ class RackIndex:
 
     def near(
         self, points: np.ndarray, reach: float | None = None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Each rack closer than ``reach`` (at most the index's) to each of
-        ``points`` ``(n, 2)``: the point's index, the rack's closest point
-        ``(m, 2)`` and its distance, sorted by point then rack."""
+        ``points`` ``(n, 2)``: the point's index, the rack's, the rack's closest
+        point ``(m, 2)`` and its distance, sorted by point then rack."""
         reach = self.reach if reach is None else min(reach, self.reach)
         p = np.asarray(points, dtype=float).reshape(-1, 2)
         if not len(self.rects) or not len(p):
-            return np.zeros(0, dtype=int), np.zeros((0, 2)), np.zeros(0)
+            none = np.zeros(0, dtype=int)
+            return none, none, np.zeros((0, 2)), np.zeros(0)
         cell = ((p - self._origin) // self.cell).astype(int)
         ix = np.clip(cell[:, 0], 0, self._nx - 1)
         iy = np.clip(cell[:, 1], 0, self._ny - 1)
@@ -97,4 +98,4 @@ class RackIndex:
         y = np.clip(q[:, 1], r[:, 1], r[:, 3])
         d = np.hypot(x - q[:, 0], y - q[:, 1])
         keep = d < reach
-        return owner[keep], np.column_stack([x, y])[keep], d[keep]
+        return owner[keep], rack[keep], np.column_stack([x, y])[keep], d[keep]

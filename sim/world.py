@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from control import DiffDrive, integrate, offset_points, saturate
-from sim.geometry import Box, Shape, closest_on_rects, shape_of
+from sim.geometry import Box, Shape, shape_of
+from sim.neighbours import RackIndex, pairs_within
 from sim.scenario import Scenario
 
 __all__ = ["Collisions", "Noise", "World"]
@@ -79,8 +80,10 @@ class World:
         self._rng = np.random.default_rng(self.seed)
         n = len(self.ids)
         self._touch_obstacle = np.zeros((n, len(self.obstacles)), dtype=bool)
-        self._touch_rack = np.zeros((n, len(self.racks)), dtype=bool)
-        self._touch_robot = np.zeros((n, n), dtype=bool)
+        # contacts in progress, as robot * (racks or robots) + other
+        self._touch_rack: set[int] = set()
+        self._touch_robot: set[int] = set()
+        self._rack_index = RackIndex(self.rack_rects, self.radius)
 
     @property
     def points(self) -> np.ndarray:
@@ -115,15 +118,14 @@ class World:
             touch = d < r
             self.collisions.robot_obstacle += int((touch & ~self._touch_obstacle).sum())
             self._touch_obstacle = touch
+        n = len(centres)
         if self.racks:
-            near = closest_on_rects(centres, self.rack_rects)
-            d = np.hypot(*(centres[:, None, :] - near).transpose(2, 0, 1))
-            touch = d < r
-            self.collisions.robot_rack += int((touch & ~self._touch_rack).sum())
-            self._touch_rack = touch
-        diff = centres[:, None, :] - centres[None, :, :]
-        touch = np.hypot(diff[..., 0], diff[..., 1]) < 2 * r
-        np.fill_diagonal(touch, False)
-        new = np.triu(touch & ~self._touch_robot, 1)
-        self.collisions.robot_robot += int(new.sum())
-        self._touch_robot = touch
+            robot, rack, _, _ = self._rack_index.near(centres, r)
+            on_rack = set((robot * len(self.racks) + rack).tolist())
+            self.collisions.robot_rack += len(on_rack - self._touch_rack)
+            self._touch_rack = on_rack
+        i, j, _ = pairs_within(centres, 2 * r)
+        upper = i < j
+        on_robot = set((i[upper] * n + j[upper]).tolist())
+        self.collisions.robot_robot += len(on_robot - self._touch_robot)
+        self._touch_robot = on_robot

@@ -119,6 +119,7 @@ def _sensed(ctx: Context, st: TrafficState) -> None:
     st.map_version = ctx.maps.planner.version
     free = _free_cells(ctx.maps.planner, wh.width, wh.height, st.cell_m)
     st.graph = _graph(ctx, free, st.cell_m)
+    st.snapped.clear()
     st.team_graphs.clear()
     st.dirty = True
     ctx.fleet.counts.replans += 1
@@ -136,7 +137,7 @@ def _park_idle(ctx: Context, st: TrafficState) -> None:
         if r.errand is not None:  # kept at a charger: back onto it
             spot, near = r.errand, 0.5
         else:
-            spot, near = _snap(st.graph, _spot(ctx, st, r)), st.cell_m
+            spot, near = _snap(st, _spot(ctx, st, r, pts[r.index])), st.cell_m
         if float(np.hypot(*(pts[r.index] - spot))) > near:
             r.goal = spot.copy()
             r.aside = True
@@ -144,18 +145,22 @@ def _park_idle(ctx: Context, st: TrafficState) -> None:
             r.progress.clear()
 
 
-def _spot(ctx: Context, st: TrafficState, r: RobotRun) -> np.ndarray:
-    """Where ``r`` parks: its parking place, else where it started."""
+def _spot(ctx: Context, st: TrafficState, r: RobotRun, here: np.ndarray) -> np.ndarray:
+    """Where ``r`` (at ``here``) parks: its parking place, else where it started."""
     assert ctx.parking is not None
-    spot = ctx.parking.place_of(r.index, ctx.fleet.points()[r.index])
+    spot = ctx.parking.place_of(r.index, here)
     return st.home[r.index] if spot is None else spot
 
 
-def _snap(g: FloorGraph, pt: np.ndarray) -> np.ndarray:
+def _snap(st: TrafficState, pt: np.ndarray) -> np.ndarray:
     """The centre of the free cell nearest ``pt``: a robot parked there holds one
-    cell, not the four round a point between them."""
-    c = _cell_near(g, pt)
-    return pt if c is None else np.array(g.center(c))
+    cell, not the four round a point between them (kept until the graph changes)."""
+    key = (float(pt[0]), float(pt[1]))
+    got = st.snapped.get(key)
+    if got is None:
+        c = _cell_near(st.graph, pt)
+        got = st.snapped[key] = pt.copy() if c is None else np.array(st.graph.center(c))
+    return got
 
 
 # -- the plan ---------------------------------------------------------------------

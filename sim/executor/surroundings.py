@@ -26,7 +26,7 @@ class Surroundings:
         self.points = points
         self.reach = reach
         self.robot_i, self.robot_j, self.robot_d = pairs_within(centres, reach)
-        self.rack_owner, self.rack_pts, self.rack_d = racks.near(points)
+        self.rack_owner, _, self.rack_pts, self.rack_d = racks.near(points)
         n = len(centres)
         self._robot_at = np.searchsorted(self.robot_i, np.arange(n + 1))
         self._rack_at = np.searchsorted(self.rack_owner, np.arange(n + 1))

@@ -49,3 +49,4 @@ class TrafficState:
     fallback: set[int] = field(default_factory=set)
     key: tuple[object, ...] = ()
     home: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    snapped: dict[tuple[float, float], np.ndarray] = field(default_factory=dict)

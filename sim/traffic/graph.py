@@ -37,6 +37,10 @@ class FloorGraph:
     _adjacent: tuple[tuple[int, ...], ...] = field(init=False, repr=False)
     _into: tuple[tuple[int, ...], ...] = field(init=False, repr=False)
     _distances: dict[int, np.ndarray] = field(init=False, repr=False)
+    _nx: int = field(init=False, repr=False)
+    _ny: int = field(init=False, repr=False)
+    _flat: tuple[bool, ...] = field(init=False, repr=False)
+    _centres: tuple[tuple[float, float], ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         ny, nx = self.free.shape
@@ -66,6 +70,18 @@ class FloorGraph:
         object.__setattr__(self, "_adjacent", tuple(adjacent))
         object.__setattr__(self, "_into", tuple(tuple(u) for u in into))
         object.__setattr__(self, "_distances", {})
+        # read on every move the planner and executor look at: kept as plain Python
+        object.__setattr__(self, "_nx", nx)
+        object.__setattr__(self, "_ny", ny)
+        object.__setattr__(self, "_flat", tuple(bool(f) for f in flat))
+        res = self.resolution
+        object.__setattr__(
+            self,
+            "_centres",
+            tuple(
+                ((u % nx + 0.5) * res, (u // nx + 0.5) * res) for u in range(nx * ny)
+            ),
+        )
 
     @classmethod
     def from_warehouse(cls, warehouse: Warehouse) -> FloorGraph:
@@ -75,16 +91,16 @@ class FloorGraph:
     @property
     def nx(self) -> int:
         """Cells across."""
-        return int(self.free.shape[1])
+        return self._nx
 
     @property
     def ny(self) -> int:
         """Cells up."""
-        return int(self.free.shape[0])
+        return self._ny
 
     def is_free(self, cell: int) -> bool:
         """Whether ``cell`` is a vertex."""
-        return bool(self.free.ravel()[cell])
+        return self._flat[cell]
 
     def corners(self, u: int, v: int) -> tuple[int, ...]:
         """The two cells beside a diagonal move ``u -> v`` (none for a straight
@@ -104,8 +120,7 @@ class FloorGraph:
 
     def center(self, cell: int) -> tuple[float, float]:
         """The cell's centre (m)."""
-        iy, ix = divmod(cell, self.nx)
-        return ((ix + 0.5) * self.resolution, (iy + 0.5) * self.resolution)
+        return self._centres[cell]
 
     def cell_at(self, point: Sequence[float]) -> int | None:
         """The free cell holding ``point`` (m), None off the map or on a blocked one."""

@@ -2,7 +2,7 @@
 (today's main by default), measured in the same run, one process each, one at a time.
 
 For 50, 100, 200 and 500 robots on generated layouts with cross aisles, planned
-traffic on, it runs ``dispatcher simulate`` as the product runs it (the Simulation,
+traffic on (blocks of racks: one per 125 robots, at least two), it runs ``dispatcher simulate`` as the product runs it (the Simulation,
 its metrics JSON) for a stretch of simulated time and prints the real-time factor,
 the executor tick (median, p99) and the time shares (control, planning, allocation,
 world). Two workloads: ``flow`` (4 tasks a robot, posted over 540 s, as a WMS
@@ -47,7 +47,8 @@ else:
     n = int(arg)
     span = 540.0 if kind == "flow" else 0.0
     sc = generate_scenario(n, 4 * n, 0.1, seed=0, release_span_s=span,
-                           cross_aisle_m=3.5, team_spacing_m=5.0)
+                           cross_aisle_m=3.5, team_spacing_m=5.0,
+                           blocks=max(2, -(-n // 125)))
     sim = Simulation(sc, seed=0, executor=ExecutorParams(traffic="planned"))
 m = sim.run(sim_s).metrics
 print(json.dumps({k: m[k] for k in ("real_time_factor", "controller", "time_share",

@@ -82,17 +82,25 @@ class TravelTimes:
         tgt = np.asarray(targets, dtype=float).reshape(-1, 2)
         sc = np.array([self._source_cell(p) for p in src.tolist()], dtype=np.int64)
         tc = np.array(self.cells(tgt.tolist()), dtype=np.int64)
-        self._search(sc.tolist())
-        out = np.empty((len(sc), len(tc)))
+        if not len(sc) or not len(tc):
+            return np.zeros((len(sc), len(tc)))
+        known = self._dist.keys()
+        if len(set(tc.tolist()) - known) < len(set(sc.tolist()) - known):
+            # the grid is undirected: search from the (fewer) new targets instead,
+            # task points the cache keeps, not every robot's position
+            self._search(tc.tolist())
+            base = np.stack([self._dist[int(c)][sc] for c in tc], axis=1)
+        else:
+            self._search(sc.tolist())
+            base = np.stack([self._dist[int(c)][tc] for c in sc])
         cx, cy = self.warehouse.cell_centers()
-        t_off = np.hypot(tgt[:, 0] - cx[tc], tgt[:, 1] - cy[tc]) if len(tc) else tc
-        for k, c in enumerate(sc):
-            s_off = math.hypot(src[k, 0] - cx[c], src[k, 1] - cy[c])
-            row = self._dist[int(c)][tc].astype(float) + s_off + t_off
-            same = tc == c
-            if same.any():
-                row[same] = np.hypot(tgt[same, 0] - src[k, 0], tgt[same, 1] - src[k, 1])
-            out[k] = row
+        s_off = np.hypot(src[:, 0] - cx[sc], src[:, 1] - cy[sc])
+        t_off = np.hypot(tgt[:, 0] - cx[tc], tgt[:, 1] - cy[tc])
+        out = base.astype(float) + s_off[:, None] + t_off[None, :]
+        same = sc[:, None] == tc[None, :]
+        if same.any():
+            i, j = np.nonzero(same)
+            out[i, j] = np.hypot(tgt[j, 0] - src[i, 0], tgt[j, 1] - src[i, 1])
         return out
 
     def times(

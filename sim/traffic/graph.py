@@ -7,12 +7,13 @@ neighbours or waits. One-way lanes drop the moves against their direction.
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from sim.warehouse import Warehouse
 
@@ -36,6 +37,7 @@ class FloorGraph:
     diagonal: bool = False
     _adjacent: tuple[tuple[int, ...], ...] = field(init=False, repr=False)
     _into: tuple[tuple[int, ...], ...] = field(init=False, repr=False)
+    _reverse: csr_matrix = field(init=False, repr=False)
     _distances: dict[int, np.ndarray] = field(init=False, repr=False)
     _nx: int = field(init=False, repr=False)
     _ny: int = field(init=False, repr=False)
@@ -69,6 +71,15 @@ class FloorGraph:
                 into[v].append(u)
         object.__setattr__(self, "_adjacent", tuple(adjacent))
         object.__setattr__(self, "_into", tuple(tuple(u) for u in into))
+        # the moves reversed, as a sparse matrix: breadth first search from a goal
+        # in it (in C) gives every cell's moves to the goal
+        src = [v for v, us in enumerate(into) for _ in us]
+        dst = [u for us in into for u in us]
+        object.__setattr__(
+            self,
+            "_reverse",
+            csr_matrix((np.ones(len(src)), (src, dst)), shape=(nx * ny, nx * ny)),
+        )
         object.__setattr__(self, "_distances", {})
         # read on every move the planner and executor look at: kept as plain Python
         object.__setattr__(self, "_nx", nx)
@@ -145,7 +156,9 @@ class FloorGraph:
         if goal not in cache:
             if len(cache) > 256:
                 cache.clear()
-            cache[goal] = _distances(self._into, goal)
+            cache[goal] = dijkstra(
+                self._reverse, directed=True, indices=goal, unweighted=True
+            )
         return cache[goal]
 
     def one_way(self, rect: Rect, direction: tuple[int, int]) -> FloorGraph:
@@ -196,16 +209,3 @@ def _shape(
         for dx, dy in offsets
         if 0 <= ix + dx < nx and 0 <= iy + dy < ny
     )
-
-
-def _distances(into: tuple[tuple[int, ...], ...], goal: int) -> np.ndarray:
-    dist = np.full(len(into), np.inf)
-    dist[goal] = 0.0
-    queue = deque([goal])
-    while queue:
-        v = queue.popleft()
-        for u in into[v]:
-            if dist[u] == np.inf:
-                dist[u] = dist[v] + 1.0
-                queue.append(u)
-    return dist

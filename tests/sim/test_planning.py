@@ -50,7 +50,8 @@ def test_path_length_matches_travel_time(one_aisle_oracle: TravelTimes) -> None:
 
 
 def test_one_search_per_source_cell(one_aisle_oracle: TravelTimes) -> None:
-    """Repeated and batched queries never search twice from the same cell."""
+    """Repeated and batched queries never search twice from the same cell; on the
+    undirected grid a query from a new cell to a searched one needs no search."""
     tt = one_aisle_oracle
     sources = [(2.0, 2.0), (2.01, 2.02), (10.0, 8.0)]  # first two share a cell
     tt.times(sources, [(5.0, 8.0), (18.0, 5.0)])
@@ -60,6 +61,11 @@ def test_one_search_per_source_cell(one_aisle_oracle: TravelTimes) -> None:
     tt.path((2.0, 2.0), (5.0, 8.0))
     assert tt.searches == 2
     tt.time((5.0, 8.0), (2.0, 2.0))
+    assert tt.searches == 2
+    assert tt.time((5.0, 8.0), (2.0, 2.0)) == pytest.approx(
+        tt.time((2.0, 2.0), (5.0, 8.0)), abs=1e-4
+    )
+    tt.time((18.0, 5.0), (1.0, 9.0))  # neither searched: one search, not two
     assert tt.searches == 3
 
 

@@ -527,9 +527,23 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
             if ahead[i].dst == ahead[i - 1].src:
                 ahead = ahead[:i]  # it turns back: reach the turn first
                 break
+        single = len(plan.rows) == 1
+        r = fleet.robots[plan.rows[0]]
+        if single:
+            if r.index in st.fallback:
+                continue
+            if r.goal is None and not ahead:
+                # idle: stand on the centre of its cell, holding that one only
+                c = np.array(g.center(plan.cells[-1]))
+                if math.hypot(here[0] - c[0], here[1] - c[1]) > 0.5 * p.arrive_m + 0.1:
+                    r.path, r.seg, r.plan_limit = np.vstack([here, c]), 0, 1
+                else:
+                    r.path, r.plan_limit = None, None
+                r.held = False
+                continue
         if plan.way is None:
             plan.way = np.array([g.center(m.dst) for m in moves]).reshape(-1, 2)
-        way = list(plan.way[k0 : k0 + len(ahead)])
+        way = plan.way[k0 : k0 + len(ahead)]
         full = (
             plan.goal_point is not None
             and bool(plan.cells)
@@ -537,7 +551,7 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
             and k0 + len(ahead) == len(moves)
         )
         if full and plan.goal_point is not None:
-            way.append(plan.goal_point)
+            way = np.vstack([way, plan.goal_point.reshape(1, 2)])
         allowed = 0
         for m in ahead:
             if not all(adg.moves[a][i].done for a, i in m.after if a != aid):
@@ -550,25 +564,13 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
         if allowed == len(ahead) and full:
             allowed += 1
         held = allowed == 0 and len(ahead) > 0
-        if allowed == 0 and len(plan.rows) == 1:
+        if allowed == 0 and single:
             # waiting: onto the centre of its cell, so it holds that one only
             cell = moves[k0].src if m0 is not None else plan.cells[-1]
             if not (full and not ahead):
-                way, allowed = [np.array(g.center(cell))], 1
-        path = np.vstack([here[None, :], np.array(way).reshape(-1, 2)])
-        if len(plan.rows) == 1:
-            r = fleet.robots[plan.rows[0]]
-            if r.index in st.fallback:
-                continue
-            if r.goal is None and not ahead:
-                # idle: stand on the centre of its cell, holding that one only
-                c = np.array(g.center(plan.cells[-1]))
-                if float(np.hypot(*(here - c))) > 0.5 * p.arrive_m + 0.1:
-                    r.path, r.seg, r.plan_limit = np.vstack([here, c]), 0, 1
-                else:
-                    r.path, r.plan_limit = None, None
-                r.held = False
-                continue
+                way, allowed = np.array([g.center(cell)]), 1
+        path = np.vstack([here[None, :], way])
+        if single:
             r.path = path
             r.seg = 0
             r.plan_limit = allowed

@@ -1,9 +1,10 @@
 """Scale benchmark: the figures of the 500-robot issue, this tree beside a baseline
 (today's main by default), measured in the same run, one process each, one at a time.
 
-For 50, 100, 200 and 500 robots on generated layouts with cross aisles, planned
-traffic on (blocks of racks: one per 125 robots, at least two), it runs ``dispatcher simulate`` as the product runs it (the Simulation,
-its metrics JSON) for a stretch of simulated time and prints the real-time factor,
+For 50, 100, 200 and 500 robots on generated layouts with cross aisles (a block of
+racks per 125 robots, at least two), planned traffic on, it runs ``dispatcher
+simulate`` as the product runs it (the Simulation, its metrics JSON) for a stretch
+of simulated time and prints the real-time factor,
 the executor tick (median, p99) and the time shares (control, planning, allocation,
 world). Two workloads: ``flow`` (4 tasks a robot, posted over 540 s, as a WMS
 would) and ``busy`` (every task posted at t=0, so every robot works). Then the tick

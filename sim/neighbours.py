@@ -12,7 +12,9 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["RackIndex", "pairs_within", "within"]
+__all__ = ["SMALL", "RackIndex", "pairs_within", "within"]
+
+SMALL = 24  # up to this many points, all pairs is the faster way
 
 
 def pairs_within(centres: np.ndarray, radius: float) -> tuple[np.ndarray, ...]:
@@ -23,6 +25,12 @@ def pairs_within(centres: np.ndarray, radius: float) -> tuple[np.ndarray, ...]:
     if len(c) < 2:
         empty = np.zeros(0, dtype=int)
         return empty, empty, np.zeros(0)
+    if len(c) <= SMALL:
+        # a few robots: all pairs costs less than building a tree
+        full = np.hypot(*(c[:, None, :] - c[None, :, :]).transpose(2, 0, 1))
+        np.fill_diagonal(full, np.inf)
+        i, j = np.nonzero(full < radius)
+        return i, j, full[i, j]
     pairs = cKDTree(c).query_pairs(radius, output_type="ndarray")
     i = np.concatenate([pairs[:, 0], pairs[:, 1]])
     j = np.concatenate([pairs[:, 1], pairs[:, 0]])

@@ -9,7 +9,20 @@ import numpy as np
 
 from sim.geometry import Shape
 
-__all__ = ["sense", "share"]
+__all__ = ["closest_points", "sense", "share"]
+
+
+def closest_points(
+    points: np.ndarray, shapes: Sequence[Shape]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every shape's closest point to every point ``(n, 2)``: ``(n, k, 2)``, and
+    the distances ``(n, k)`` (0 inside a shape)."""
+    p = np.asarray(points, dtype=float).reshape(-1, 2)
+    if not shapes:
+        return np.zeros((len(p), 0, 2)), np.zeros((len(p), 0))
+    closest = np.stack([s.closest(p) for s in shapes], axis=1)
+    dist = np.hypot(closest[..., 0] - p[:, None, 0], closest[..., 1] - p[:, None, 1])
+    return closest, dist
 
 
 def sense(
@@ -20,8 +33,7 @@ def sense(
     p = np.asarray(points, dtype=float).reshape(-1, 2)
     if not shapes:
         return [np.zeros((0, 2)) for _ in p]
-    closest = np.stack([s.closest(p) for s in shapes], axis=1)  # (n, k, 2)
-    dist = np.hypot(closest[..., 0] - p[:, None, 0], closest[..., 1] - p[:, None, 1])
+    closest, dist = closest_points(p, shapes)
     return [closest[i][dist[i] < reach] for i in range(len(p))]
 
 

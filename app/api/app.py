@@ -30,6 +30,7 @@ from app.service import Admission, TaskService
 from app.settings import Settings
 from app.webhooks import DeliveryPolicy, DeliveryWorker, Subscriptions
 from sim import Scenario, load_scenario
+from sim.executor import ExecutorParams
 
 __all__ = ["create_app", "load_service_scenario"]
 
@@ -78,6 +79,7 @@ def create_app(
         metrics=metrics,
         lock=lock,
         subscriptions=subscriptions,
+        executor=ExecutorParams(traffic=settings.traffic),
     )
     metrics.bind(
         lambda: float(runtime.snapshot.pool),

@@ -50,6 +50,7 @@ from app.runtime.snapshot import Snapshot, SnapshotBuilder
 from app.simulation import FINAL, Simulation, TaskRecord, TaskStatus
 from app.webhooks import ENDED_DELIVERY, Subscriptions, WebhookEvent
 from sim import Scenario, TaskSpec
+from sim.executor import ExecutorParams
 
 __all__ = ["Runtime", "spec_of_row"]
 
@@ -111,6 +112,7 @@ class Runtime:
         metrics: ServiceMetrics | None = None,
         lock: AbstractContextManager[Any] | None = None,
         subscriptions: Subscriptions | None = None,
+        executor: ExecutorParams | None = None,
     ) -> None:
         self.engine = engine
         self.write_lock = lock if lock is not None else write_lock(engine)
@@ -130,6 +132,7 @@ class Runtime:
             dt=self.dt,
             dispatcher=params,
             retry_budget=retry_budget,
+            executor=executor,
             poses=poses,
             charge=charge,
         )

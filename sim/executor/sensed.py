@@ -9,7 +9,7 @@ import numpy as np
 from control import Formation, offset_points
 from sim.executor.state import Fleet, reach
 from sim.planning import Planner, team_warehouse
-from sim.sensing import sense
+from sim.sensing import closest_points
 from sim.warehouse import Warehouse
 
 __all__ = ["SensedMap"]
@@ -39,18 +39,18 @@ class SensedMap:
         shapes = world.obstacles
         if not shapes:
             return [np.zeros((0, 2)) for _ in fleet.robots]
-        seen = sense(true_pts, shapes, range_m)
+        closest, dist = closest_points(true_pts, shapes)
+        near = dist < range_m
         shift = est_pts - true_pts
         out = []
-        for k, pts in enumerate(seen):
+        for k in range(len(true_pts)):
+            pts = closest[k][near[k]]
             if len(pts):
                 pts = pts + shift[k]
                 self._draw(pts)
             out.append(pts)
-        if any(len(s) for s in seen):
-            d = np.column_stack([s.distance(true_pts) for s in shapes])
-            for j in np.flatnonzero((d < range_m).any(axis=0)):
-                self.obstacles.add(int(j))
+        for j in np.flatnonzero(near.any(axis=0)):
+            self.obstacles.add(int(j))
         return out
 
     def _draw(self, pts: np.ndarray) -> None:

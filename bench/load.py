@@ -7,11 +7,20 @@ the database's event count and file size. At the end it prints the POST latency
 percentiles and checks that every task that got a 201 is stored, once, with a status.
 
     python bench/load.py [--tasks 10000] [--rate 200] [--speed 20] [--retention 20000]
+                         [--robots N] [--traffic reactive|planned]
+
+``--robots N`` serves a generated warehouse of N robots (cross aisles, a block of
+racks per 125 robots) instead of warehouse-demo, and posts its task points; then
+run it at ``--speed 1`` to see whether the service keeps real time under the load.
+It also prints what the client threads cost (this process's CPU time) and what
+the server used, both as shares of one core.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sqlite3
 import statistics
 import sys
@@ -27,6 +36,44 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 
 from chaos import AUTH, Server, demo_bodies  # noqa: E402
+
+sys.path.insert(0, str(ROOT))
+from sim import generate_scenario  # noqa: E402
+
+
+def generated(robots: int, path: Path) -> list[dict[str, object]]:
+    """Write a generated warehouse of ``robots`` robots (no tasks) to ``path``;
+    its tasks as API bodies."""
+    sc = generate_scenario(
+        robots,
+        4 * robots,
+        0.1,
+        seed=0,
+        cross_aisle_m=3.5,
+        team_spacing_m=5.0,
+        blocks=max(2, -(-robots // 125)),
+    )
+    doc = sc.model_dump(mode="json", exclude_none=True)
+    doc["tasks"] = []
+    path.write_text(json.dumps(doc))
+    out: list[dict[str, object]] = []
+    for t in sc.tasks:
+        body: dict[str, object] = {
+            "pickup": {"x": t.pickup[0], "y": t.pickup[1]},
+            "dropoff": {"x": t.dropoff[0], "y": t.dropoff[1]},
+            "robots_required": t.robots_required,
+            "priority": t.priority,
+        }
+        if t.formation is not None:
+            body["formation"] = t.formation.model_dump(exclude_none=True)
+        out.append(body)
+    return out
+
+
+def cpu_s(pid: int) -> float:
+    """User and system CPU seconds a process has used, from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def rss_mib(pid: int) -> float:
@@ -55,24 +102,31 @@ def main() -> int:
         "--access-log", action="store_true", help="keep uvicorn's per-request log on"
     )
     ap.add_argument("--every", type=float, default=5.0, help="s between samples")
+    ap.add_argument("--robots", type=int, default=0, help="a generated fleet")
+    ap.add_argument("--traffic", choices=["reactive", "planned"], default="reactive")
     args = ap.parse_args()
 
     pool = demo_bodies()
     with tempfile.TemporaryDirectory() as tmp:
         db = Path(tmp) / "load.db"
-        server = Server(
-            f"sqlite:///{db}",
-            args.speed,
-            Path(tmp) / "serve.log",
+        env = {
             # the service's own batch period (5 s), events kept as asked
-            {
-                "DISPATCHER_BATCH_PERIOD_S": "5",
-                "DISPATCHER_EVENT_RETENTION": str(args.retention),
-                "DISPATCHER_ACCESS_LOG": "true" if args.access_log else "false",
-            },
-        )
+            "DISPATCHER_BATCH_PERIOD_S": "5",
+            "DISPATCHER_EVENT_RETENTION": str(args.retention),
+            "DISPATCHER_ACCESS_LOG": "true" if args.access_log else "false",
+            "DISPATCHER_TRAFFIC": args.traffic,
+        }
+        if args.robots:
+            site = Path(tmp) / "site.json"
+            pool = generated(args.robots, site)
+            env["DISPATCHER_SCENARIO"] = str(site)
+            # the site has more robots than open tasks can keep busy otherwise
+            env["DISPATCHER_MAX_OPEN_TASKS"] = str(max(10_000, args.tasks))
+        server = Server(f"sqlite:///{db}", args.speed, Path(tmp) / "serve.log", env)
         server.start()
         assert server.proc is not None
+        server_cpu0 = cpu_s(server.proc.pid)
+        client_cpu0 = time.process_time()
         latencies: list[float] = []
         ids: list[str] = []
         errors: Counter[str] = Counter()
@@ -137,6 +191,8 @@ def main() -> int:
         wall = max(finished) - t_start
         sim_s = httpx.get(f"{server.base}/healthz").json()["sim_time_s"] - sim0
         sim_wall = time.monotonic() - t_start
+        server_cpu = cpu_s(server.proc.pid) - server_cpu0
+        client_cpu = time.process_time() - client_cpu0
         time.sleep(2.0)  # the last commands reach the runtime
         stored: Counter[str] = Counter()
         statuses: Counter[str] = Counter()
@@ -159,6 +215,11 @@ def main() -> int:
         n, top = _events(db)
         server.stop()
     lat = sorted(latencies)
+    print(
+        f"{args.robots or 'warehouse-demo'} robots, {args.traffic} traffic; CPU over "
+        f"the posting: server {server_cpu / sim_wall:.2f} of a core, client threads "
+        f"{client_cpu / sim_wall:.2f} of a core (they share this 2-vCPU machine)"
+    )
     print(
         f"simulation ran {sim_s:.0f} s in {sim_wall:.1f} s: {sim_s / sim_wall:.1f}x "
         f"real time (asked {args.speed:g}x)"

@@ -97,30 +97,52 @@ def lookahead_point(
     path: np.ndarray, point: np.ndarray, segment: int, lookahead: float
 ) -> tuple[np.ndarray, int]:
     """The point ``lookahead`` metres on along ``path`` past the projection of
-    ``point`` on segment ``segment``; also the segment reached (it never goes back)."""
+    ``point`` on segment ``segment``; also the segment reached (it never goes back).
+
+    Plain floats, not numpy: it runs for every robot every tick on a few points.
+    """
     n = len(path)
     if n == 1:
         return path[0], 0
     seg = min(segment, n - 2)
+    px, py = float(point[0]), float(point[1])
+    # the part of the path it can reach: from the segment on, lookahead-bounded
+    # only as far as the waypoints are dense, so take it in growing windows
+    pts: list[list[float]] = path[seg : seg + 16].tolist()
+    base = seg
+
+    def at(k: int) -> list[float]:
+        nonlocal pts
+        while k - base >= len(pts) and base + len(pts) < n:
+            pts = path[base : base + 2 * len(pts)].tolist()
+        return pts[k - base]
+
     # move on while the next waypoint is nearer than the lookahead
-    while seg < n - 2 and np.hypot(*(point - path[seg + 1])) < lookahead:
+    while seg < n - 2:
+        q = at(seg + 1)
+        if math.hypot(px - q[0], py - q[1]) >= lookahead:
+            break
         seg += 1
-    a, b = path[seg], path[seg + 1]
-    d = b - a
-    length = float(np.hypot(*d))
-    t = 0.0 if length < 1e-9 else float(np.clip((point - a) @ d / length**2, 0, 1))
+    ax, ay = at(seg)
+    bx, by = at(seg + 1)
+    dx, dy = bx - ax, by - ay
+    length2 = dx * dx + dy * dy
+    t = 0.0
+    if length2 >= 1e-18:
+        t = min(1.0, max(0.0, ((px - ax) * dx + (py - ay) * dy) / length2))
     remaining = lookahead
-    pos = a + t * d
+    x, y = ax + t * dx, ay + t * dy
     k = seg
     while True:
-        end = path[k + 1]
-        left = float(np.hypot(*(end - pos)))
+        ex, ey = at(k + 1)
+        left = math.hypot(ex - x, ey - y)
         if left >= remaining or k + 1 == n - 1:
             if left < 1e-9:
-                return end.copy(), seg
-            return pos + (end - pos) * min(1.0, remaining / left), seg
+                return np.array([ex, ey]), seg
+            f = min(1.0, remaining / left)
+            return np.array([x + (ex - x) * f, y + (ey - y) * f]), seg
         remaining -= left
-        pos = end
+        x, y = ex, ey
         k += 1
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from sim.executor.context import Context
@@ -95,14 +97,24 @@ def remaining(r: RobotRun, p: np.ndarray) -> float:
     """Length (m) of ``r``'s path still ahead of its control point ``p``."""
     assert r.path is not None
     rest = r.path[r.seg + 1 :]
+    px, py = float(p[0]), float(p[1])
     if not len(rest):
-        return float(np.hypot(*(p - r.path[-1])))
-    legs = np.hypot(*np.diff(rest, axis=0).T).sum() if len(rest) > 1 else 0.0
-    return float(np.hypot(*(p - rest[0])) + legs)
+        end = r.path[-1]
+        return math.hypot(px - float(end[0]), py - float(end[1]))
+    if len(rest) > 24:
+        legs = float(np.hypot(*np.diff(rest, axis=0).T).sum())
+        return math.hypot(px - float(rest[0, 0]), py - float(rest[0, 1])) + legs
+    pts = rest.tolist()
+    total, (x, y) = 0.0, pts[0]
+    total = math.hypot(px - x, py - y)
+    for qx, qy in pts[1:]:
+        total += math.hypot(qx - x, qy - y)
+        x, y = qx, qy
+    return total
 
 
 def arrived(ctx: Context, r: RobotRun, p: np.ndarray, tolerance: float) -> bool:
     """At the goal, or stuck close to it (something stands on it)."""
     assert r.goal is not None
-    d = float(np.hypot(*(p - r.goal)))
+    d = math.hypot(float(p[0]) - float(r.goal[0]), float(p[1]) - float(r.goal[1]))
     return d < tolerance or (r.stuck and d < ctx.params.near_goal_m)

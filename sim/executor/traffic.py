@@ -56,18 +56,19 @@ def replan_into_zones(ctx: Context, last_key: tuple[str, ...]) -> tuple[str, ...
     if not held:
         return key
     pts = fleet.points()
+    centres = np.array([c for c, _, _ in held]).reshape(-1, 2)
+    radii = np.array([rad for _, rad, _ in held])
     for r in fleet.robots:
         if not (r.online and r.path is not None and r.goal is not None):
             continue
         path = np.vstack([pts[r.index], r.path[r.seg + 1 :]])
-        for centre, radius, who in held:
-            if r.index in who:
-                continue
-            goal_inside = np.hypot(*(r.goal - centre)) < radius
-            if not goal_inside and polyline_distance(centre[None, :], path)[0] < radius:
-                fleet.counts.replans += 1
-                route(ctx, r, (float(r.goal[0]), float(r.goal[1])))
-                break
+        # every zone at once: its own team's, the one its goal is in, go through
+        crosses = polyline_distance(centres, path) < radii
+        crosses &= np.hypot(*(r.goal - centres).T) >= radii
+        crosses &= np.array([r.index not in who for _, _, who in held])
+        if crosses.any():
+            fleet.counts.replans += 1
+            route(ctx, r, (float(r.goal[0]), float(r.goal[1])))
     for t in fleet.tasks.values():
         team = t.team
         if t.phase is not Phase.CARRYING or team is None or team.path is None:

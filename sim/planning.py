@@ -313,18 +313,42 @@ class Planner:
         iy = np.clip((ys / wh.resolution).astype(np.int64), 0, wh.ny - 1)
         return bool(free[iy, ix].all())
 
+    def _lines_free(
+        self, free: np.ndarray, a: np.ndarray, ends: np.ndarray
+    ) -> np.ndarray:
+        """:meth:`_line_free` from ``a`` to each of ``ends`` ``(m, 2)`` at once, each
+        line sampled as that method samples it."""
+        wh = self.warehouse
+        d = ends - a
+        length = np.hypot(d[:, 0], d[:, 1])
+        steps = np.maximum(1, np.ceil(length / (0.25 * wh.resolution))).astype(np.int64)
+        counts = steps + 1
+        starts = np.cumsum(counts) - counts
+        line = np.repeat(np.arange(len(ends)), counts)
+        i = np.arange(int(counts.sum())) - starts[line]
+        t = i * (1.0 / steps[line])  # as np.linspace spaces them, the end exact
+        t[starts + steps] = 1.0
+        xs = a[0] + t * d[line, 0]
+        ys = a[1] + t * d[line, 1]
+        ix = np.clip((xs / wh.resolution).astype(np.int64), 0, wh.nx - 1)
+        iy = np.clip((ys / wh.resolution).astype(np.int64), 0, wh.ny - 1)
+        return np.logical_and.reduceat(free[iy, ix], starts)
+
     def _smooth(self, free: np.ndarray, pts: list[Point]) -> list[Point]:
         """String pulling over the grid cells; the ends join the first and last kept
         cells straight when that line is free, else through their cell centres."""
         cells = pts[1:-1]
         out = [cells[0]]
+        arr = np.array(cells, dtype=float)
         k = 0
         while k < len(cells) - 1:
             nxt = k + 1
-            for j in range(len(cells) - 1, k + 1, -1):
-                if self._line_free(free, cells[k], cells[j]):
-                    nxt = j
-                    break
+            if k + 2 < len(cells):
+                # every farther cell's line at once; the farthest free one wins
+                ok = self._lines_free(free, arr[k], arr[k + 2 :])
+                hits = np.flatnonzero(ok)
+                if len(hits):
+                    nxt = k + 2 + int(hits[-1])
             out.append(cells[nxt])
             k = nxt
         if len(out) > 1 and self._line_free(free, pts[0], out[1]):

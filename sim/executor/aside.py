@@ -45,14 +45,22 @@ def move_aside(ctx: Context) -> None:
     if not paths:
         return
     fleet = ctx.fleet
-    for r in fleet.robots:
-        if r.online and r.task is None and not r.aside and r.errand is None:
-            c = fleet.estimate[r.index, :2]
-            if any(
-                r.index not in who and polyline_distance(c[None, :], path)[0] < need
-                for path, need, who in paths
-            ):
-                send_aside(ctx, r, paths)
+    idle = [
+        r.index
+        for r in fleet.robots
+        if r.online and r.task is None and not r.aside and r.errand is None
+    ]
+    if not idle:
+        return
+    centres = fleet.estimate[idle, :2]
+    in_way = np.zeros(len(idle), dtype=bool)
+    for path, need, who in paths:  # every idle robot against one path at once
+        near = polyline_distance(centres, path) < need
+        if who:
+            near &= ~np.isin(idle, list(who))
+        in_way |= near
+    for k in np.flatnonzero(in_way):
+        send_aside(ctx, fleet.robots[idle[int(k)]], paths)
 
 
 def send_aside(ctx: Context, r: RobotRun, paths: list[PathInUse] | None = None) -> None:

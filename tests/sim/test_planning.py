@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from sim import MapError, MapSpec, TravelTimes, Warehouse
+from sim import MapError, MapSpec, TravelTimes, Warehouse, generate_scenario
+from sim.planning import Planner
 
 
 @pytest.fixture
@@ -162,3 +163,21 @@ def test_planner_draws_sensed_points_and_routes_around_them() -> None:
         )
     )
     assert planner.plan((2.0, 5.0), (18.0, 5.0)) is None
+
+
+def test_batched_line_checks_match_one_by_one() -> None:
+    """Smoothing checks every candidate line from a cell at once; each answer is
+    the one the single-line check gives, sampled the same way."""
+    sc = generate_scenario(50, 10, 0.1, seed=0, cross_aisle_m=3.5)
+    pl = Planner(Warehouse.from_spec(sc.map, 0.55))
+    rng = np.random.default_rng(0)
+    size = [sc.map.width, sc.map.height]
+    blocked = 0
+    for _ in range(300):
+        a = rng.uniform([1, 1], [size[0] - 1, size[1] - 1])
+        ends = rng.uniform([0, 0], size, (int(rng.integers(1, 30)), 2))
+        got = pl._lines_free(pl._free, a, ends)
+        want = [pl._line_free(pl._free, (a[0], a[1]), (e[0], e[1])) for e in ends]
+        assert got.tolist() == want
+        blocked += len(want) - sum(want)
+    assert blocked > 100  # racks were in the way of many

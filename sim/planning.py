@@ -80,8 +80,11 @@ class TravelTimes:
         """
         src = np.asarray(sources, dtype=float).reshape(-1, 2)
         tgt = np.asarray(targets, dtype=float).reshape(-1, 2)
-        sc = np.array([self._source_cell(p) for p in src.tolist()], dtype=np.int64)
-        tc = np.array(self.cells(tgt.tolist()), dtype=np.int64)
+        try:
+            sc = self.warehouse.cells_of(src)
+        except MapError:
+            sc = np.array([self._source_cell(p) for p in src.tolist()], dtype=np.int64)
+        tc = self.warehouse.cells_of(tgt)
         if not len(sc) or not len(tc):
             return np.zeros((len(sc), len(tc)))
         known = self._dist.keys()

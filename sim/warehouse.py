@@ -193,6 +193,38 @@ class Warehouse:
             raise MapError((x, y), "has no free grid cell nearby", what)
         return best
 
+    def cells_of(self, points: np.ndarray, what: str = "point") -> np.ndarray:
+        """:meth:`cell_of` for many points ``(n, 2)`` at once: the clear ones on a
+        free cell in one pass, the rest (snapped, or the first bad one's
+        :class:`MapError`) one by one."""
+        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        x, y = p[:, 0], p[:, 1]
+        r = self.inflation
+        with np.errstate(invalid="ignore"):
+            ok = (x >= r) & (x <= self.width - r) & (y >= r) & (y <= self.height - r)
+        if self.racks and len(p):
+            rects = self._rect_array
+            dx = np.maximum(
+                np.maximum(rects[None, :, 0] - x[:, None], 0.0),
+                x[:, None] - rects[None, :, 2],
+            )
+            dy = np.maximum(
+                np.maximum(rects[None, :, 1] - y[:, None], 0.0),
+                y[:, None] - rects[None, :, 3],
+            )
+            ok &= np.hypot(dx, dy).min(axis=1) > r
+        ix = np.minimum(np.where(ok, x, 0.0) / self.resolution, self.nx - 1).astype(
+            np.int64
+        )
+        iy = np.minimum(np.where(ok, y, 0.0) / self.resolution, self.ny - 1).astype(
+            np.int64
+        )
+        ok &= self.free[iy, ix]
+        out = iy * self.nx + ix
+        for k in np.flatnonzero(~ok):
+            out[k] = self.cell_of(p[k], what)
+        return out
+
     def nearest_free(self, point: Sequence[float], within_m: float) -> int | None:
         """The free cell whose centre is nearest ``point``, within ``within_m``."""
         x, y = float(point[0]), float(point[1])

@@ -64,3 +64,26 @@ def test_sealed_region_is_unreachable() -> None:
     left, right, left2 = wh.cell_of((1, 5)), wh.cell_of((8, 5)), wh.cell_of((2, 2))
     assert wh.reachable(left, left2)
     assert not wh.reachable(left, right)
+
+
+def test_cells_of_many_points_match_one_by_one(one_aisle_map: Warehouse) -> None:
+    """The batched cell lookup gives each point the cell (snapped or not) the
+    single lookup gives it, and the same error for a bad one."""
+    wh = one_aisle_map
+    rng = np.random.default_rng(5)
+    pts = rng.uniform([0, 0], [wh.width, wh.height], (2000, 2))
+    good = []
+    for p in pts:
+        try:
+            good.append((p, wh.cell_of(p)))
+        except MapError:
+            continue
+    assert 100 < len(good) < len(pts)  # some points were blocked
+    got = wh.cells_of(np.array([p for p, _ in good]))
+    assert got.tolist() == [c for _, c in good]
+    bad = next(p for p in pts if wh.why_blocked(p) is not None)
+    with pytest.raises(MapError) as one:
+        wh.cell_of(bad, "pickup")
+    with pytest.raises(MapError) as many:
+        wh.cells_of(np.array([good[0][0], bad]), "pickup")
+    assert str(many.value) == str(one.value)

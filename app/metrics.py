@@ -30,6 +30,14 @@ class ServiceMetrics:
             buckets=(10, 30, 60, 120, 300, 600, 1200, 3600),
             registry=self.registry,
         )
+        self.request_duration = Histogram(
+            "dispatcher_http_request_duration_seconds",
+            "Time the service took to answer each request (server side), by method, "
+            "route template and status class.",
+            ["method", "route", "status"],
+            buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0),
+            registry=self.registry,
+        )
         self.tasks_created = Counter(
             "dispatcher_tasks_created_total",
             "Tasks accepted by POST /v1/tasks.",

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sqlite3
 import statistics
@@ -68,6 +69,42 @@ def generated(robots: int, path: Path) -> list[dict[str, object]]:
             body["formation"] = t.formation.model_dump(exclude_none=True)
         out.append(body)
     return out
+
+
+def post_histogram(base: str) -> dict[float, float]:
+    """The server's own timing of POST /v1/tasks: cumulative counts by bucket
+    bound (s), from ``/metrics``."""
+    out: dict[float, float] = {}
+    for line in httpx.get(f"{base}/metrics", timeout=10).text.splitlines():
+        if (
+            line.startswith("dispatcher_http_request_duration_seconds_bucket")
+            and 'method="POST"' in line
+            and 'route="/v1/tasks"' in line
+        ):
+            le = line.split('le="')[1].split('"')[0]
+            bound = math.inf if le == "+Inf" else float(le)
+            out[bound] = out.get(bound, 0.0) + float(line.rsplit(" ", 1)[1])
+    return out
+
+
+def server_p99(before: dict[float, float], after: dict[float, float]) -> str:
+    """The bucket the 99th percentile of the server-side times falls in."""
+    bounds = sorted(after)
+    counts = [after[b] - before.get(b, 0.0) for b in bounds]
+    if not counts or counts[-1] <= 0:
+        return "no samples"
+    for b, c in zip(bounds, counts, strict=True):
+        if c >= 0.99 * counts[-1]:
+            share = (
+                100
+                * next(
+                    (c2 for b2, c2 in zip(bounds, counts, strict=True) if b2 >= 0.05),
+                    counts[-1],
+                )
+                / counts[-1]
+            )
+            return f"<= {1000 * b:g} ms ({share:.1f}% within 50 ms)"
+    return "over the largest bucket"
 
 
 def cpu_s(pid: int) -> float:
@@ -126,6 +163,7 @@ def main() -> int:
         server.start()
         assert server.proc is not None
         server_cpu0 = cpu_s(server.proc.pid)
+        hist0 = post_histogram(server.base)
         client_cpu0 = time.process_time()
         latencies: list[float] = []
         ids: list[str] = []
@@ -192,6 +230,7 @@ def main() -> int:
         sim_s = httpx.get(f"{server.base}/healthz").json()["sim_time_s"] - sim0
         sim_wall = time.monotonic() - t_start
         server_cpu = cpu_s(server.proc.pid) - server_cpu0
+        hist1 = post_histogram(server.base)
         client_cpu = time.process_time() - client_cpu0
         time.sleep(2.0)  # the last commands reach the runtime
         stored: Counter[str] = Counter()
@@ -233,6 +272,10 @@ def main() -> int:
         f"POST latency p50 {1000 * lat[len(lat) // 2]:.1f} ms, "
         f"p99 {1000 * lat[int(0.99 * (len(lat) - 1))]:.1f} ms, "
         f"max {1000 * lat[-1]:.1f} ms, mean {1000 * statistics.fmean(lat):.1f} ms"
+    )
+    print(
+        "POST latency as the server timed it (arrival to last byte sent): p99 "
+        + server_p99(hist0, hist1)
     )
     print(
         f"stored {sum(stored.values())} tasks, {len(stored)} distinct; 201s not "

@@ -21,7 +21,7 @@ import scenarios
 from allocation import DispatcherParams, Objective
 from app.api import events, fleet, layout, ops, robots, tasks, webhooks
 from app.api.errors import error_docs, install_handlers
-from app.api.middleware import BodyLimit
+from app.api.middleware import BodyLimit, RequestTimer
 from app.db import create_engine_for, session_factory, write_lock
 from app.metrics import ServiceMetrics
 from app.migrate import upgrade
@@ -176,6 +176,7 @@ def create_app(
             allow_headers=["Authorization", "Content-Type", "Idempotency-Key"],
         )
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_middleware(RequestTimer, metrics=metrics)  # outermost: all of it
     install_handlers(app)
     for module in (tasks, robots, fleet, layout, webhooks, events, ops):
         app.include_router(module.router)

@@ -348,6 +348,19 @@ def test_fleet_events_and_metrics(client: TestClient) -> None:
         "dispatcher_task_duration_seconds",
     ):
         assert name in text
+    # requests timed by route template (ids make no new series), the stream left out
+    client.get("/v1/tasks/t-nosuchtask", headers=AUTH)
+    lines = client.get("/metrics").text.splitlines()
+    counts = {
+        line[line.index("{") + 1 : line.rindex("}")]: float(line.rsplit(" ", 1)[1])
+        for line in lines
+        if line.startswith("dispatcher_http_request_duration_seconds_count")
+    }
+    assert counts['method="POST",route="/v1/tasks",status="2xx"'] == 1.0
+    assert counts.get('method="GET",route="/v1/tasks/{task_id}",status="4xx"') == 1.0, (
+        counts
+    )
+    assert not any("/v1/events" in k for k in counts)
 
 
 def test_restart_recovers_tasks_poses_and_keys(db_url: str) -> None:

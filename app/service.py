@@ -416,6 +416,13 @@ class TaskService:
         self.runtime.release()
 
     def _replay(self, key: str, digest: str) -> list[TaskOut] | None:
+        # most keys are new: one indexed lookup, no session, answers them
+        with self.engine.connect() as conn:
+            seen = conn.execute(
+                select(IdempotencyRow.key).where(IdempotencyRow.key == key)
+            ).first()
+        if seen is None:
+            return None
         with self.sessions() as s:
             idem = s.get(IdempotencyRow, key)
             if idem is None:

@@ -143,9 +143,10 @@ class Runtime:
         self._snapshots = SnapshotBuilder(self.sim)
         self._decisions_seen = 0
         self._robot_states: dict[str, tuple[str, str | None]] = {}
-        self._commands: queue.Queue[tuple[Callable[[Simulation], Any], Future[Any]]] = (
-            queue.Queue()
-        )
+        # (command, its future, whether a caller waits on it and reads the snapshot)
+        self._commands: queue.Queue[
+            tuple[Callable[[Simulation], Any], Future[Any], bool]
+        ] = queue.Queue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
@@ -281,14 +282,16 @@ class Runtime:
     def _run_commands(self) -> None:
         """Every queued command, then one write for all they changed."""
         done: list[tuple[Future[Any], Any, BaseException | None]] = []
+        waited = False
         with self._lock:
             while True:
                 try:
-                    fn, fut = self._commands.get_nowait()
+                    fn, fut, wait = self._commands.get_nowait()
                 except queue.Empty:
                     break
                 if not fut.set_running_or_notify_cancel():
                     continue
+                waited = waited or wait
                 try:
                     done.append((fut, fn(self.sim), None))
                 except Exception as exc:
@@ -296,7 +299,8 @@ class Runtime:
             if not done:
                 return
             self._flush()
-            self.snapshot = self._snapshots.build(self.ticks)
+            if waited:  # posted commands (new tasks) wait for the tick's snapshot
+                self.snapshot = self._snapshots.build(self.ticks)
         for fut, result, error in done:
             if error is None:
                 fut.set_result(result)
@@ -314,7 +318,7 @@ class Runtime:
             return
         fut: Future[Any] = Future()
         fut.add_done_callback(_log_failure)
-        self._commands.put((fn, fut))
+        self._commands.put((fn, fut, False))
 
     def call(self, fn: Callable[[Simulation], T], timeout: float = 10.0) -> T:
         """Run ``fn(sim)`` in the runtime (at once in deterministic mode) and return
@@ -326,7 +330,7 @@ class Runtime:
                 self.snapshot = self._snapshots.build(self.ticks)
             return result
         fut: Future[T] = Future()
-        self._commands.put((fn, fut))
+        self._commands.put((fn, fut, True))
         return fut.result(timeout)
 
     def advance(self, seconds: float) -> None:

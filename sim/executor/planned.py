@@ -128,21 +128,30 @@ def _sensed(ctx: Context, st: TrafficState) -> None:
 def _park_idle(ctx: Context, st: TrafficState) -> None:
     """Idle robots away from their parking place drive back to it, off the routes."""
     fleet = ctx.fleet
-    pts = None
-    for r in fleet.robots:
-        if not r.online or r.task is not None or r.goal is not None or r.aside:
-            continue
-        if pts is None:
-            pts = fleet.points()
+    idle = [
+        r
+        for r in fleet.robots
+        if r.online and r.task is None and r.goal is None and not r.aside
+    ]
+    if not idle:
+        return
+    rows = [r.index for r in idle]
+    here = fleet.points_of(rows)
+    spots = np.empty((len(idle), 2))
+    near = np.empty(len(idle))
+    for i, r in enumerate(idle):
         if r.errand is not None:  # kept at a charger: back onto it
-            spot, near = r.errand, 0.5
+            spots[i], near[i] = r.errand, 0.5
         else:
-            spot, near = _snap(st, _spot(ctx, st, r, pts[r.index])), st.cell_m
-        if float(np.hypot(*(pts[r.index] - spot))) > near:
-            r.goal = spot.copy()
-            r.aside = True
-            r.path = None
-            r.progress.clear()
+            spots[i] = _snap(st, _spot(ctx, st, r, here[i]))
+            near[i] = st.cell_m
+    away = np.hypot(here[:, 0] - spots[:, 0], here[:, 1] - spots[:, 1]) > near
+    for k in np.flatnonzero(away).tolist():
+        r = idle[k]
+        r.goal = spots[k].copy()
+        r.aside = True
+        r.path = None
+        r.progress.clear()
 
 
 def _spot(ctx: Context, st: TrafficState, r: RobotRun, here: np.ndarray) -> np.ndarray:
@@ -497,6 +506,8 @@ def _complete_moves(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
     near = ctx.params.traffic_reach * st.cell_m
     g = st.graph
     for aid, plan in st.plans.items():
+        if adg.next_move(aid) is None:
+            continue  # nothing left to do in this plan
         here = _point(plan, pts)
         while True:
             m = adg.next_move(aid)
@@ -517,8 +528,9 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
         return
     g = st.graph
     gate = p.traffic_gate_m
+    listed = pts.tolist()
+    stand = 0.5 * p.arrive_m + 0.1
     for aid, plan in st.plans.items():
-        here = _point(plan, pts)
         moves = adg.moves[aid]
         m0 = adg.next_move(aid)
         k0 = len(moves) if m0 is None else m0.index
@@ -534,13 +546,15 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
                 continue
             if r.goal is None and not ahead:
                 # idle: stand on the centre of its cell, holding that one only
-                c = np.array(g.center(plan.cells[-1]))
-                if math.hypot(here[0] - c[0], here[1] - c[1]) > 0.5 * p.arrive_m + 0.1:
-                    r.path, r.seg, r.plan_limit = np.vstack([here, c]), 0, 1
+                hx, hy = listed[r.index]
+                cx, cy = g.center(plan.cells[-1])
+                if math.hypot(hx - cx, hy - cy) > stand:
+                    r.path, r.seg, r.plan_limit = np.array([[hx, hy], [cx, cy]]), 0, 1
                 else:
                     r.path, r.plan_limit = None, None
                 r.held = False
                 continue
+        here = _point(plan, pts)
         if plan.way is None:
             plan.way = np.array([g.center(m.dst) for m in moves]).reshape(-1, 2)
         way = plan.way[k0 : k0 + len(ahead)]

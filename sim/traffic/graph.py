@@ -39,6 +39,7 @@ class FloorGraph:
     _into: tuple[tuple[int, ...], ...] = field(init=False, repr=False)
     _reverse: csr_matrix = field(init=False, repr=False)
     _distances: dict[int, np.ndarray] = field(init=False, repr=False)
+    _distance_lists: dict[int, list[float]] = field(init=False, repr=False)
     _nx: int = field(init=False, repr=False)
     _ny: int = field(init=False, repr=False)
     _flat: tuple[bool, ...] = field(init=False, repr=False)
@@ -81,6 +82,7 @@ class FloorGraph:
             csr_matrix((np.ones(len(src)), (src, dst)), shape=(nx * ny, nx * ny)),
         )
         object.__setattr__(self, "_distances", {})
+        object.__setattr__(self, "_distance_lists", {})
         # read on every move the planner and executor look at: kept as plain Python
         object.__setattr__(self, "_nx", nx)
         object.__setattr__(self, "_ny", ny)
@@ -160,6 +162,17 @@ class FloorGraph:
                 self._reverse, directed=True, indices=goal, unweighted=True
             )
         return cache[goal]
+
+    def distance_list(self, goal: int) -> list[float]:
+        """:meth:`distances_to` as a plain list, for searches that read it cell by
+        cell (cached with it)."""
+        cache = self._distance_lists
+        got = cache.get(goal)
+        if got is None:
+            if len(cache) > 256:
+                cache.clear()
+            got = cache[goal] = self.distances_to(goal).tolist()
+        return got
 
     def one_way(self, rect: Rect, direction: tuple[int, int]) -> FloorGraph:
         """The same floor with moves against ``direction`` (``(1, 0)`` is +x) removed

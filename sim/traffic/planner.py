@@ -15,8 +15,6 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-import numpy as np
-
 from sim.traffic.graph import FloorGraph, Footprint
 from sim.traffic.reservations import (
     NO_HOLD,
@@ -75,10 +73,11 @@ def plan_path(
     reserved within the horizon, ending where the agent may park; None if there
     is none within the limits."""
     p = params or PlanParams()
+    dist: list[float]
     if agent.anywhere:
-        dist = np.zeros(graph.nx * graph.ny)
+        dist = [0.0] * (graph.nx * graph.ny)
     else:
-        dist = graph.distances_to(agent.goal)
+        dist = graph.distance_list(agent.goal)
         if math.isinf(dist[agent.start]):
             return None
     fp = graph.disc
@@ -97,6 +96,7 @@ def plan_path(
     )
     start_cells = hold.start or frozenset(fp(agent.start, agent.radius))
     end = None if p.horizon is None else t0 + p.horizon
+    free_cell = table.free_cell
     tie = itertools.count()
     start = (agent.start, t0)
     parent: dict[tuple[int, int], tuple[int, int] | None] = {start: None}
@@ -130,13 +130,18 @@ def plan_path(
             if hold.keep and nxt == cell == agent.start and moves == 0:
                 cells = start_cells
             elif point:
-                cells = (nxt,)
+                if not free_cell(nxt, t + 1, agent.id):
+                    continue
+                if nxt != cell and not free_cell(nxt, t, agent.id):
+                    continue  # someone leaves it this step: no following into it
+                cells = ()
             else:
                 cells = fp(nxt, agent.radius)
-            if not table.free(cells, t + 1, agent.id):
-                continue
-            if nxt != cell and not table.free(cells, t, agent.id):
-                continue  # someone leaves it this step: no following into it
+            if cells:
+                if not table.free(cells, t + 1, agent.id):
+                    continue
+                if nxt != cell and not table.free(cells, t, agent.id):
+                    continue  # someone leaves it this step: no following into it
             if narrow:
                 side = graph.corners(cell, nxt)
             else:
@@ -209,7 +214,7 @@ def _rebuild(
     return out
 
 
-def _descend(graph: FloorGraph, dist: np.ndarray, cell: int) -> list[int]:
+def _descend(graph: FloorGraph, dist: list[float], cell: int) -> list[int]:
     """From ``cell`` down the distance field ``dist`` to its zero (the goal)."""
     out = [cell]
     while dist[out[-1]] > 0:

@@ -142,6 +142,16 @@ class ReservationTable:
                 return False
         return True
 
+    def free_cell(self, c: int, t: int, agent: str) -> bool:
+        """:meth:`free` for one cell (the search's inner loop asks it most)."""
+        who = self._cells.get((c, t))
+        if who is None:
+            p = self._parked.get(c)
+            if p is None or p[1] > t:
+                return True
+            who = p[0]
+        return who == agent or not self.foreign(who, agent)
+
     def swap(self, u: int, v: int, t: int, agent: str) -> bool:
         """Whether another agent crosses ``v -> u`` during ``t -> t + 1``."""
         return self.foreign(self._edges.get((v, u, t)), agent)

@@ -151,8 +151,9 @@ def main() -> int:
             "DISPATCHER_BATCH_PERIOD_S": "5",
             "DISPATCHER_EVENT_RETENTION": str(args.retention),
             "DISPATCHER_ACCESS_LOG": "true" if args.access_log else "false",
-            "DISPATCHER_TRAFFIC": args.traffic,
         }
+        if args.traffic != "reactive":  # older trees know no such setting
+            env["DISPATCHER_TRAFFIC"] = args.traffic
         if args.robots:
             site = Path(tmp) / "site.json"
             pool = generated(args.robots, site)

@@ -31,7 +31,11 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = "5899fab"
-SIM_S = {50: 120.0, 100: 90.0, 200: 60.0, 500: 30.0}
+# simulated seconds measured: flow long enough for its robots to be busy
+SIM_S = {
+    "flow": {50: 300.0, 100: 240.0, 200: 180.0, 500: 90.0},
+    "busy": {50: 120.0, 100: 90.0, 200: 60.0, 500: 30.0},
+}
 TARGET_RTF = {50: 40.0, 200: 10.0, 500: 2.0}
 TARGET_TICK = {"thesis-sim1": 0.3, "thesis-sim2": 0.6}
 
@@ -126,7 +130,7 @@ def main() -> None:
                 )
         for work in args.workloads:
             for n in args.sizes:
-                sim_s = SIM_S.get(n, 60.0) / scale
+                sim_s = SIM_S[work].get(n, 60.0) / scale
                 goal = TARGET_RTF.get(n)
                 print(
                     f"== {n} robots, {work}, planned traffic, {sim_s:g} s simulated"

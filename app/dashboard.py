@@ -334,6 +334,7 @@ class Dashboard:
         self._plot: Any = None
         self._plot_key: tuple[str, int] | None = None
         self._markers_of: Any = None  # the open-task tally the markers show
+        self._robots_sent: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # -- life cycle ----------------------------------------------------------
 
@@ -642,10 +643,17 @@ class Dashboard:
                 lod="off",
                 **_NO_SHADOW,
             )
+            self._robots_sent = (positions, wxyzs, colors)
             return
-        self._robots.batched_positions = positions
-        self._robots.batched_wxyzs = wxyzs
-        self._robots.batched_colors = colors
+        # only what changed goes out: each property set is a message to every client
+        last = self._robots_sent
+        if last is None or not np.array_equal(last[0], positions):
+            self._robots.batched_positions = positions
+        if last is None or not np.array_equal(last[1], wxyzs):
+            self._robots.batched_wxyzs = wxyzs
+        if last is None or not np.array_equal(last[2], colors):
+            self._robots.batched_colors = colors
+        self._robots_sent = (positions, wxyzs, colors)
 
     def _segments(
         self,
@@ -669,7 +677,7 @@ class Dashboard:
             )
         handle = self._lines.get(name)
         if handle is not None and handle.points.shape == pts.shape:
-            if visible:
+            if visible and not np.array_equal(handle.points, pts):
                 handle.points = pts
             if handle.visible != visible:
                 handle.visible = visible

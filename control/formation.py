@@ -17,14 +17,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
 import numpy as np
 
 from control.errors import ControlError
 from control.graphs import Formation
-from control.hqp import HQPSolver, Level, LevelResult
+from control.hqp import HQPResult, HQPSolver, Level, LevelResult
 from control.kinematics import DiffDrive, saturate
 from control.limits import (
     Inequality,
@@ -68,6 +68,7 @@ class ControllerParams:
     ramp_s: float = 3.0
     patience_s: float = 30.0
     settle_m: float = 0.005
+    turn_tolerance: float = 0.002  # rad a step: a turn changed more is solved again
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
@@ -195,6 +196,42 @@ class FormationController:
         elif self.stage is Stage.S2 and worst > self.params.jump_m:
             self.stage = Stage.S1
             self._s1_since = self.time
+        err = self.navigation.error(state.points)
+        result, commands = self._solve_at(state, err, obstacles, others)
+        # the Jacobian was taken at the heading the last command predicted; a turn
+        # that changed since drifts the shape by about v dt (d omega dt) / 2 a step,
+        # so solve once more at the turn this command makes
+        new_turn = commands[:, 1] * dt
+        old_turn = np.zeros(n) if turn is None else turn
+        if float(np.abs(new_turn - old_turn).max()) > self.params.turn_tolerance:
+            state = TeamState(poses, self.model.offset, new_turn)
+            again, again_cmd = self._solve_at(state, err, obstacles, others)
+            if not any(lv.status == "failed" for lv in again.levels):
+                result = replace(again, solve_s=result.solve_s + again.solve_s)
+                commands = again_cmd
+        self._last_omega = commands[:, 1].copy()
+        distance = float(math.hypot(err[0], err[1]))
+        return commands, TickReport(
+            self.stage,
+            errors,
+            float(err[2]),
+            distance,
+            result.solve_s,
+            result.relaxed,
+            self._stalled(distance),
+            result.levels,
+        )
+
+    def _solve_at(
+        self,
+        state: TeamState,
+        err: np.ndarray,
+        obstacles: Sequence[np.ndarray] | None,
+        others: tuple[np.ndarray, np.ndarray] | None,
+    ) -> tuple[HQPResult, np.ndarray]:
+        """The levels of this tick at ``state`` and their solution, saturated (zeros
+        when a level failed)."""
+        n = state.n
         limits: list[Inequality] = [self.wheels.inequality(state)]
         apart = self.members.inequality(state)
         if apart is not None:
@@ -209,7 +246,6 @@ class FormationController:
         levels = [
             Level("formation", self.formation_task.equation(state), tuple(limits))
         ]
-        err = self.navigation.error(state.points)
         if self.stage is Stage.S2:
             nav = self.navigation.equation(state, err)
             # ramp the push up: robots that held their S1 headings turn gently to follow
@@ -217,21 +253,8 @@ class FormationController:
             levels.append(Level("navigation", nav._replace(b=nav.b * ramp)))
         result = self.solver.solve(2 * n, levels)
         if any(lv.status == "failed" for lv in result.levels):
-            commands = np.zeros((n, 2))
-        else:
-            commands = saturate(result.x.reshape(n, 2), self.model)
-        self._last_omega = commands[:, 1].copy()
-        distance = float(math.hypot(err[0], err[1]))
-        return commands, TickReport(
-            self.stage,
-            errors,
-            float(err[2]),
-            distance,
-            result.solve_s,
-            result.relaxed,
-            self._stalled(distance),
-            result.levels,
-        )
+            return result, np.zeros((n, 2))
+        return result, saturate(result.x.reshape(n, 2), self.model)
 
     def _shared_obstacles(
         self, state: TeamState, obstacles: Sequence[np.ndarray] | None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -232,3 +233,32 @@ def test_executor_params_refuse_bad_values(changes: dict[str, object]) -> None:
 
     with pytest.raises(SimError, match=next(iter(changes))):
         ExecutorParams(**changes)  # type: ignore[arg-type]
+
+
+def test_team_turning_round_to_an_opposite_heading_holds_a_millimetre() -> None:
+    """Carried east, set down facing west: the turn on the spot changes the turn
+    rate from one tick to the next, and the controller solves again at the new
+    turn, so the shape stays within 1 mm."""
+    world = _team_world()
+    ex = Executor(world)
+    ex.assign(Job("t", ("a", "b", "c"), (6.0, 9.5), (20.0, 9.5), math.pi))
+    events = _run(ex, 300, until="completed")
+    assert events[-1].kind == "completed"
+    rec = ex.records[0]
+    assert rec.carry_max_interdistance_error_m < 0.001
+    assert rec.final_heading_error_rad is not None
+    assert rec.final_heading_error_rad < 0.01
+
+
+def test_pentagon_on_a_minimal_graph_holds_a_millimetre() -> None:
+    """Five robots in a pentagon held by the fewest edges that keep it rigid."""
+    robots = [
+        (n, [3.0 + 1.5 * k, 4.0 + (k % 2) * 2.5, 0.0]) for k, n in enumerate("abcde")
+    ]
+    world = World(_scenario(robots))
+    ex = Executor(world)
+    job = Job("p", tuple("abcde"), (8.0, 10.0), (22.0, 12.0), 1.5, graph="minimal")
+    ex.assign(job)
+    events = _run(ex, 400, until="completed")
+    assert events[-1].kind == "completed"
+    assert ex.records[0].carry_max_interdistance_error_m < 0.001

@@ -68,7 +68,7 @@ class ControllerParams:
     ramp_s: float = 3.0
     patience_s: float = 30.0
     settle_m: float = 0.005
-    turn_tolerance: float = 0.002  # rad a step: a turn changed more is solved again
+    turn_tolerance: float = 0.01  # rad a step: a turn changed more is solved again
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():

@@ -612,17 +612,15 @@ class Dispatcher:
             res.reason,
         )
 
-    def _queue_ends(
-        self, ids: list[str], now: float
-    ) -> dict[str, tuple[Point, float, float]]:
-        """Where and when each robot finishes its queued work (estimated), and the
-        energy (Wh) its started and queued work will still take (0 without an
-        energy model)."""
+    def _queued(
+        self, ids: list[str], robots: list[Robot]
+    ) -> tuple[dict[str, int], Schedule] | None:
+        """The queued (unstarted) work of robots ``ids`` as one schedule, and each
+        queued task's index in it; None when nothing is queued. :class:`InvalidPlan`
+        when a team task has a member missing from ``ids``."""
         queued = sorted({t for rid in ids for t in self._robots[rid].queue})
-        robots = self._free_robots(ids, now)
-        started = {r.id: self._started_wh(r.id, now) for r in robots}
         if not queued:
-            return {r.id: (r.position, r.available_at, started[r.id]) for r in robots}
+            return None
         tasks = [self._tasks[t] for t in queued]
         index = {t: k for k, t in enumerate(queued)}
         queues = [[index[t] for t in self._robots[rid].queue] for rid in ids]
@@ -640,7 +638,21 @@ class Dispatcher:
                 np.zeros(len(tasks)),
                 np.zeros(len(robots)),
             )
-        sched = Schedule(Problem(tuple(robots), tuple(tasks), costs, energy), queues)
+        problem = Problem(tuple(robots), tuple(tasks), costs, energy)
+        return index, Schedule(problem, queues)
+
+    def _queue_ends(
+        self, ids: list[str], now: float
+    ) -> dict[str, tuple[Point, float, float]]:
+        """Where and when each robot finishes its queued work (estimated), and the
+        energy (Wh) its started and queued work will still take (0 without an
+        energy model)."""
+        robots = self._free_robots(ids, now)
+        started = {r.id: self._started_wh(r.id, now) for r in robots}
+        got = self._queued(ids, robots)
+        if got is None:
+            return {r.id: (r.position, r.available_at, started[r.id]) for r in robots}
+        _, sched = got
         out = {}
         for k, rid in enumerate(ids):
             q = self._robots[rid].queue
@@ -657,20 +669,14 @@ class Dispatcher:
             for st in (self._robots[r] for r in ids)
             if st.active is not None
         }
-        queued = sorted({t for rid in ids for t in self._robots[rid].queue})
-        if not queued:
-            return out
-        robots = self._free_robots(ids, now)
-        tasks = [self._tasks[t] for t in queued]
-        index = {t: k for k, t in enumerate(queued)}
-        queues = [[index[t] for t in self._robots[rid].queue] for rid in ids]
-        costs = QueueCosts.along(robots, tasks, queues, self.oracle, self._legs)
         try:
-            sched = Schedule(Problem(tuple(robots), tuple(tasks), costs), queues)
+            got = self._queued(ids, self._free_robots(ids, now))
         except InvalidPlan:  # a team task with a member offline: no estimate
             return out
-        for t, k in index.items():
-            out[t] = sched.finish[k]
+        if got is not None:
+            index, sched = got
+            for t, k in index.items():
+                out[t] = sched.finish[k]
         return out
 
     def _started_wh(self, robot_id: str, now: float) -> float:

@@ -285,9 +285,3 @@ class Fleet:
     def points_of(self, rows: list[int] | slice) -> np.ndarray:
         """The estimated control points of ``rows``."""
         return offset_points(self.estimate[rows], self.model.offset)
-
-    def distances(self) -> np.ndarray:
-        """Centre-to-centre distances between every pair of robots ``(N, N)``."""
-        c = self.estimate[:, :2]
-        diff = c[:, None, :] - c[None, :, :]
-        return np.hypot(diff[..., 0], diff[..., 1])

@@ -37,6 +37,7 @@ import httpx
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from sim import TaskSpec  # noqa: E402
 from tests.app.receiver import Receiver, receiver  # noqa: E402
 
 KEY = "chaos-harness-key-0123456789"
@@ -66,6 +67,21 @@ def demo_bodies() -> list[dict[str, Any]]:
                 body[k] = t[k]
         out.append(body)
     return out
+
+
+def spec_body(t: TaskSpec) -> dict[str, Any]:
+    """A scenario task as a ``POST /v1/tasks`` body."""
+    body: dict[str, Any] = {
+        "pickup": {"x": t.pickup[0], "y": t.pickup[1]},
+        "dropoff": {"x": t.dropoff[0], "y": t.dropoff[1]},
+        "robots_required": t.robots_required,
+        "priority": t.priority,
+    }
+    if t.dropoff_heading is not None:
+        body["dropoff_heading"] = t.dropoff_heading
+    if t.formation is not None:
+        body["formation"] = t.formation.model_dump(exclude_none=True)
+    return body
 
 
 class Server:

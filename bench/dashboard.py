@@ -20,8 +20,9 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -35,6 +36,9 @@ from app.schemas import TaskIn  # noqa: E402
 from app.service import TaskService  # noqa: E402
 from sim import Scenario, TaskSpec, generate_scenario  # noqa: E402
 from tests.chromium import Chromium  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "bench"))
+from chaos import spec_body  # noqa: E402
 
 BROWSER_CPUS: set[int] | None = None
 WIDTH, HEIGHT = 1400, 850
@@ -58,29 +62,13 @@ def workload() -> tuple[Scenario, list[TaskSpec]]:
 
 
 def body(t: TaskSpec) -> TaskIn:
-    data: dict[str, Any] = {
-        "pickup": {"x": t.pickup[0], "y": t.pickup[1]},
-        "dropoff": {"x": t.dropoff[0], "y": t.dropoff[1]},
-        "robots_required": t.robots_required,
-        "priority": t.priority,
-    }
-    if t.dropoff_heading is not None:
-        data["dropoff_heading"] = t.dropoff_heading
-    if t.formation is not None:
-        data["formation"] = t.formation.model_dump(exclude_none=True)
-    return TaskIn.model_validate(data)
+    return TaskIn.model_validate(spec_body(t))
 
 
-class Frozen(Dashboard):
-    """The control: the page is served and rendered, but never updated."""
-
-    def frame(self) -> None:
-        return None
-
-
-def run(dashboard: bool, seconds: float, frozen: bool = False) -> dict[str, float]:
-    """One run; tick-time figures and what the dashboard did."""
-    sc, tasks = workload()
+@contextmanager
+def service_on(sc: Scenario) -> Iterator[tuple[Runtime, TaskService]]:
+    """The service's runtime (real time, 20 Hz, CNP) and task service on ``sc``,
+    over a fresh SQLite file; stopped and closed on the way out."""
     with tempfile.TemporaryDirectory() as tmp:
         url = f"sqlite:///{tmp}/bench.db"
         upgrade(url)
@@ -94,7 +82,24 @@ def run(dashboard: bool, seconds: float, frozen: bool = False) -> dict[str, floa
             speed=1.0,
             lock=lock,
         )
-        service = TaskService(runtime, lock)
+        try:
+            yield runtime, TaskService(runtime, lock)
+        finally:
+            runtime.stop()
+            engine.dispose()
+
+
+class Frozen(Dashboard):
+    """The control: the page is served and rendered, but never updated."""
+
+    def frame(self) -> None:
+        return None
+
+
+def run(dashboard: bool, seconds: float, frozen: bool = False) -> dict[str, float]:
+    """One run; tick-time figures and what the dashboard did."""
+    sc, tasks = workload()
+    with service_on(sc) as (runtime, service):
         dash = None
         browser = None
         teams_seen = 0
@@ -128,12 +133,10 @@ def run(dashboard: bool, seconds: float, frozen: bool = False) -> dict[str, floa
                 1000 * statistics.fmean(dash.frame_s) if dash and dash.frame_s else 0.0
             )
         finally:
-            runtime.stop()
             if browser is not None:
                 browser.close()
             if dash is not None:
                 dash.stop()
-            engine.dispose()
     ordered = sorted(ticks)
     return {
         "mean_ms": 1000 * statistics.fmean(ticks),

@@ -20,7 +20,6 @@ import socket
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -29,14 +28,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from dashboard import body  # noqa: E402
+from dashboard import body, service_on  # noqa: E402
 
-from allocation import DispatcherParams  # noqa: E402
 from app.dashboard import Dashboard  # noqa: E402
-from app.db import create_engine_for, write_lock  # noqa: E402
-from app.migrate import upgrade  # noqa: E402
-from app.runtime import Runtime  # noqa: E402
-from app.service import TaskService  # noqa: E402
 from sim import Scenario, TaskSpec, generate_scenario  # noqa: E402
 
 CLIENT = r"""
@@ -87,20 +81,7 @@ def workload(robots: int) -> tuple[Scenario, list[TaskSpec]]:
 def run(robots: int, mode: str, seconds: float, client_cpus: set[int] | None) -> dict:
     """One run in ``mode`` (off, idle, client): CPU per simulated second, frames."""
     sc, tasks = workload(robots)
-    with tempfile.TemporaryDirectory() as tmp:
-        url = f"sqlite:///{tmp}/bench.db"
-        upgrade(url)
-        engine = create_engine_for(url)
-        lock = write_lock(engine)
-        runtime = Runtime(
-            sc,
-            engine,
-            DispatcherParams(method="cnp", batch_period_s=2.0),
-            control_rate_hz=20.0,
-            speed=1.0,
-            lock=lock,
-        )
-        service = TaskService(runtime, lock)
+    with service_on(sc) as (runtime, service):
         dash = None
         client = None
         out: dict[str, Any] = {}
@@ -151,7 +132,6 @@ def run(robots: int, mode: str, seconds: float, client_cpus: set[int] | None) ->
                 "busy": sum(1 for r in runtime.snapshot.robots if r.task is not None),
             }
         finally:
-            runtime.stop()
             if client is not None:
                 client.terminate()
                 got, _ = client.communicate(timeout=10)
@@ -161,7 +141,6 @@ def run(robots: int, mode: str, seconds: float, client_cpus: set[int] | None) ->
                     out["mib"] = int(parts[-1]) / 2**20
             if dash is not None:
                 dash.stop()
-            engine.dispose()
     return out
 
 

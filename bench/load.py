@@ -30,19 +30,20 @@ import threading
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 
-from chaos import AUTH, Server, demo_bodies  # noqa: E402
+from chaos import AUTH, Server, demo_bodies, spec_body  # noqa: E402
 
 sys.path.insert(0, str(ROOT))
 from sim import generate_scenario  # noqa: E402
 
 
-def generated(robots: int, path: Path) -> list[dict[str, object]]:
+def generated(robots: int, path: Path) -> list[dict[str, Any]]:
     """Write a generated warehouse of ``robots`` robots (no tasks) to ``path``;
     its tasks as API bodies."""
     sc = generate_scenario(
@@ -57,18 +58,7 @@ def generated(robots: int, path: Path) -> list[dict[str, object]]:
     doc = sc.model_dump(mode="json", exclude_none=True)
     doc["tasks"] = []
     path.write_text(json.dumps(doc))
-    out: list[dict[str, object]] = []
-    for t in sc.tasks:
-        body: dict[str, object] = {
-            "pickup": {"x": t.pickup[0], "y": t.pickup[1]},
-            "dropoff": {"x": t.dropoff[0], "y": t.dropoff[1]},
-            "robots_required": t.robots_required,
-            "priority": t.priority,
-        }
-        if t.formation is not None:
-            body["formation"] = t.formation.model_dump(exclude_none=True)
-        out.append(body)
-    return out
+    return [spec_body(t) for t in sc.tasks]
 
 
 def post_histogram(base: str) -> dict[float, float]:

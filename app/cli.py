@@ -311,10 +311,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--traffic",
-        choices=("reactive", "planned"),
+        choices=("reactive", "planned", "pibt"),
         default="reactive",
-        help="reactive give-way rules (default), or paths reserved in space and "
-        "time, executed in their planned order (experimental)",
+        help="reactive give-way rules (default); planned: windowed space-time A*; "
+        "pibt: guided lifelong PIBT; both planners executed in their planned order",
     )
     p.add_argument(
         "--objective",

@@ -74,7 +74,7 @@ class Settings(BaseSettings):
     method: Literal["cnp", "tabu", "auto"] = "auto"
     objective: Literal["travel", "makespan", "completion", "lateness"] = "completion"
     replan_queued: bool = False
-    traffic: Literal["reactive", "planned"] = "reactive"
+    traffic: Literal["reactive", "planned", "pibt"] = "reactive"
     time_budget_s: float = 0.2
     retry_budget: int = 2
     host: str = "127.0.0.1"

@@ -127,9 +127,9 @@ def main() -> int:
     ap.add_argument("--max-time", type=float, default=4000.0, metavar="S")
     ap.add_argument(
         "--traffic",
-        choices=("reactive", "planned", "both"),
-        default="both",
-        help="which traffic layer to run (default both, side by side)",
+        choices=("reactive", "planned", "pibt", "all"),
+        default="all",
+        help="which traffic layer to run (default all three, side by side)",
     )
     args = ap.parse_args()
     cases = (
@@ -137,7 +137,7 @@ def main() -> int:
         if args.quick
         else [CASES[n] for n in (args.cases or CASES)]
     )
-    modes = ("reactive", "planned") if args.traffic == "both" else (args.traffic,)
+    modes = ("reactive", "planned", "pibt") if args.traffic == "all" else (args.traffic,)
     for case, mode in ((c, m) for c in cases for m in modes):
         r = measure(case, args.max_time, mode)
         print(

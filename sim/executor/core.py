@@ -80,7 +80,7 @@ class Executor:
             params,
             self.maps,
             self.log,
-            planned.build(self._ctx) if params.traffic == "planned" else None,
+            planned.build(self._ctx) if params.traffic != "reactive" else None,
             self.parking,
         )
         self.batteries = Batteries.of(world.scenario)

@@ -9,7 +9,11 @@ from control import ControllerParams
 from sim.drive import DriveParams
 from sim.errors import SimError
 
-__all__ = ["ExecutorParams", "noise_aware"]
+__all__ = ["TRAFFIC_MODES", "ExecutorParams", "noise_aware"]
+
+TRAFFIC_MODES = ("reactive", "planned", "pibt")
+"""The traffic policies: the reactive rules alone, windowed space-time A*, and
+guided lifelong PIBT."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +82,10 @@ class ExecutorParams:
     traffic_gate_m: float = 1.0  # someone this close to a cell's centre: do not enter
     traffic_robot_safety: float = 1.05  # robot_safety when driving a planned path
     traffic_max_expansions: int = 1500  # per agent and window
+    # guided PIBT ("pibt")
+    traffic_lane_cost: float = 3.0  # a move against its soft one-way lane (1: none)
+    traffic_turn_cost: float = 0.25  # a quarter turn, in steps (under 0.45)
+    traffic_low_moves: int = 2  # an agent with fewer moves left asks for a plan
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -85,10 +93,10 @@ class ExecutorParams:
             if f.name in ("drive", "controller"):
                 continue
             if f.name == "traffic":
-                if value not in ("planned", "reactive"):
+                if value not in TRAFFIC_MODES:
                     raise SimError(
-                        f"executor params: traffic must be 'planned' or 'reactive', "
-                        f"got {value!r}"
+                        f"executor params: traffic must be one of "
+                        f"{', '.join(TRAFFIC_MODES)}, got {value!r}"
                     )
                 continue
             if f.name == "traffic_cell_m" and value == 0:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -52,15 +53,18 @@ def build(ctx: Context) -> TrafficState:
     cell = p.traffic_cell_m if p.traffic_cell_m > 0 else 2 * radius + 0.25
     wh = ctx.maps.warehouse
     free = _free_cells(ctx.maps.planner, wh.width, wh.height, cell)
-    st = TrafficState(_graph(ctx, free, cell), cell)
+    st = TrafficState(_graph(ctx, free, cell, p.traffic != "pibt"), cell)
     st.map_version = ctx.maps.planner.version
     st.home = ctx.fleet.points().copy()
     return st
 
 
-def _graph(ctx: Context, free: np.ndarray, cell: float) -> FloorGraph:
-    """The robots' cells, 8-connected, with the scenario's one-way lanes."""
-    g = FloorGraph(free, cell, diagonal=True)
+def _graph(
+    ctx: Context, free: np.ndarray, cell: float, diagonal: bool = True
+) -> FloorGraph:
+    """The robots' cells, 8-connected (PIBT's: 4-), with the scenario's one-way
+    lanes."""
+    g = FloorGraph(free, cell, diagonal=diagonal)
     for lane in ctx.fleet.world.scenario.map.one_way:
         g = g.one_way(lane.rect, lane.step)
     return g
@@ -93,7 +97,13 @@ def update(ctx: Context, st: TrafficState) -> None:
         st.key = key
         st.dirty = True
     since = fleet.time - st.planned_at
-    if since >= p.traffic_replan_s or (st.dirty and since >= p.traffic_min_replan_s):
+    if p.traffic == "pibt":
+        from sim.executor import pibt
+
+        due = st.dirty or pibt.running_low(ctx, st)
+    else:
+        due = st.dirty
+    if since >= p.traffic_replan_s or (due and since >= p.traffic_min_replan_s):
         _replan(ctx, st, pts)
         _complete_moves(ctx, st, pts)
     _apply(ctx, st, pts)
@@ -118,7 +128,7 @@ def _sensed(ctx: Context, st: TrafficState) -> None:
     wh = ctx.maps.warehouse
     st.map_version = ctx.maps.planner.version
     free = _free_cells(ctx.maps.planner, wh.width, wh.height, st.cell_m)
-    st.graph = _graph(ctx, free, st.cell_m)
+    st.graph = _graph(ctx, free, st.cell_m, ctx.params.traffic != "pibt")
     st.snapped.clear()
     st.team_graphs.clear()
     st.dirty = True
@@ -268,12 +278,63 @@ def _start(g: FloorGraph, pt: np.ndarray, own: frozenset[int]) -> int | None:
     return best
 
 
+@dataclass(eq=False)
+class Survey:
+    """The fleet as a plan starts from it: ``movers`` (rank, agent, its plan part)
+    to plan, lowest rank first; ``statics`` bodies that stand (id, cell, cells held);
+    ``zones`` the floor of teams gathering or forming (id, centre cell, cells);
+    ``shares`` each gathering member's zone; ``graphs`` a team agent's own graph."""
+
+    movers: list[tuple[int, Agent, AgentPlan]]
+    statics: list[tuple[str, int, frozenset[int]]]
+    zones: list[tuple[str, int, frozenset[int]]]
+    shares: dict[str, str]
+    graphs: dict[str, FloorGraph]
+
+
 def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
     """Plan the whole fleet again from where it stands (one RHCR window)."""
     fleet, p = ctx.fleet, ctx.params
     st.planned_at = fleet.time
     st.dirty = False
     st.replans += 1
+    if p.traffic == "pibt":
+        from sim.executor import pibt  # the guided PIBT policy builds on this survey
+
+        sv = survey(ctx, st, pts)
+        paths = pibt.plan(ctx, st, sv)
+        install(ctx, st, sv, paths)
+        return
+    sv = survey(ctx, st, pts)
+    movers, statics, zones, shares, graphs = (
+        sv.movers,
+        sv.statics,
+        sv.zones,
+        sv.shares,
+        sv.graphs,
+    )
+    g = st.graph
+    params = PlanParams(
+        horizon=p.traffic_horizon, commit=True, max_expansions=p.traffic_max_expansions
+    )
+    firm = set(st.firm)
+    paths, stuck = _plan(g, shares, statics, zones, movers, graphs, params, firm)
+    first = {a.id for _, a, _ in movers if a.id in stuck and not a.anywhere}
+    if first:
+        # again, those that found no way first; idle ones that could not be pushed
+        # aside stand firm where they are, so nobody plans through them
+        movers.sort(key=lambda m: (m[1].id not in first, m[0]))
+        firm |= set(stuck)
+        paths, stuck = _plan(g, shares, statics, zones, movers, graphs, params, firm)
+    # idle robots that could not be pushed aside stand firm in the next plan too
+    st.firm = [a.id for _, a, _ in movers if a.id in stuck and a.anywhere]
+    st.promoted = stuck
+    install(ctx, st, sv, paths)
+
+
+def survey(ctx: Context, st: TrafficState, pts: np.ndarray) -> Survey:
+    """Who plans, who stands, and which floor teams hold, from where all stand."""
+    fleet, p = ctx.fleet, ctx.params
     g = st.graph
     hold_m = p.traffic_hold_m
     groups: dict[str, str] = {}  # each robot's (or team's) task group
@@ -378,36 +439,30 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
             (rank, agent, AgentPlan(r.id, [r.index], [], goal_pt, group, goal))
         )
     movers.sort(key=lambda m: m[0])
-    params = PlanParams(
-        horizon=p.traffic_horizon, commit=True, max_expansions=p.traffic_max_expansions
-    )
-    firm = set(st.firm)
-    paths, stuck = _plan(g, shares, statics, zones, movers, graphs, params, firm)
-    first = {a.id for _, a, _ in movers if a.id in stuck and not a.anywhere}
-    if first:
-        # again, those that found no way first; idle ones that could not be pushed
-        # aside stand firm where they are, so nobody plans through them
-        movers.sort(key=lambda m: (m[1].id not in first, m[0]))
-        firm |= set(stuck)
-        paths, stuck = _plan(g, shares, statics, zones, movers, graphs, params, firm)
-    # idle robots that could not be pushed aside stand firm in the next plan too
-    st.firm = [a.id for _, a, _ in movers if a.id in stuck and a.anywhere]
-    st.promoted = stuck
+    return Survey(movers, statics, zones, shares, graphs)
+
+
+def install(
+    ctx: Context, st: TrafficState, sv: Survey, paths: dict[str, list[int]]
+) -> None:
+    """Put ``paths`` in force: each agent's plan part, and the dependency graph of
+    their passages that execution follows."""
+    fleet, g = ctx.fleet, st.graph
     plans: dict[str, AgentPlan] = {}
     adg_paths: dict[str, Sequence[int]] = {}
     radii: dict[str, Footprint] = {}
     holds: dict[str, Hold] = {}
-    for _, a, plan in movers:
+    for _, a, plan in sv.movers:
         plan.cells = paths.get(a.id, [a.start])
         plans[a.id] = plan
         adg_paths[a.id] = plan.cells
         radii[a.id] = a.radius
         holds[a.id] = a.hold
-    for sid, cell, cover in statics:
+    for sid, cell, cover in sv.statics:
         adg_paths[sid] = [cell]
         holds[sid] = Hold(cover)
     st.plans = plans
-    st.adg = DependencyGraph(g, adg_paths, radii, 0, holds, shares)
+    st.adg = DependencyGraph(g, adg_paths, radii, 0, holds, sv.shares)
     for r in fleet.robots:
         r.progress.clear()
     for t in fleet.tasks.values():

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.traffic import DependencyGraph, FloorGraph
+from sim.traffic import DependencyGraph, FloorGraph, Guidance
 
 __all__ = ["AgentPlan", "TrafficState"]
 
@@ -50,3 +50,6 @@ class TrafficState:
     key: tuple[object, ...] = ()
     home: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     snapped: dict[tuple[float, float], np.ndarray] = field(default_factory=dict)
+    guidance: Guidance | None = None  # PIBT's move costs on ``graph``
+    since: dict[str, tuple[object, float]] = field(default_factory=dict)  # goal set
+    clear_of: dict[str, frozenset[int]] = field(default_factory=dict)  # a team's way

@@ -8,6 +8,8 @@ paths and permissions to move.
 
 from sim.traffic.dependency import DependencyGraph, Move
 from sim.traffic.graph import FloorGraph, Footprint
+from sim.traffic.guidance import Guidance
+from sim.traffic.pibt import PibtAgent, pibt_step, rollout
 from sim.traffic.planner import Agent, PlanParams, plan_fleet, plan_path
 from sim.traffic.reservations import (
     NO_HOLD,
@@ -26,13 +28,17 @@ __all__ = [
     "DependencyGraph",
     "FloorGraph",
     "Footprint",
+    "Guidance",
     "Hold",
     "Move",
+    "PibtAgent",
     "PlanParams",
     "ReservationConflict",
     "ReservationTable",
     "find_conflicts",
     "footprints",
+    "pibt_step",
     "plan_fleet",
     "plan_path",
+    "rollout",
 ]

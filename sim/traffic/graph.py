@@ -127,6 +127,11 @@ class FloorGraph:
             return ()
         return (uy * self.nx + vx, vy * self.nx + ux)
 
+    @property
+    def adjacency(self) -> tuple[tuple[int, ...], ...]:
+        """Every cell's :meth:`neighbours`, indexed by cell (for hot loops)."""
+        return self._adjacent
+
     def neighbours(self, cell: int) -> tuple[int, ...]:
         """Cells one move away."""
         return self._adjacent[cell]

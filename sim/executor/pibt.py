@@ -1,0 +1,275 @@
+"""Guided lifelong PIBT traffic: each plan moves the fleet a few PIBT steps ahead
+(:func:`sim.traffic.rollout`) on the 4-connected cell graph under the guidance
+costs (:class:`sim.traffic.Guidance`), and the dependency graph executes it, as
+LSMART executes PIBT on differential-drive robots.
+
+Carrying teams stay large agents, planned first by windowed space-time A* with their
+footprint; their cells at each step are closed to PIBT, and a robot standing where a
+team is about to be moves off first. The floor of a team gathering or forming is
+closed to everyone but its members; a robot on it follows the way out. A team that
+PIBT could not clear a way for stands for this plan (the next plan tries again, the
+robot in its way first).
+
+The survey of the fleet, the execution and the replanning clock are shared with the
+windowed planner (:mod:`sim.executor.planned`); a plan is made when a goal changes,
+when an agent has fewer than ``traffic_low_moves`` moves left short of its goal, and
+at least every ``traffic_replan_s``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+from sim.executor.context import Context
+from sim.executor.state import Phase
+from sim.executor.traffic_state import TrafficState
+from sim.traffic import (
+    NO_HOLD,
+    Guidance,
+    Hold,
+    PibtAgent,
+    PlanParams,
+    ReservationConflict,
+    ReservationTable,
+    footprints,
+    plan_path,
+    rollout,
+)
+
+if TYPE_CHECKING:
+    from sim.executor.planned import Survey
+
+__all__ = ["guidance", "plan", "running_low"]
+
+_CARRYING, _WORKING = 20.0, 10.0  # priority above idle robots, in steps
+
+
+def guidance(ctx: Context, st: TrafficState) -> Guidance:
+    """The guidance graph of the floor in force (built again when the floor
+    changes)."""
+    g = st.guidance
+    if g is None or g.graph is not st.graph:
+        g = st.guidance = Guidance.lanes(st.graph, ctx.params.traffic_lane_cost)
+    return g
+
+
+def running_low(ctx: Context, st: TrafficState) -> bool:
+    """Whether some agent has fewer than ``traffic_low_moves`` moves left in the plan
+    in force and has not reached its goal: time to roll the plan on."""
+    adg = st.adg
+    if adg is None:
+        return True
+    low = ctx.params.traffic_low_moves
+    for aid, plan in st.plans.items():
+        if plan.goal_cell is None or (plan.cells and plan.cells[-1] == plan.goal_cell):
+            continue
+        m = adg.next_move(aid)
+        left = 0 if m is None else len(adg.moves[aid]) - m.index
+        if left < low:
+            return True
+    return False
+
+
+def plan(ctx: Context, st: TrafficState, sv: Survey) -> dict[str, list[int]]:
+    """Every mover's timed cells for the next ``traffic_horizon`` steps: teams by
+    space-time A*, then every robot by PIBT round them."""
+    p, fleet = ctx.params, ctx.fleet
+    g = st.graph
+    guide = guidance(ctx, st)
+    steps = p.traffic_horizon
+    teams = [(rank, a, pl) for rank, a, pl in sv.movers if len(pl.rows) > 1]
+    robots = [(rank, a, pl) for rank, a, pl in sv.movers if len(pl.rows) == 1]
+    # robots hold their one cell: the plan is PIBT's, cell by cell
+    sv.movers[:] = [
+        (rank, replace(a, hold=NO_HOLD) if len(pl.rows) == 1 else a, pl)
+        for rank, a, pl in sv.movers
+    ]
+    standing: frozenset[int] = frozenset(
+        c for _, _, cells in sv.statics for c in cells
+    )
+    zone_of = {zid: cells for zid, _, cells in sv.zones}
+    all_zones = frozenset(c for cells in zone_of.values() for c in cells)
+    team_paths = _plan_teams(st, sv, robots, teams, steps)
+    kept: set[str] = set()
+    for _ in range(3):
+        covers = {
+            a.id: footprints(g, team_paths[a.id], a.radius, a.hold)
+            for _, a, _ in teams
+        }
+        closed_steps = [
+            standing.union(*(c[min(k, len(c) - 1)] for c in covers.values()))
+            for k in range(steps + 1)
+        ]
+        agents = _agents(ctx, st, guide, robots, sv.shares, zone_of, all_zones)
+        paths = rollout(
+            g.adjacency,
+            guide.costs,
+            g.nx,
+            agents,
+            steps,
+            closed_steps.__getitem__,
+            p.traffic_turn_cost,
+            st.replans,
+        )
+        blocked, blockers = _in_the_way(teams, covers, robots, paths)
+        if not blocked:
+            break
+        for tid in blocked:
+            a = next(a for _, a, _ in teams if a.id == tid)
+            team_paths[tid] = [a.start]
+            # the robots in its way pull off the floor it would have swept, first
+            sweep = frozenset().union(*covers[tid])
+            for rid in blockers:
+                st.clear_of[rid] = st.clear_of.get(rid, frozenset()) | sweep
+                kept.add(rid)
+    for rid in list(st.clear_of):
+        if rid not in kept:
+            del st.clear_of[rid]
+    out = {a.id: path for (_, a, _), path in zip(robots, paths, strict=True)}
+    out.update(team_paths)
+    for _, a, pl in robots:
+        r = fleet.robots[pl.rows[0]]
+        r.held = False
+    return out
+
+
+def _plan_teams(
+    st: TrafficState,
+    sv: Survey,
+    robots: list,
+    teams: list,
+    steps: int,
+) -> dict[str, list[int]]:
+    """Carrying teams' timed cells by windowed space-time A*, round what stands
+    and the floor teams hold, robots where they are for a step (PIBT clears them)."""
+    g = st.graph
+    table = ReservationTable(g, sv.shares)
+    for sid, cell, cover in sv.statics:
+        with contextlib.suppress(ReservationConflict):
+            table.reserve(sid, [cell], 0, 0, hold=Hold(cover, cover, cell))
+    for _, a, _ in robots:
+        with contextlib.suppress(ReservationConflict):
+            table.reserve(a.id, [a.start, a.start], 0, 0, park=False)
+    for zid, cell, cells in sv.zones:
+        with contextlib.suppress(ReservationConflict):
+            table.reserve(zid, [cell], 0, 0, hold=Hold(cells, cells, cell))
+    params = PlanParams(horizon=steps, commit=True, max_expansions=4000)
+    out: dict[str, list[int]] = {}
+    for _, a, _ in teams:
+        path = plan_path(sv.graphs.get(a.id, g), table, a, 0, params)
+        if path is not None:
+            try:
+                table.reserve(a.id, path, 0, a.radius, hold=a.hold)
+            except ReservationConflict:
+                path = None
+        if path is None:
+            path = [a.start]
+            with contextlib.suppress(ReservationConflict):
+                table.reserve(a.id, [a.start] * (steps + 1), 0, a.radius, hold=a.hold)
+        out[a.id] = path
+    return out
+
+
+def _agents(
+    ctx: Context,
+    st: TrafficState,
+    guide: Guidance,
+    robots: list,
+    shares: dict[str, str],
+    zone_of: dict[str, frozenset[int]],
+    all_zones: frozenset[int],
+) -> list[PibtAgent]:
+    """The robots as PIBT agents: goal tables, priorities (steps since the goal was
+    set, above idle robots for work, more for a load on), headings, closed floor."""
+    fleet = ctx.fleet
+    step_s = st.cell_m / max(fleet.model.max_speed, 1e-6)
+    quarter = math.pi / 2
+    holds = _goal_holds(ctx, st, guide, robots)
+    closed_of: dict[tuple[str | None, str | None], frozenset[int]] = {}
+    out = []
+    for i, (_, a, pl) in enumerate(robots):
+        r = fleet.robots[pl.rows[0]]
+        run = fleet.task_of(r)
+        since = st.since.get(a.id)
+        key = (r.task, a.goal if not a.anywhere else None)
+        if since is None or since[0] != key:
+            since = st.since[a.id] = (key, fleet.time)
+        zid = shares.get(a.id)
+        zones = all_zones - zone_of.get(zid, frozenset()) if zid else all_zones
+        if a.anywhere or pl.goal_cell is None:
+            base, dist, goal = 0.0, None, -1
+        else:
+            base = _CARRYING if run is not None and run.phase is Phase.CARRYING else (
+                _WORKING if run is not None else 1.0
+            )
+            goal = a.goal
+            # round the floor teams hold (it stays closed a while), unless the goal
+            # lies on it: then up to its edge, to wait there
+            dist = guide.table(goal, zones)
+            if math.isinf(dist[a.start]):
+                dist = guide.table(goal)
+        prio = base + (fleet.time - since[1]) / step_s + (i % 97) / 97.0
+        avoid = st.clear_of.get(a.id)
+        mine = a.id if a.id in holds else None
+        closed = closed_of.get((zid, mine))
+        if closed is None:
+            goals = [c for h, cells in holds.items() if h != a.id for c in cells]
+            closed = closed_of[(zid, mine)] = zones.union(goals)
+        theta = float(fleet.estimate[r.index, 2])
+        heading = int(round(theta / quarter)) % 4
+        if avoid:
+            closed = closed | avoid
+        ag = PibtAgent(a.start, dist, prio, base, heading, goal, closed)
+        if a.start in closed:
+            ag.exit = guide.exit_table(closed)
+            ag.priority += 1000.0 if avoid else 500.0
+        out.append(ag)
+    return out
+
+
+def _goal_holds(
+    ctx: Context, st: TrafficState, guide: Guidance, robots: list
+) -> dict[str, frozenset[int]]:
+    """The floor round a goal point that the robot about to reach it holds alone:
+    its last approach (the point lies off the cell's centre) needs the cells beside
+    it clear. Of the robots bound for one goal cell, the nearest holds it, once it
+    is within two steps; the others wait outside."""
+    nearest: dict[int, tuple[float, str, object]] = {}
+    for _, a, pl in robots:
+        if a.anywhere or pl.goal_cell is None or pl.goal_point is None:
+            continue
+        d = guide.table(a.goal)[a.start]
+        best = nearest.get(a.goal)
+        if best is None or d < best[0]:
+            nearest[a.goal] = (d, a.id, pl.goal_point)
+    reach = ctx.params.traffic_hold_m
+    out: dict[str, frozenset[int]] = {}
+    for goal, (d, aid, pt) in nearest.items():
+        if d <= 3.0:
+            from sim.executor.planned import _cover
+
+            out[aid] = _cover(st.graph, pt, reach) | {goal}
+    return out
+
+
+def _in_the_way(
+    teams: list, covers: dict, robots: list, paths: list[list[int]]
+) -> tuple[list[str], list[str]]:
+    """Teams whose planned cells a robot still stands on at some step (PIBT could
+    not clear them: these wait this plan), and those robots."""
+    out: list[str] = []
+    who: list[str] = []
+    for _, a, _ in teams:
+        cover = covers[a.id]
+        for (_, ra, _), path in zip(robots, paths, strict=True):
+            hit = any(
+                path[k] in cover[min(k, len(cover) - 1)] for k in range(1, len(path))
+            )
+            if hit:
+                if a.id not in out:
+                    out.append(a.id)
+                who.append(ra.id)
+    return out, who

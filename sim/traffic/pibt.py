@@ -1,0 +1,224 @@
+"""Priority Inheritance with Backtracking (PIBT; Okumura et al., "Priority
+Inheritance with Backtracking for Iterative Multi-agent Path Finding", AIJ 2022),
+lifelong and guided, as the League of Robot Runners winners build on it (WPPL 2023,
+EPIBT 2024).
+
+One step moves the whole fleet by at most one cell each. Agents choose in priority
+order, each taking the free neighbour (or its own cell) that is cheapest to its goal
+under the guidance costs, with a penalty for turning; an agent that wants a cell
+another stands on *pushes* it: the other inherits the priority and must move first,
+and if it cannot, the first tries its next choice (backtracking). Priorities grow
+with the steps since an agent last reached a goal, so every agent reaches its goal
+in time on a graph where every pair of adjacent cells lies on a cycle (AIJ 2022,
+Thm. 2).
+
+Two additions make its steps safe to execute on robots through the dependency graph
+(:mod:`sim.traffic.dependency`): a ring of agents each moving into the cell the next
+one vacates (which the original allows) is turned into a wait, since robots a cell
+apart cannot rotate at once; and cells held by others (teams planned before the
+fleet, a team's floor while it forms, robots that cannot move) are closed step by
+step, and an agent standing on a cell that closes moves off it first.
+
+Pure of the executor: it reads cells, goals, priorities and what is closed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+__all__ = ["PibtAgent", "pibt_step", "rollout", "TURN_PENALTY"]
+
+TURN_PENALTY = 0.25
+"""Default cost of a quarter turn, in steps: a differential-drive robot turns on the
+spot before it drives off in a new direction (a half turn costs twice that). A turn
+never costs as much as a wait (one step), so an agent's best move always beats
+standing, which PIBT's guarantee of reaching goals rests on."""
+
+_CYCLE = 1 << 20  # marks an agent's place in the chain being followed
+
+
+@dataclass
+class PibtAgent:
+    """One robot as PIBT sees it: its ``cell``, the cost-to-go table of its goal
+    (``dist[c]``: guided cost from cell ``c``; None: no goal, it may stand
+    anywhere), ``priority`` (higher chooses first), ``base`` (what the priority
+    falls back to at the goal), ``heading`` (the last move's direction index, or
+    -1), and ``exit``: a cost-to-go table out of floor closed to it that it stands
+    on (it follows that until it is out)."""
+
+    cell: int
+    dist: Sequence[float] | None
+    priority: float = 0.0
+    base: float = 0.0
+    heading: int = -1
+    goal: int = -1
+    closed: frozenset[int] = field(default_factory=frozenset)
+    exit: Sequence[float] | None = None
+
+
+def _direction(u: int, v: int, nx: int) -> int:
+    """0 +x, 1 +y, 2 -x, 3 -y; -1 for no move."""
+    d = v - u
+    if d == 1:
+        return 0
+    if d == -1:
+        return 2
+    if d == nx:
+        return 1
+    if d == -nx:
+        return 3
+    return -1
+
+
+def _turn(heading: int, direction: int) -> int:
+    """Quarter turns between two direction indices (0, 1 or 2)."""
+    if heading < 0 or direction < 0:
+        return 0
+    k = (direction - heading) % 4
+    return 2 if k == 2 else (k & 1)
+
+
+def pibt_step(
+    adjacent: Sequence[Sequence[int]],
+    move_cost: Sequence[Sequence[float]],
+    nx: int,
+    agents: Sequence[PibtAgent],
+    closed_next: frozenset[int] | set[int] = frozenset(),
+    turn_penalty: float = TURN_PENALTY,
+    tie: int = 0,
+) -> list[int]:
+    """Every agent's cell after one step (``out[i]`` for ``agents[i]``).
+
+    ``adjacent[u]`` lists the cells one move from ``u``, ``move_cost[u][k]`` the
+    guided cost of the move to ``adjacent[u][k]``; ``closed_next`` the cells nobody
+    may be on after the step (besides each agent's own ``closed``). ``tie`` varies
+    the deterministic tie-break between calls.
+    """
+    n = len(agents)
+    here = [a.cell for a in agents]
+    occupied: dict[int, int] = {c: i for i, c in enumerate(here)}
+    taken: dict[int, int] = {}
+    out = [-1] * n
+
+    def candidates(i: int) -> list[int]:
+        a = agents[i]
+        u = a.cell
+        dist = a.exit if a.exit is not None else a.dist
+        closed = a.closed
+        scored: list[tuple[float, int]] = []
+        hd = a.heading
+        salt = (i * 2654435761 + tie * 40503) & 0xFFFF
+        for k, v in enumerate(adjacent[u]):
+            if v in closed_next or (v in closed and a.exit is None):
+                continue
+            base = dist[v] if dist is not None else 0.0
+            if base == float("inf"):
+                continue
+            cost = move_cost[u][k] + base
+            t = _turn(hd, _direction(u, v, nx))
+            if t:
+                cost += min(turn_penalty * t, 0.9)
+            scored.append((cost + ((salt ^ (v * 40503)) & 0xFF) * 1e-6, v))
+        if u not in closed_next and a.exit is None:
+            stay = (dist[u] if dist is not None else 0.0) + 1.0
+            if dist is None:
+                stay -= 0.5  # nothing to do: standing beats wandering
+            scored.append((stay, u))
+        scored.sort()
+        return [v for _, v in scored]
+
+    def choose(i: int, parent: int) -> bool:
+        u = here[i]
+        for v in candidates(i):
+            if v in taken:
+                continue
+            j = occupied.get(v, -1)
+            if j >= 0 and j != i and out[j] == u:
+                continue  # no swap
+            if parent >= 0 and v == here[parent]:
+                continue  # no swap with the agent that pushed it
+            out[i] = v
+            taken[v] = i
+            if j >= 0 and j != i and out[j] < 0 and not choose(j, i):
+                out[i] = -1  # j stays on v (it took it back)
+                continue
+            return True
+        out[i] = u
+        taken[u] = i
+        return False
+
+    order = sorted(range(n), key=lambda i: -agents[i].priority)
+    for i in order:
+        if here[i] in closed_next or here[i] in agents[i].closed:
+            if out[i] < 0:
+                choose(i, -1)
+    for i in order:
+        if out[i] < 0:
+            choose(i, -1)
+    _break_rings(here, out, occupied)
+    return out
+
+
+def _break_rings(here: list[int], out: list[int], occupied: dict[int, int]) -> None:
+    """Agents moving round a ring, each into the cell the next one leaves in the
+    same step, wait instead: no robot can enter a cell before its occupant has left,
+    so a ring would lock the dependency graph. Nobody else moves into a ring's cells
+    (each is taken by the ring member behind), so the wait is safe."""
+    n = len(out)
+    mark = [0] * n
+    for s in range(n):
+        if mark[s]:
+            continue
+        chain: list[int] = []
+        i = s
+        while i >= 0 and not mark[i]:
+            mark[i] = _CYCLE
+            chain.append(i)
+            v = out[i]
+            if v == here[i]:
+                break
+            i = occupied.get(v, -1)
+        if i >= 0 and mark[i] == _CYCLE and out[i] != here[i]:
+            ring = chain[chain.index(i) :]
+            if len(ring) > 2:
+                for k in ring:
+                    out[k] = here[k]
+        for k in chain:
+            mark[k] = 1
+
+
+def rollout(
+    adjacent: Sequence[Sequence[int]],
+    move_cost: Sequence[Sequence[float]],
+    nx: int,
+    agents: Sequence[PibtAgent],
+    steps: int,
+    closed_at: Callable[[int], frozenset[int] | set[int]] | None = None,
+    turn_penalty: float = TURN_PENALTY,
+    tie: int = 0,
+) -> list[list[int]]:
+    """Each agent's cells over ``steps`` PIBT steps (``paths[i][k]`` at step ``k``,
+    ``paths[i][0]`` its cell now). Priorities grow by one a step away from the goal
+    and fall back to ``base`` on it; ``closed_at(k)`` is what is closed at step
+    ``k``. The agents are updated in place (cells, headings, priorities)."""
+    paths = [[a.cell] for a in agents]
+    nobody: frozenset[int] = frozenset()
+    for k in range(1, steps + 1):
+        closed = closed_at(k) if closed_at is not None else nobody
+        nxt = pibt_step(
+            adjacent, move_cost, nx, agents, closed, turn_penalty, tie * 7919 + k
+        )
+        for i, a in enumerate(agents):
+            v = nxt[i]
+            if v != a.cell:
+                a.heading = _direction(a.cell, v, nx)
+                a.cell = v
+            if a.exit is not None and v not in a.closed:
+                a.exit = None
+            if a.goal == v or a.dist is None:
+                a.priority = a.base
+            else:
+                a.priority += 1.0
+            paths[i].append(v)
+    return paths

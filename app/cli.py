@@ -183,6 +183,58 @@ def _settings(args: argparse.Namespace) -> Any:
         raise CliError(f"{where}: {msg}" if where else msg) from None
 
 
+def layout_report(scenario: Any) -> dict[str, Any]:
+    """Dead ends and one-lane bridges of the scenario's traffic cells (PIBT's cell
+    graph), with where they are in metres."""
+    from sim import World
+    from sim.executor import Executor
+    from sim.traffic import check_layout
+
+    ex = Executor(World(scenario), ExecutorParams(traffic="pibt"))
+    g = ex.floor
+    assert g is not None
+    rep = check_layout(g)
+
+    def at(cells: tuple[int, ...]) -> list[list[float]]:
+        return [[round(c, 2) for c in g.center(k)] for k in cells]
+
+    return {
+        "scenario": scenario.name,
+        "cell_m": g.resolution,
+        "cells": rep.cells,
+        "components": rep.components,
+        "dead_ends": at(rep.dead_ends),
+        "cut_vertices": at(rep.cut_vertices),
+        "clean": rep.clean,
+    }
+
+
+def _layout_line(rep: dict[str, Any]) -> str:
+    return (
+        f"layout {rep['scenario']}: {rep['cells']} cells of {rep['cell_m']:g} m, "
+        f"{rep['components']} connected floor(s), {len(rep['dead_ends'])} dead "
+        f"end(s), {len(rep['cut_vertices'])} one-lane bridge cell(s)"
+    )
+
+
+def _cmd_check_layout(args: argparse.Namespace) -> int:
+    scenario = load_scenario(_scenario_path(args.scenario))
+    rep = layout_report(scenario)
+    if args.json:
+        print(json.dumps(rep))
+        return 0
+    print(_layout_line(rep))
+    for name, key in (("dead end", "dead_ends"), ("bridge", "cut_vertices")):
+        pts = rep[key]
+        shown = ", ".join(f"({x:g}, {y:g})" for x, y in pts[:20])
+        if pts:
+            more = f" and {len(pts) - 20} more" if len(pts) > 20 else ""
+            print(f"  {name}s at {shown}{more}")
+    if rep["clean"]:
+        print("  clean: every cell lies on a loop, as PIBT's guarantee needs")
+    return 0
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     import secrets
 
@@ -198,6 +250,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     scenario = load_service_scenario(settings.scenario)
     build_world(scenario)  # every robot, place and task checked against the map
     _check_ports(settings)
+    rep = layout_report(scenario)
+    if not rep["clean"]:
+        print(f"warning: {_layout_line(rep)}; see dispatcher check-layout")
     if not settings.keys():
         key = secrets.token_urlsafe(32)
         settings.api_keys = [ApiKey(sha256=hash_key(key), role="operator")]
@@ -350,6 +405,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--database", metavar="URL", help="database URL (default SQLite)")
     p.set_defaults(func=_cmd_serve)
+
+    p = sub.add_parser(
+        "check-layout",
+        help="dead ends and one-lane bridges of a scenario's traffic cells",
+    )
+    p.add_argument("scenario", help="scenario file or shipped scenario name")
+    p.add_argument("--json", action="store_true", help="the report as JSON")
+    p.set_defaults(func=_cmd_check_layout)
 
     p = sub.add_parser("db", help="database schema")
     dbsub = p.add_subparsers(dest="db_command", required=True)

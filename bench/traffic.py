@@ -137,7 +137,8 @@ def main() -> int:
         if args.quick
         else [CASES[n] for n in (args.cases or CASES)]
     )
-    modes = ("reactive", "planned", "pibt") if args.traffic == "all" else (args.traffic,)
+    every = ("reactive", "planned", "pibt")
+    modes = every if args.traffic == "all" else (args.traffic,)
     for case, mode in ((c, m) for c in cases for m in modes):
         r = measure(case, args.max_time, mode)
         print(

@@ -32,6 +32,7 @@ from sim.executor.state import (
 )
 from sim.executor.surroundings import Surroundings
 from sim.neighbours import RackIndex
+from sim.traffic import FloorGraph
 from sim.warehouse import Warehouse
 from sim.world import World
 
@@ -119,6 +120,12 @@ class Executor:
     def records(self) -> list[FormationRecord]:
         """How each team carry went, oldest first (ended tasks' until forgotten)."""
         return self.fleet.records
+
+    @property
+    def floor(self) -> FloorGraph | None:
+        """The traffic layer's cell graph (None under the reactive rules alone)."""
+        tr = self._ctx.traffic
+        return None if tr is None else tr.graph
 
     @property
     def sensed_obstacles(self) -> set[int]:

@@ -21,9 +21,11 @@ from __future__ import annotations
 import contextlib
 import math
 from dataclasses import replace
-from typing import TYPE_CHECKING
+
+import numpy as np
 
 from sim.executor.context import Context
+from sim.executor.planned import Survey, _cover
 from sim.executor.state import Phase
 from sim.executor.traffic_state import TrafficState
 from sim.traffic import (
@@ -38,9 +40,6 @@ from sim.traffic import (
     plan_path,
     rollout,
 )
-
-if TYPE_CHECKING:
-    from sim.executor.planned import Survey
 
 __all__ = ["guidance", "plan", "running_low"]
 
@@ -76,7 +75,7 @@ def running_low(ctx: Context, st: TrafficState) -> bool:
 def plan(ctx: Context, st: TrafficState, sv: Survey) -> dict[str, list[int]]:
     """Every mover's timed cells for the next ``traffic_horizon`` steps: teams by
     space-time A*, then every robot by PIBT round them."""
-    p, fleet = ctx.params, ctx.fleet
+    p = ctx.params
     g = st.graph
     guide = guidance(ctx, st)
     steps = p.traffic_horizon
@@ -87,17 +86,14 @@ def plan(ctx: Context, st: TrafficState, sv: Survey) -> dict[str, list[int]]:
         (rank, replace(a, hold=NO_HOLD) if len(pl.rows) == 1 else a, pl)
         for rank, a, pl in sv.movers
     ]
-    standing: frozenset[int] = frozenset(
-        c for _, _, cells in sv.statics for c in cells
-    )
+    standing: frozenset[int] = frozenset(c for _, _, cells in sv.statics for c in cells)
     zone_of = {zid: cells for zid, _, cells in sv.zones}
     all_zones = frozenset(c for cells in zone_of.values() for c in cells)
     team_paths = _plan_teams(st, sv, robots, teams, steps)
     kept: set[str] = set()
     for _ in range(3):
         covers = {
-            a.id: footprints(g, team_paths[a.id], a.radius, a.hold)
-            for _, a, _ in teams
+            a.id: footprints(g, team_paths[a.id], a.radius, a.hold) for _, a, _ in teams
         }
         closed_steps = [
             standing.union(*(c[min(k, len(c) - 1)] for c in covers.values()))
@@ -130,9 +126,6 @@ def plan(ctx: Context, st: TrafficState, sv: Survey) -> dict[str, list[int]]:
             del st.clear_of[rid]
     out = {a.id: path for (_, a, _), path in zip(robots, paths, strict=True)}
     out.update(team_paths)
-    for _, a, pl in robots:
-        r = fleet.robots[pl.rows[0]]
-        r.held = False
     return out
 
 
@@ -187,7 +180,7 @@ def _agents(
     fleet = ctx.fleet
     step_s = st.cell_m / max(fleet.model.max_speed, 1e-6)
     quarter = math.pi / 2
-    holds = _goal_holds(ctx, st, guide, robots)
+    holds = _goal_holds(ctx, st, guide, robots, shares)
     closed_of: dict[tuple[str | None, str | None], frozenset[int]] = {}
     out = []
     for i, (_, a, pl) in enumerate(robots):
@@ -202,8 +195,10 @@ def _agents(
         if a.anywhere or pl.goal_cell is None:
             base, dist, goal = 0.0, None, -1
         else:
-            base = _CARRYING if run is not None and run.phase is Phase.CARRYING else (
-                _WORKING if run is not None else 1.0
+            base = (
+                _CARRYING
+                if run is not None and run.phase is Phase.CARRYING
+                else (_WORKING if run is not None else 1.0)
             )
             goal = a.goal
             # round the floor teams hold (it stays closed a while), unless the goal
@@ -219,7 +214,7 @@ def _agents(
             goals = [c for h, cells in holds.items() if h != a.id for c in cells]
             closed = closed_of[(zid, mine)] = zones.union(goals)
         theta = float(fleet.estimate[r.index, 2])
-        heading = int(round(theta / quarter)) % 4
+        heading = round(theta / quarter) % 4
         if avoid:
             closed = closed | avoid
         ag = PibtAgent(a.start, dist, prio, base, heading, goal, closed)
@@ -231,15 +226,23 @@ def _agents(
 
 
 def _goal_holds(
-    ctx: Context, st: TrafficState, guide: Guidance, robots: list
+    ctx: Context,
+    st: TrafficState,
+    guide: Guidance,
+    robots: list,
+    shares: dict[str, str],
 ) -> dict[str, frozenset[int]]:
     """The floor round a goal point that the robot about to reach it holds alone:
     its last approach (the point lies off the cell's centre) needs the cells beside
-    it clear. Of the robots bound for one goal cell, the nearest holds it, once it
-    is within two steps; the others wait outside."""
-    nearest: dict[int, tuple[float, str, object]] = {}
+    it clear. Of the robots bound for one goal cell, the one on it holds it; the
+    others wait outside (held sooner, the hold would lock a robot in its way). A
+    team member's slot needs none: its team's floor keeps others out, and its
+    team-mates' slots are closer."""
+    nearest: dict[int, tuple[float, str, np.ndarray]] = {}
     for _, a, pl in robots:
         if a.anywhere or pl.goal_cell is None or pl.goal_point is None:
+            continue
+        if a.id in shares:
             continue
         d = guide.table(a.goal)[a.start]
         best = nearest.get(a.goal)
@@ -248,9 +251,7 @@ def _goal_holds(
     reach = ctx.params.traffic_hold_m
     out: dict[str, frozenset[int]] = {}
     for goal, (d, aid, pt) in nearest.items():
-        if d <= 3.0:
-            from sim.executor.planned import _cover
-
+        if d <= 0.0:
             out[aid] = _cover(st.graph, pt, reach) | {goal}
     return out
 

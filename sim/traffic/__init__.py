@@ -9,6 +9,7 @@ paths and permissions to move.
 from sim.traffic.dependency import DependencyGraph, Move
 from sim.traffic.graph import FloorGraph, Footprint
 from sim.traffic.guidance import Guidance
+from sim.traffic.layout import LayoutReport, check_layout
 from sim.traffic.pibt import PibtAgent, pibt_step, rollout
 from sim.traffic.planner import Agent, PlanParams, plan_fleet, plan_path
 from sim.traffic.reservations import (
@@ -30,11 +31,13 @@ __all__ = [
     "Footprint",
     "Guidance",
     "Hold",
+    "LayoutReport",
     "Move",
     "PibtAgent",
     "PlanParams",
     "ReservationConflict",
     "ReservationTable",
+    "check_layout",
     "find_conflicts",
     "footprints",
     "pibt_step",

@@ -13,11 +13,12 @@ in time on a graph where every pair of adjacent cells lies on a cycle (AIJ 2022,
 Thm. 2).
 
 Two additions make its steps safe to execute on robots through the dependency graph
-(:mod:`sim.traffic.dependency`): a ring of agents each moving into the cell the next
-one vacates (which the original allows) is turned into a wait, since robots a cell
-apart cannot rotate at once; and cells held by others (teams planned before the
-fleet, a team's floor while it forms, robots that cannot move) are closed step by
-step, and an agent standing on a cell that closes moves off it first.
+(:mod:`sim.traffic.dependency`): a move that would close a ring of agents, each
+moving into the cell the next one vacates (which the original allows), is skipped
+for the agent's next choice, since robots a cell apart cannot rotate at once; and
+cells held by others (teams planned before the fleet, a team's floor while it
+forms, robots that cannot move) are closed step by step, and an agent standing on
+a cell that closes moves off it first.
 
 Pure of the executor: it reads cells, goals, priorities and what is closed.
 """
@@ -27,7 +28,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-__all__ = ["PibtAgent", "pibt_step", "rollout", "TURN_PENALTY"]
+__all__ = ["TURN_PENALTY", "PibtAgent", "pibt_step", "rollout"]
 
 TURN_PENALTY = 0.25
 """Default cost of a quarter turn, in steps: a differential-drive robot turns on the
@@ -128,6 +129,20 @@ def pibt_step(
         scored.sort()
         return [v for _, v in scored]
 
+    def closes_ring(i: int, j: int) -> bool:
+        """Whether following the agents moving on from ``j`` (each into the next
+        one's cell) leads back to ``i``."""
+        for _ in range(n):
+            w = out[j]
+            if w < 0 or w == here[j]:
+                return False
+            j = occupied.get(w, -1)
+            if j < 0:
+                return False
+            if j == i:
+                return True
+        return False
+
     def choose(i: int, parent: int) -> bool:
         u = here[i]
         for v in candidates(i):
@@ -138,6 +153,8 @@ def pibt_step(
                 continue  # no swap
             if parent >= 0 and v == here[parent]:
                 continue  # no swap with the agent that pushed it
+            if j >= 0 and j != i and out[j] >= 0 and closes_ring(i, j):
+                continue  # robots cannot rotate: try the next cell instead
             out[i] = v
             taken[v] = i
             if j >= 0 and j != i and out[j] < 0 and not choose(j, i):
@@ -150,9 +167,8 @@ def pibt_step(
 
     order = sorted(range(n), key=lambda i: -agents[i].priority)
     for i in order:
-        if here[i] in closed_next or here[i] in agents[i].closed:
-            if out[i] < 0:
-                choose(i, -1)
+        if (here[i] in closed_next or here[i] in agents[i].closed) and out[i] < 0:
+            choose(i, -1)
     for i in order:
         if out[i] < 0:
             choose(i, -1)

@@ -1,0 +1,217 @@
+"""Guided PIBT (``sim.traffic.pibt``, ``sim.traffic.guidance``) and the executor
+driving with it (``ExecutorParams(traffic="pibt")``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.simulation import Simulation
+from sim import generate_scenario
+from sim.errors import SimError
+from sim.executor import ExecutorParams
+from sim.traffic import (
+    DependencyGraph,
+    FloorGraph,
+    Guidance,
+    PibtAgent,
+    check_layout,
+    rollout,
+)
+from sim.traffic.pibt import pibt_step
+
+
+def _grid(nx: int, ny: int, blocked: tuple[tuple[int, int], ...] = ()) -> FloorGraph:
+    free = np.ones((ny, nx), dtype=bool)
+    for ix, iy in blocked:
+        free[iy, ix] = False
+    return FloorGraph(free, 1.0)
+
+
+def _agents(
+    guide: Guidance, pairs: list[tuple[int, int]], priorities: list[float] | None = None
+) -> list[PibtAgent]:
+    out = []
+    for k, (start, goal) in enumerate(pairs):
+        prio = priorities[k] if priorities else float(k) / len(pairs)
+        out.append(PibtAgent(start, guide.table(goal), prio, 0.0, -1, goal))
+    return out
+
+
+def _check_steps(g: FloorGraph, paths: list[list[int]]) -> None:
+    """No two agents on one cell, none swap, every step a move or a wait."""
+    steps = len(paths[0])
+    for k in range(steps):
+        cells = [p[k] for p in paths]
+        assert len(set(cells)) == len(cells), f"vertex conflict at step {k}"
+        if k == 0:
+            continue
+        for p in paths:
+            assert p[k] == p[k - 1] or p[k] in g.neighbours(p[k - 1])
+        moves = {(p[k - 1], p[k]) for p in paths if p[k] != p[k - 1]}
+        for u, v in moves:
+            assert (v, u) not in moves, f"swap at step {k}"
+
+
+def test_guided_table_is_the_cheapest_cost_with_lanes() -> None:
+    """Along row 0 (+x lane) a move costs 1, against it 3: the cost-to-go from the
+    left end to the right is 4 on a 5-cell row, from the right end to the left 12,
+    or less round another row if that is cheaper."""
+    g = _grid(5, 1)
+    guide = Guidance.lanes(g, against=3.0)
+    assert guide.table(4)[0] == pytest.approx(4.0)
+    assert guide.table(0)[4] == pytest.approx(12.0)
+    two = Guidance.lanes(_grid(5, 2), against=3.0)
+    # down the -x lane of row 1: up (column 4 runs +y: 1), 4 along (4), down
+    # (column 0 runs +y: against, 3)
+    assert two.table(0)[4] == pytest.approx(8.0)
+    with pytest.raises(ValueError, match="against"):
+        Guidance.lanes(g, against=0.5)
+
+
+def test_tables_go_round_closed_floor() -> None:
+    """A closed cell in the middle of a corridor row: the way round it is longer,
+    and a goal beyond a wall of closed cells is out of reach."""
+    g = _grid(5, 3)
+    guide = Guidance.lanes(g, against=1.0)
+    open_cost = guide.table(14)[0]
+    wall = frozenset({2, 7, 12})
+    assert open_cost == pytest.approx(6.0)
+    assert np.isinf(guide.table(14, wall)[0])
+    assert guide.table(14, frozenset({7}))[0] == pytest.approx(6.0)
+    exit_ = guide.exit_table(frozenset({0, 1, 5, 6}))
+    assert exit_[0] == pytest.approx(2.0) and exit_[2] == 0.0
+
+
+def test_the_higher_priority_agent_pushes_the_other_round_a_bypass() -> None:
+    """Head-on in a corridor with a three-cell bypass beside it: the urgent agent
+    pushes the other, which gives way into the bypass, and both get through
+    (priority inheritance with backtracking, where plain prioritised moves would
+    lock)."""
+    g = _grid(7, 2, blocked=tuple((ix, 1) for ix in (0, 1, 5, 6)))
+    guide = Guidance.lanes(g, against=1.0)
+    agents = _agents(guide, [(0, 6), (6, 0)], [10.0, 1.0])
+    paths = rollout(g.adjacency, guide.costs, g.nx, agents, 20)
+    _check_steps(g, paths)
+    assert paths[0][-1] == 6 and paths[1][-1] == 0
+    assert {9, 10, 11} & set(paths[1])  # it went round through the bypass
+
+
+def test_a_crowd_on_an_open_floor_reaches_every_goal() -> None:
+    """Twenty agents with goals shuffled over a 10x6 floor with racks: each reaches
+    its goal within the rollout (it may be pushed off again later), with no
+    conflict at any step (AIJ 2022, Thm. 2: every pair of adjacent cells lies on a
+    cycle here), and most stay there."""
+    racks = tuple((ix, iy) for ix in (2, 3, 6, 7) for iy in (2, 3))
+    g = _grid(10, 6, racks)
+    cells = [c for c in range(60) if g.is_free(c)]
+    rng = np.random.default_rng(3)
+    starts = [int(c) for c in rng.choice(cells, 20, replace=False)]
+    goals = [int(c) for c in rng.permutation(starts)]
+    guide = Guidance.lanes(g, against=2.0)
+    agents = _agents(guide, list(zip(starts, goals, strict=True)))
+    paths = rollout(g.adjacency, guide.costs, g.nx, agents, 80)
+    _check_steps(g, paths)
+    assert all(goal in p for p, goal in zip(paths, goals, strict=True))
+    assert sum(p[-1] == goal for p, goal in zip(paths, goals, strict=True)) >= 15
+
+
+def test_a_ring_waits_instead_of_rotating() -> None:
+    """Four agents on a 2x2 square, each wanting the next one's cell: a rotation
+    would need each to enter a cell before its occupant left, so all four wait;
+    the dependency graph of the result has no cycle."""
+    g = _grid(2, 2)
+    guide = Guidance.lanes(g, against=1.0)
+    # 0 -> 1 -> 3 -> 2 -> 0, clockwise
+    agents = _agents(guide, [(0, 1), (1, 3), (3, 2), (2, 0)])
+    out = pibt_step(g.adjacency, guide.costs, g.nx, agents)
+    assert out == [0, 1, 3, 2]
+    adg = DependencyGraph(
+        g,
+        {str(i): [a.cell, o] for i, (a, o) in enumerate(zip(agents, out, strict=True))},
+    )
+    assert not adg.has_cycle()
+
+
+def test_following_is_allowed_and_ordered_by_the_dependency_graph() -> None:
+    """A train of three agents in a row moves at once, each into the cell the next
+    leaves: the dependency graph makes each wait for the one ahead."""
+    g = _grid(6, 1)
+    guide = Guidance.lanes(g, against=1.0)
+    agents = _agents(guide, [(0, 3), (1, 4), (2, 5)])
+    paths = rollout(g.adjacency, guide.costs, g.nx, agents, 3)
+    _check_steps(g, paths)
+    assert [p[1] for p in paths] == [1, 2, 3]
+    adg = DependencyGraph(g, {str(i): p for i, p in enumerate(paths)})
+    assert not adg.has_cycle()
+    assert not adg.ready("0") and adg.ready("2")
+
+
+def test_closed_cells_are_left_and_never_entered() -> None:
+    """A cell closed from step 1 on (a team about to drive over it): the agent on
+    it moves off first, and nobody enters it."""
+    g = _grid(4, 3)
+    guide = Guidance.lanes(g, against=1.0)
+    agents = _agents(guide, [(5, 5), (4, 6)], [1.0, 5.0])
+    closed = frozenset({5})
+    paths = rollout(g.adjacency, guide.costs, g.nx, agents, 6, lambda k: closed)
+    _check_steps(g, paths)
+    assert all(5 not in (p[k] for p in paths) for k in range(1, 7))
+
+
+def test_turns_cost_less_than_a_wait() -> None:
+    """With headings, an agent facing away from its goal still moves towards it
+    (a turn costs under a step) rather than waiting."""
+    g = _grid(3, 1)
+    guide = Guidance.lanes(g, against=1.0)
+    a = PibtAgent(1, guide.table(2), 1.0, 0.0, 2, 2)  # faces -x, goal at +x
+    assert pibt_step(g.adjacency, guide.costs, g.nx, [a], turn_penalty=0.45) == [2]
+
+
+@pytest.mark.slow
+def test_pibt_runs_a_generated_warehouse_to_the_end() -> None:
+    """Every task of a small generated warehouse of single-robot tasks, all posted
+    at once, done under PIBT traffic with no collision."""
+    sc = generate_scenario(10, 40, 0.0, seed=2, rows=3, blocks=2, cross_aisle_m=3.5)
+    sim = Simulation(sc, seed=0, executor=ExecutorParams(traffic="pibt"))
+    m = sim.run(1500.0).metrics
+    assert m["tasks_completed"] == m["tasks_total"] == 40
+    assert sum(m["collisions"].values()) == 0
+    assert m["traffic"]["mode"] == "pibt"
+
+
+def test_pibt_is_a_traffic_mode_and_others_are_refused() -> None:
+    """The params name the three policies and refuse others with the field named."""
+    assert ExecutorParams(traffic="pibt").traffic == "pibt"
+
+    with pytest.raises(SimError, match="traffic must be one of"):
+        ExecutorParams(traffic="lacam")
+
+
+def test_check_layout_finds_dead_ends_and_bridges() -> None:
+    """Two 3x3 rooms joined by a one-cell corridor with a spur: the corridor's
+    cells are bridges (cut vertices), the spur's tip a dead end; an open room is
+    clean."""
+    free = np.zeros((3, 9), dtype=bool)
+    free[:, 0:3] = True
+    free[:, 6:9] = True
+    free[1, 3:6] = True  # the corridor, row 1
+    free[0, 4] = True  # a spur below its middle
+    rep = check_layout(FloorGraph(free, 1.0))
+    assert rep.dead_ends == (4,)
+    assert set(rep.cut_vertices) == {11, 12, 13, 14, 15}
+    assert rep.components == 1 and not rep.clean
+    assert check_layout(_grid(4, 4)).clean
+
+
+def test_the_cli_reports_the_layout(capsys: pytest.CaptureFixture[str]) -> None:
+    """``dispatcher check-layout`` on a shipped scenario: one JSON report."""
+    import json
+
+    from app.cli import main
+
+    assert main(["check-layout", "warehouse-demo", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["cells"] > 100 and rep["clean"] is True
+    assert main(["check-layout", "no-such-scenario"]) == 2
+    assert "no such file" in capsys.readouterr().err

@@ -11,7 +11,7 @@ import numpy as np
 
 from control import Formation, TickReport, integrate, offset_points
 from sim.energy import Batteries
-from sim.executor import aside, planned, single, team, traffic
+from sim.executor import aside, pibt, planned, single, team, traffic
 from sim.executor.context import Context
 from sim.executor.endings import finish, release
 from sim.executor.events import EventLog, ExecEvent
@@ -76,12 +76,15 @@ class Executor:
         self.log = EventLog(self.fleet)
         self._ctx = Context(self.fleet, params, self.maps, self.log)
         self.parking = Parking.of(world.scenario)
+        tr = planned.build(self._ctx) if params.traffic != "reactive" else None
+        if tr is not None and params.traffic == "pibt":
+            tr.planner, tr.running_low = pibt.plan, pibt.running_low
         self._ctx = Context(
             self.fleet,
             params,
             self.maps,
             self.log,
-            planned.build(self._ctx) if params.traffic != "reactive" else None,
+            tr,
             self.parking,
         )
         self.batteries = Batteries.of(world.scenario)

@@ -97,12 +97,7 @@ def update(ctx: Context, st: TrafficState) -> None:
         st.key = key
         st.dirty = True
     since = fleet.time - st.planned_at
-    if p.traffic == "pibt":
-        from sim.executor import pibt
-
-        due = st.dirty or pibt.running_low(ctx, st)
-    else:
-        due = st.dirty
+    due = st.dirty or (st.running_low is not None and st.running_low(ctx, st))
     if since >= p.traffic_replan_s or (due and since >= p.traffic_min_replan_s):
         _replan(ctx, st, pts)
         _complete_moves(ctx, st, pts)
@@ -298,12 +293,9 @@ def _replan(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
     st.planned_at = fleet.time
     st.dirty = False
     st.replans += 1
-    if p.traffic == "pibt":
-        from sim.executor import pibt  # the guided PIBT policy builds on this survey
-
+    if st.planner is not None:  # another policy (PIBT) plans from this survey
         sv = survey(ctx, st, pts)
-        paths = pibt.plan(ctx, st, sv)
-        install(ctx, st, sv, paths)
+        install(ctx, st, sv, st.planner(ctx, st, sv))
         return
     sv = survey(ctx, st, pts)
     movers, statics, zones, shares, graphs = (

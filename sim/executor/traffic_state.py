@@ -5,6 +5,7 @@ The behaviour that fills it is :mod:`sim.executor.planned`."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -53,3 +54,7 @@ class TrafficState:
     guidance: Guidance | None = None  # PIBT's move costs on ``graph``
     since: dict[str, tuple[object, float]] = field(default_factory=dict)  # goal set
     clear_of: dict[str, frozenset[int]] = field(default_factory=dict)  # a team's way
+    # a policy that plans from the windowed planner's survey (PIBT), and its test
+    # for a plan running out; None: windowed space-time A* on the clock
+    planner: Callable[..., dict[str, list[int]]] | None = None
+    running_low: Callable[..., bool] | None = None

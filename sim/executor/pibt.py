@@ -25,7 +25,7 @@ from dataclasses import replace
 import numpy as np
 
 from sim.executor.context import Context
-from sim.executor.planned import Survey, _cover
+from sim.executor.planned import Survey, _cover, plan_reserved
 from sim.executor.state import Phase
 from sim.executor.traffic_state import TrafficState
 from sim.traffic import (
@@ -37,7 +37,6 @@ from sim.traffic import (
     ReservationConflict,
     ReservationTable,
     footprints,
-    plan_path,
     rollout,
 )
 
@@ -152,12 +151,7 @@ def _plan_teams(
     params = PlanParams(horizon=steps, commit=True, max_expansions=4000)
     out: dict[str, list[int]] = {}
     for _, a, _ in teams:
-        path = plan_path(sv.graphs.get(a.id, g), table, a, 0, params)
-        if path is not None:
-            try:
-                table.reserve(a.id, path, 0, a.radius, hold=a.hold)
-            except ReservationConflict:
-                path = None
+        path = plan_reserved(sv.graphs.get(a.id, g), table, a, params)
         if path is None:
             path = [a.start]
             with contextlib.suppress(ReservationConflict):

@@ -503,12 +503,7 @@ def _plan(
             _hold_zones(table, zones)
             zones_held = True
         table.release(a.id)
-        path = plan_path(graphs.get(a.id, g), table, a, 0, params)
-        if path is not None:
-            try:
-                table.reserve(a.id, path, 0, a.radius, hold=a.hold)
-            except ReservationConflict:
-                path = None
+        path = plan_reserved(graphs.get(a.id, g), table, a, params)
         if path is None:
             stuck.append(a.id)
             for tail in ([a.start] * window, [a.start], [a.start, a.start]):
@@ -522,6 +517,19 @@ def _plan(
     if not zones_held:
         _hold_zones(table, zones)
     return paths, stuck
+
+
+def plan_reserved(
+    g: FloorGraph, table: ReservationTable, a: Agent, params: PlanParams
+) -> list[int] | None:
+    """The agent's space-time path, reserved in ``table``; None if it has none."""
+    path = plan_path(g, table, a, 0, params)
+    if path is not None:
+        try:
+            table.reserve(a.id, path, 0, a.radius, hold=a.hold)
+        except ReservationConflict:
+            path = None
+    return path
 
 
 def _hold_zones(

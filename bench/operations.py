@@ -11,7 +11,13 @@ deadline. The same shift runs three ways, each as ``dispatcher simulate`` runs i
   urgency by slack.
 
     python bench/operations.py [--hours H] [--robots N] [--tasks-per-hour K]
-                               [--runs operations infinite blind] [--jobs J]
+                               [--variant operations infinite blind] [--jobs J]
+                               [--results DIR] [--fresh]
+
+Variants run one after another (``--jobs`` side by side) and each prints as it ends;
+its metrics are saved under ``--results`` (``bench/results/operations/``), and a run
+of the same shift later loads them instead of running that variant again, so an
+8-hour shift can be measured a variant at a time across sessions.
 
 It prints, per run: tasks done, throughput (tasks per hour of the shift), robots that
 ran flat, charges and charging time, the lowest charge, on-time share of the tasks
@@ -25,9 +31,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import traceback
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +46,9 @@ import numpy as np  # noqa: E402
 from allocation import DispatcherParams, Objective  # noqa: E402
 from app.simulation import Simulation  # noqa: E402
 from sim import Scenario, Warehouse, generate_scenario, parse_scenario  # noqa: E402
+
+VARIANTS = ("operations", "infinite", "blind")
+RESULTS = Path(__file__).resolve().parent / "results" / "operations"
 
 BATTERY = {
     "capacity_wh": 400.0,
@@ -141,47 +151,123 @@ def line(name: str, m: dict[str, Any], hours: float) -> str:
     )
 
 
+def commit() -> str:
+    """The commit measured (``+``: with changes not committed)."""
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).resolve().parent,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).resolve().parent,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+" if dirty else "")
+
+
+def saved_path(
+    folder: Path, name: str, robots: int, hours: float, per_hour: float
+) -> Path:
+    """Where one variant's metrics for these shift parameters are kept."""
+    return folder / f"shift-{robots}r-{hours:g}h-{per_hour:g}ph-{name}.json"
+
+
+def load_saved(path: Path) -> dict[str, Any] | None:
+    """A variant's saved metrics, or None if absent or unreadable (run it again)."""
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) and "tasks_completed" in doc else None
+
+
+def save(path: Path, metrics: dict[str, Any]) -> None:
+    """Write ``metrics`` whole or not at all (a killed run leaves no half file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(metrics, indent=1))
+    tmp.replace(path)
+
+
+def compare(results: dict[str, dict[str, Any]]) -> list[str]:
+    """The lines comparing the variants that are there."""
+    out = []
+    if "operations" in results and "infinite" in results:
+        ops, inf = results["operations"], results["infinite"]
+        ratio = (ops["tasks_completed"] / (ops["makespan_s"] or 1)) / (
+            inf["tasks_completed"] / (inf["makespan_s"] or 1)
+        )
+        out.append(f"throughput operations / infinite: {ratio:.3f}x (target >= 0.9)")
+    if "operations" in results and "blind" in results:
+        share = {
+            k: results[k]["deadlines"]["on_time"] / results[k]["deadlines"]["tasks"]
+            for k in ("operations", "blind")
+        }
+        out.append(
+            f"on time: lateness {share['operations']:.1%} vs completion "
+            f"{share['blind']:.1%} (target: lateness higher)"
+        )
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hours", type=float, default=8.0)
     ap.add_argument("--robots", type=int, default=40)
     ap.add_argument("--tasks-per-hour", type=float, default=850.0)
     ap.add_argument(
+        "--variant",
         "--runs",
+        dest="variants",
         nargs="+",
-        default=["operations", "infinite", "blind"],
-        choices=["operations", "infinite", "blind"],
+        default=list(VARIANTS),
+        choices=VARIANTS,
+        help="which variants to run, one after another (default all three)",
     )
-    ap.add_argument("--jobs", type=int, default=2, help="runs side by side")
+    ap.add_argument("--jobs", type=int, default=1, help="variants side by side")
+    ap.add_argument(
+        "--results",
+        type=Path,
+        default=RESULTS,
+        help="folder of saved results: a variant saved there for the same shift is "
+        "not run again, a finished one is saved as it ends (default %(default)s)",
+    )
+    ap.add_argument("--fresh", action="store_true", help="ignore saved results")
     ap.add_argument("--json", type=Path, help="also write every run's metrics here")
     args = ap.parse_args()
-    with ProcessPoolExecutor(args.jobs) as pool:
-        futures = {
-            name: pool.submit(run, name, args.robots, args.hours, args.tasks_per_hour)
-            for name in args.runs
-        }
-        results = {name: f.result() for name, f in futures.items()}
     print(
         f"{args.hours:g} h shift, {args.robots} robots, "
-        f"{args.tasks_per_hour:g} tasks/h posted, 30% with deadlines"
+        f"{args.tasks_per_hour:g} tasks/h posted, 30% with deadlines",
+        flush=True,
     )
-    for name, m in results.items():
-        print(line(name, m, args.hours))
-    if "operations" in results and "infinite" in results:
-        ops, inf = results["operations"], results["infinite"]
-        ratio = (ops["tasks_completed"] / (ops["makespan_s"] or 1)) / (
-            inf["tasks_completed"] / (inf["makespan_s"] or 1)
+    shape = (args.robots, args.hours, args.tasks_per_hour)
+    results: dict[str, dict[str, Any]] = {}
+    for name in VARIANTS:
+        saved = (
+            None if args.fresh else load_saved(saved_path(args.results, name, *shape))
         )
-        print(f"throughput operations / infinite: {ratio:.3f}x (target >= 0.9)")
-    if "operations" in results and "blind" in results:
-        share = {
-            k: results[k]["deadlines"]["on_time"] / results[k]["deadlines"]["tasks"]
-            for k in ("operations", "blind")
-        }
-        print(
-            f"on time: lateness {share['operations']:.1%} vs completion "
-            f"{share['blind']:.1%}"
-        )
+        if saved is not None:
+            results[name] = saved
+            at = saved.get("commit", "?")
+            print(line(name, saved, args.hours) + f"  (saved, at {at})", flush=True)
+    todo = [n for n in args.variants if n not in results]
+    with ProcessPoolExecutor(max(1, args.jobs)) as pool:
+        futures = {pool.submit(run, name, *shape): name for name in todo}
+        for f in as_completed(futures):
+            name = futures[f]
+            results[name] = f.result() | {"commit": commit()}
+            save(saved_path(args.results, name, *shape), results[name])
+            print(line(name, results[name], args.hours), flush=True)
+    for text in compare(results):
+        print(text)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 

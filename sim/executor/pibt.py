@@ -88,17 +88,27 @@ def plan(ctx: Context, st: TrafficState, sv: Survey) -> dict[str, list[int]]:
     standing: frozenset[int] = frozenset(c for _, _, cells in sv.statics for c in cells)
     zone_of = {zid: cells for zid, _, cells in sv.zones}
     all_zones = frozenset(c for cells in zone_of.values() for c in cells)
-    team_paths = _plan_teams(st, sv, robots, teams, steps)
+    team_paths = _plan_teams(ctx, st, sv, robots, teams, steps)
     kept: set[str] = set()
     for _ in range(3):
         covers = {
             a.id: footprints(g, team_paths[a.id], a.radius, a.hold) for _, a, _ in teams
         }
+        # a robot enters a team's cell a step after the team has left it, and the
+        # team one the robot left: at the same step each would wait for the other
         closed_steps = [
-            standing.union(*(c[min(k, len(c) - 1)] for c in covers.values()))
+            standing.union(
+                *(c[min(k, len(c) - 1)] for c in covers.values()),
+                *(c[min(k - 1, len(c) - 1)] for c in covers.values() if k),
+            )
             for k in range(steps + 1)
         ]
-        agents = _agents(ctx, st, guide, robots, sv.shares, zone_of, all_zones)
+        # robots route round the floor of teams that stand this plan (a goal
+        # behind one is reached the long way, not waited for in front of it)
+        still = standing.union(
+            *(covers[tid][0] for tid, path in team_paths.items() if len(set(path)) == 1)
+        )
+        agents = _agents(ctx, st, guide, robots, sv.shares, zone_of, all_zones, still)
         paths = rollout(
             g.adjacency,
             guide.costs,
@@ -129,6 +139,7 @@ def plan(ctx: Context, st: TrafficState, sv: Survey) -> dict[str, list[int]]:
 
 
 def _plan_teams(
+    ctx: Context,
     st: TrafficState,
     sv: Survey,
     robots: list,
@@ -136,7 +147,30 @@ def _plan_teams(
     steps: int,
 ) -> dict[str, list[int]]:
     """Carrying teams' timed cells by windowed space-time A*, round what stands
-    and the floor teams hold, robots where they are for a step (PIBT clears them)."""
+    and the floor teams hold, robots where they are for a step (PIBT clears them).
+    Every team stands where it is until it has planned (for the whole window if it
+    found no way last time, and it plans first); a team that finds none sends the
+    others round it in a second pass, so nobody plans through a team that stands."""
+    order = sorted(teams, key=lambda m: m[1].id not in st.promoted)
+    out, stuck = _team_pass(ctx, st, sv, robots, order, steps, set(st.promoted))
+    if stuck and [m[1].id for m in order[: len(stuck)]] != stuck:
+        order.sort(key=lambda m: m[1].id not in stuck)
+        out, stuck = _team_pass(ctx, st, sv, robots, order, steps, set(stuck))
+    st.promoted = stuck
+    return out
+
+
+def _team_pass(
+    ctx: Context,
+    st: TrafficState,
+    sv: Survey,
+    robots: list,
+    teams: list,
+    steps: int,
+    firm: set[str],
+) -> tuple[dict[str, list[int]], list[str]]:
+    """One pass of :func:`_plan_teams` in ``teams`` order: the paths, and the teams
+    that found none (these stand)."""
     g = st.graph
     table = ReservationTable(g, sv.shares)
     for sid, cell, cover in sv.statics:
@@ -148,16 +182,26 @@ def _plan_teams(
     for zid, cell, cells in sv.zones:
         with contextlib.suppress(ReservationConflict):
             table.reserve(zid, [cell], 0, 0, hold=Hold(cells, cells, cell))
-    params = PlanParams(horizon=steps, commit=True, max_expansions=4000)
-    out: dict[str, list[int]] = {}
+    window = steps + 1
     for _, a, _ in teams:
+        stand = [a.start] * (window if a.id in firm else 2)
+        with contextlib.suppress(ReservationConflict):
+            table.reserve(a.id, stand, 0, a.radius, park=False, hold=a.hold)
+    params = PlanParams(
+        horizon=steps, commit=True, max_expansions=ctx.params.traffic_max_expansions
+    )
+    out: dict[str, list[int]] = {}
+    stuck: list[str] = []
+    for _, a, _ in teams:
+        table.release(a.id)
         path = plan_reserved(sv.graphs.get(a.id, g), table, a, params)
         if path is None:
+            stuck.append(a.id)
             path = [a.start]
             with contextlib.suppress(ReservationConflict):
-                table.reserve(a.id, [a.start] * (steps + 1), 0, a.radius, hold=a.hold)
+                table.reserve(a.id, [a.start] * window, 0, a.radius, hold=a.hold)
         out[a.id] = path
-    return out
+    return out, stuck
 
 
 def _agents(
@@ -168,9 +212,12 @@ def _agents(
     shares: dict[str, str],
     zone_of: dict[str, frozenset[int]],
     all_zones: frozenset[int],
+    still: frozenset[int] = frozenset(),
 ) -> list[PibtAgent]:
-    """The robots as PIBT agents: goal tables, priorities (steps since the goal was
-    set, above idle robots for work, more for a load on), headings, closed floor."""
+    """The robots as PIBT agents: goal tables (round the floor of teams and of
+    what stands, ``still``, where a way round exists), priorities (steps since the
+    goal was set, above idle robots for work, more for a load on), headings, closed
+    floor."""
     fleet = ctx.fleet
     step_s = st.cell_m / max(fleet.model.max_speed, 1e-6)
     quarter = math.pi / 2
@@ -197,7 +244,9 @@ def _agents(
             goal = a.goal
             # round the floor teams hold (it stays closed a while), unless the goal
             # lies on it: then up to its edge, to wait there
-            dist = guide.table(goal, zones)
+            dist = guide.table(goal, zones | still)
+            if math.isinf(dist[a.start]):
+                dist = guide.table(goal, zones)
             if math.isinf(dist[a.start]):
                 dist = guide.table(goal)
         prio = base + (fleet.time - since[1]) / step_s + (i % 97) / 97.0
@@ -260,8 +309,11 @@ def _in_the_way(
     for _, a, _ in teams:
         cover = covers[a.id]
         for (_, ra, _), path in zip(robots, paths, strict=True):
+            last = len(cover) - 1
             hit = any(
-                path[k] in cover[min(k, len(cover) - 1)] for k in range(1, len(path))
+                path[k] in cover[min(k, last)]
+                or (path[k] != path[k - 1] and path[k] in cover[min(k - 1, last)])
+                for k in range(1, len(path))
             )
             if hit:
                 if a.id not in out:

@@ -334,6 +334,7 @@ def survey(ctx: Context, st: TrafficState, pts: np.ndarray) -> Survey:
     zones: list[tuple[str, int, frozenset[int]]] = []
     teams: list[tuple[str, TaskRun, np.ndarray]] = []
     in_team: set[int] = set()
+    waiting: set[int] = set()  # gathering members at their slots: they stay there
     bodies: list[tuple[str, np.ndarray, float, int]] = []
     for tid, t in fleet.tasks.items():
         team = t.team
@@ -352,6 +353,8 @@ def survey(ctx: Context, st: TrafficState, pts: np.ndarray) -> Survey:
                 groups[fleet.robots[m].id] = tid
             if t.phase is Phase.FORMING:
                 in_team.update(t.members)
+            else:
+                waiting.update(team.at_slot)
         elif t.phase is Phase.CARRYING:
             in_team.update(t.members)
             aid = "team:" + tid
@@ -391,6 +394,11 @@ def survey(ctx: Context, st: TrafficState, pts: np.ndarray) -> Survey:
         pt = pts[r.index]
         mine = own[r.id]
         start = _start(g, pt, mine)
+        if r.index in waiting and start is not None:
+            # its cell only: its team's floor keeps others out, and a team-mate's
+            # slot may lie within a hold's reach of it
+            statics.append((r.id, start, frozenset({start})))
+            continue
         if not r.online or start is None:
             if mine:
                 statics.append((r.id, start if start is not None else min(mine), mine))

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from app.simulation import Simulation
-from sim import generate_scenario
+from sim import World, generate_scenario, parse_scenario
 from sim.errors import SimError
-from sim.executor import ExecutorParams
+from sim.executor import Executor, ExecutorParams, Job
+from sim.executor.planned import survey
 from sim.traffic import (
     DependencyGraph,
     FloorGraph,
@@ -19,6 +20,8 @@ from sim.traffic import (
     rollout,
 )
 from sim.traffic.pibt import pibt_step
+
+PIBT = ExecutorParams(traffic="pibt")
 
 
 def _grid(nx: int, ny: int, blocked: tuple[tuple[int, int], ...] = ()) -> FloorGraph:
@@ -215,3 +218,70 @@ def test_the_cli_reports_the_layout(capsys: pytest.CaptureFixture[str]) -> None:
     assert rep["cells"] > 100 and rep["clean"] is True
     assert main(["check-layout", "no-such-scenario"]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+# -- teams among PIBT robots -------------------------------------------------------
+
+
+def _team_world(robots: list[tuple[str, list[float]]]) -> World:
+    return World(
+        parse_scenario(
+            {
+                "name": "pibt-team",
+                "map": {"width": 30.0, "height": 12.0, "resolution": 0.25},
+                "robots": [{"id": rid, "pose": pose} for rid, pose in robots],
+            }
+        )
+    )
+
+
+def test_a_member_waiting_at_its_slot_stands_and_is_not_pushed() -> None:
+    """A gathering member that reached its slot is what stands in the plan, not an
+    idle robot PIBT may push off (it was pushed, and its team never formed)."""
+    world = _team_world(
+        [("m1", [5.0, 4.0, 0.0]), ("m2", [14.0, 9.0, 0.0]), ("s1", [9.0, 2.0, 0.0])]
+    )
+    ex = Executor(world, PIBT)
+    ex.assign(Job("team", ("m1", "m2"), (5.5, 6.0), (24.0, 6.0), spacing=2.0))
+    run = ex.fleet.tasks["team"]
+    assert run.team is not None
+    while ex.time < 120 and not run.team.at_slot:
+        ex.step()
+    assert run.team.at_slot, "a member should reach its slot first"
+    waiting = ex.fleet.robots[next(iter(run.team.at_slot))]
+    st = ex._ctx.traffic
+    assert st is not None
+    sv = survey(ex._ctx, st, ex.fleet.points_of(slice(None)))
+    assert waiting.id in {sid for sid, _, _ in sv.statics}
+    assert waiting.id not in {a.id for _, a, _ in sv.movers}
+
+
+def test_a_team_carrying_past_robots_never_waits_on_them_in_a_circle() -> None:
+    """A team carries along the floor while robots cross its way under PIBT: no
+    plan's dependency graph has a cycle (a robot entering the team's cell of the
+    step before, as the team enters its, made each wait for the other), and all is
+    done."""
+    world = _team_world(
+        [
+            ("m1", [3.0, 5.0, 0.0]),
+            ("m2", [3.0, 7.5, 0.0]),
+            ("s1", [15.0, 1.5, np.pi / 2]),
+            ("s2", [17.5, 10.5, -np.pi / 2]),
+        ]
+    )
+    ex = Executor(world, PIBT)
+    ex.assign(Job("team", ("m1", "m2"), (5.0, 6.0), (26.0, 6.0), spacing=2.0))
+    ex.assign(Job("a", ("s1",), (15.0, 2.5), (15.0, 10.5)))
+    ex.assign(Job("b", ("s2",), (17.5, 9.5), (17.5, 1.5)))
+    st = ex._ctx.traffic
+    assert st is not None
+    seen, done, checked = -1, set(), 0
+    while ex.time < 600 and len(done) < 3:
+        done |= {e.task for e in ex.step() if e.kind == "completed"}
+        if st.replans != seen and st.adg is not None and "team:team" in st.plans:
+            seen = st.replans
+            assert not st.adg.has_cycle()
+            checked += 1
+    assert done == {"team", "a", "b"}
+    assert checked > 0
+    assert world.collisions.robot_robot == 0

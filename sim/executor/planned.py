@@ -37,6 +37,7 @@ from sim.traffic import (
     FloorGraph,
     Footprint,
     Hold,
+    Move,
     PlanParams,
     ReservationConflict,
     ReservationTable,
@@ -110,7 +111,8 @@ def _key(ctx: Context) -> tuple[object, ...]:
     fleet = ctx.fleet
     out: list[object] = []
     for r in fleet.robots:
-        goal = None if r.goal is None else (round(r.goal[0], 2), round(r.goal[1], 2))
+        g = r.goal
+        goal = None if g is None else (round(float(g[0]), 2), round(float(g[1]), 2))
         out.append((r.online, r.task, goal))
     for tid, t in fleet.tasks.items():
         out.append((tid, t.phase.value))
@@ -561,128 +563,207 @@ def _point(plan: AgentPlan, pts: np.ndarray) -> np.ndarray:
     return pts[plan.rows].mean(axis=0) if len(plan.rows) > 1 else pts[plan.rows[0]]
 
 
+def _points(st: TrafficState, pts: np.ndarray) -> dict[str, np.ndarray]:
+    """Every agent's point (:func:`_point`), teams' worked out once."""
+    return {
+        aid: pts[plan.rows[0]] if len(plan.rows) == 1 else _point(plan, pts)
+        for aid, plan in st.plans.items()
+    }
+
+
 def _complete_moves(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
-    """Every agent's moves it has made: its point is close to the cell moved to."""
+    """Every agent's moves it has made: its point is close to the cell moved to
+    (tested for the whole fleet at once; the chain of moves only where one is)."""
     adg = st.adg
     if adg is None:
         return
     near = ctx.params.traffic_reach * st.cell_m
     g = st.graph
+    todo: list[tuple[str, AgentPlan]] = []
+    dst: list[tuple[float, float]] = []
     for aid, plan in st.plans.items():
-        if adg.next_move(aid) is None:
-            continue  # nothing left to do in this plan
-        here = _point(plan, pts)
+        m = adg.next_move(aid)
+        if m is not None:
+            todo.append((aid, plan))
+            dst.append(g.center(m.dst))
+    if not todo:
+        return
+    here = np.array([_point(plan, pts) for _, plan in todo]).reshape(-1, 2)
+    d = np.hypot(*(here - np.array(dst)).T)
+    for k in np.flatnonzero(d <= near).tolist():
+        aid, plan = todo[k]
+        hx, hy = here[k]
         while True:
             m = adg.next_move(aid)
             if m is None or not adg.ready(aid):
                 break
             cx, cy = g.center(m.dst)
-            if math.hypot(here[0] - cx, here[1] - cy) > near:
+            if math.hypot(hx - cx, hy - cy) > near:
                 break
             adg.complete(aid)
 
 
+def _lookahead(
+    adg: DependencyGraph, aid: str, plan: AgentPlan
+) -> tuple[int, int, int, bool]:
+    """What the agent may chain now, as the dependency graph stands: the index of
+    its next move, how many moves ahead it may chain (up to a turn back), how many
+    of those wait on nobody, and whether they end its plan at its goal."""
+    moves = adg.moves[aid]
+    m0 = adg.next_move(aid)
+    k0 = len(moves) if m0 is None else m0.index
+    n = len(moves) - k0
+    for i in range(1, n):
+        if moves[k0 + i].dst == moves[k0 + i - 1].src:
+            n = i  # it turns back: reach the turn first
+            break
+    ok = 0
+    for m in moves[k0 : k0 + n]:
+        if not all(adg.moves[a][i].done for a, i in m.after if a != aid):
+            break
+        ok += 1
+    full = (
+        plan.goal_point is not None
+        and bool(plan.cells)
+        and plan.cells[-1] == plan.goal_cell
+        and k0 + n == len(moves)
+    )
+    return k0, n, ok, full
+
+
 def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
     """Write each planned robot's and team's drive path: the cells ahead, as far as
-    the plan lets it go now."""
+    the plan lets it go now. What the dependency graph allows is worked out again
+    only when a move completes; a path that would come out the same only has its
+    first point moved to where the robot is."""
     fleet, p = ctx.fleet, ctx.params
     adg = st.adg
     if adg is None:
         return
     g = st.graph
-    gate = p.traffic_gate_m
+    stamp = (id(adg), adg.version)
+    fresh = stamp != st.applied
+    st.applied = stamp
     listed = pts.tolist()
     stand = 0.5 * p.arrive_m + 0.1
+    here_of = _points(st, pts)
+    # the last guard, for every agent whose next move waits on nobody, at once
+    gated: list[str] = []
     for aid, plan in st.plans.items():
+        if fresh or plan.ahead is None:
+            plan.ahead = _lookahead(adg, aid, plan)
+        if plan.ahead[2]:
+            gated.append(aid)
+    blocked = _gates_blocked(fleet, st, gated, pts, p.traffic_gate_m)
+    for aid, plan in st.plans.items():
+        assert plan.ahead is not None
+        k0, n, ok, full = plan.ahead
         moves = adg.moves[aid]
-        m0 = adg.next_move(aid)
-        k0 = len(moves) if m0 is None else m0.index
-        ahead = moves[k0:]
-        for i in range(1, len(ahead)):
-            if ahead[i].dst == ahead[i - 1].src:
-                ahead = ahead[:i]  # it turns back: reach the turn first
-                break
         single = len(plan.rows) == 1
         r = fleet.robots[plan.rows[0]]
         if single:
             if r.index in st.fallback:
                 continue
-            if r.goal is None and not ahead:
+            if r.goal is None and not n:
                 # idle: stand on the centre of its cell, holding that one only
                 hx, hy = listed[r.index]
                 cx, cy = g.center(plan.cells[-1])
                 if math.hypot(hx - cx, hy - cy) > stand:
-                    r.path, r.seg, r.plan_limit = np.array([[hx, hy], [cx, cy]]), 0, 1
+                    if r.path is not None and r.path is plan.written_path:
+                        r.path[0] = (hx, hy)
+                    else:
+                        r.path = plan.written_path = np.array([[hx, hy], [cx, cy]])
+                    r.seg, r.plan_limit = 0, 1
                 else:
                     r.path, r.plan_limit = None, None
                 r.held = False
                 continue
-        here = _point(plan, pts)
-        if plan.way is None:
-            plan.way = np.array([g.center(m.dst) for m in moves]).reshape(-1, 2)
-        way = plan.way[k0 : k0 + len(ahead)]
-        full = (
-            plan.goal_point is not None
-            and bool(plan.cells)
-            and plan.cells[-1] == plan.goal_cell
-            and k0 + len(ahead) == len(moves)
-        )
-        if full and plan.goal_point is not None:
-            way = np.vstack([way, plan.goal_point.reshape(1, 2)])
-        allowed = 0
-        for m in ahead:
-            if not all(adg.moves[a][i].done for a, i in m.after if a != aid):
-                break
-            if allowed == 0 and not _gate_clear(
-                fleet, plan, g.center(m.dst), pts, gate
-            ):
-                break
+        allowed = 0 if aid in blocked else ok
+        if allowed == n and full:
             allowed += 1
-        if allowed == len(ahead) and full:
-            allowed += 1
-        held = allowed == 0 and len(ahead) > 0
-        if allowed == 0 and single:
-            # waiting: onto the centre of its cell, so it holds that one only
-            cell = moves[k0].src if m0 is not None else plan.cells[-1]
-            if not (full and not ahead):
-                way, allowed = np.array([g.center(cell)]), 1
-        path = np.vstack([here[None, :], way])
+        held = allowed == 0 and n > 0
+        here = here_of[aid]
+        sig = (k0, n, allowed, full)
         if single:
-            r.path = path
+            if (
+                r.path is not None
+                and r.path is plan.written_path
+                and (plan.written == sig)
+            ):
+                r.path[0] = here
+            else:
+                r.path = plan.written_path = _drive_path(g, plan, moves, here, sig)
+                plan.written = sig
             r.seg = 0
-            r.plan_limit = allowed
+            r.plan_limit = 1 if allowed == 0 and not (full and not n) else allowed
             r.held = held
         else:
             t = fleet.tasks.get(plan.group)
             if t is None or t.team is None:
                 continue
             team = t.team
-            team.path = path[: allowed + 1] if allowed else here[None, :]
+            if (
+                team.path is not None
+                and team.path is plan.written_path
+                and plan.written == sig
+            ):
+                team.path[0] = here
+            else:
+                path = _drive_path(g, plan, moves, here, sig)
+                team.path = path[: allowed + 1] if allowed else here[None, :].copy()
+                plan.written_path, plan.written = team.path, sig
+                team.path_full = full and allowed == len(path) - 1
             team.seg = 0
-            team.path_full = full and allowed == len(way)
             team.held = held
 
 
-def _gate_clear(
-    fleet: Fleet,
+def _drive_path(
+    g: FloorGraph,
     plan: AgentPlan,
-    centre: tuple[float, float],
-    pts: np.ndarray,
-    gate: float,
-) -> bool:
-    """No robot outside the agent's group stands on the cell it moves into (a body
-    the plan did not know of: the last guard against a stale plan)."""
-    d = np.hypot(pts[:, 0] - centre[0], pts[:, 1] - centre[1])
-    close = np.flatnonzero(d < gate)
-    if not len(close):
-        return True
-    own = set(plan.rows)
-    group = plan.group
-    for j in close:
-        if int(j) in own:
+    moves: list[Move],
+    here: np.ndarray,
+    sig: tuple[object, ...],
+) -> np.ndarray:
+    """The drive path from ``here``: the centres of the moves ahead (and the goal
+    point where they end the plan at it); a single robot that may not move yet
+    heads onto the centre of its cell, so it holds that one only."""
+    k0, n, allowed, full = sig
+    assert isinstance(k0, int) and isinstance(n, int)
+    if plan.way is None:
+        plan.way = np.array([g.center(m.dst) for m in moves]).reshape(-1, 2)
+    way = plan.way[k0 : k0 + n]
+    if full and plan.goal_point is not None:
+        way = np.vstack([way, plan.goal_point.reshape(1, 2)])
+    if allowed == 0 and len(plan.rows) == 1 and not (full and not n):
+        cell = moves[k0].src if k0 < len(moves) else plan.cells[-1]
+        way = np.array([g.center(cell)])
+    return np.vstack([here[None, :], way])
+
+
+def _gates_blocked(
+    fleet: Fleet, st: TrafficState, agents: list[str], pts: np.ndarray, gate: float
+) -> set[str]:
+    """Which of ``agents`` have a robot outside their group on the cell their next
+    move enters (a body the plan did not know of: the last guard against a stale
+    plan), all tested at once."""
+    if not agents or st.adg is None:
+        return set()
+    adg, g = st.adg, st.graph
+    centres = np.array(
+        [g.center(adg.moves[a][st.plans[a].ahead[0]].dst) for a in agents]  # type: ignore[index]
+    )
+    d = np.hypot(
+        pts[None, :, 0] - centres[:, None, 0], pts[None, :, 1] - centres[:, None, 1]
+    )
+    out = set()
+    ks, js = np.nonzero(d < gate)
+    robots = fleet.robots
+    for k, j in zip(ks.tolist(), js.tolist(), strict=True):
+        aid = agents[k]
+        plan = st.plans[aid]
+        if aid in out or j in plan.rows:
             continue
-        r = fleet.robots[int(j)]
-        if r.task is not None and r.task == group:
-            continue
-        return False
-    return True
+        task = robots[j].task
+        if task is None or task != plan.group:
+            out.add(aid)
+    return out

@@ -28,6 +28,12 @@ class AgentPlan:
     group: str
     goal_cell: int | None = None
     way: np.ndarray | None = None  # the centres its moves go to, made on first use
+    # execution, kept between ticks while no move completes: the next move's index,
+    # the moves ahead it may chain, how many of those wait on nobody, whether they
+    # end at the goal; and the drive path last written with what it was made of
+    ahead: tuple[int, int, int, bool] | None = None
+    written: tuple[object, ...] | None = None
+    written_path: np.ndarray | None = None
 
 
 @dataclass(eq=False)
@@ -51,6 +57,7 @@ class TrafficState:
     key: tuple[object, ...] = ()
     home: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     snapped: dict[tuple[float, float], np.ndarray] = field(default_factory=dict)
+    applied: tuple[int, int] = (-1, -1)  # the dependency graph's (id, version) seen
     guidance: Guidance | None = None  # PIBT's move costs on ``graph``
     since: dict[str, tuple[object, float]] = field(default_factory=dict)  # goal set
     clear_of: dict[str, frozenset[int]] = field(default_factory=dict)  # a team's way

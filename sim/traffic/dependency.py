@@ -51,6 +51,7 @@ class DependencyGraph:
         shares = shares or {}
         self.moves: dict[str, list[Move]] = {}
         self._next: dict[str, int] = {}
+        self.version = 0  # moves completed so far: what follows from them changes
         # per cell: (step, kind, agent, move index); kind 0 = leaves, 1 = enters
         passages: dict[int, list[tuple[float, int, str, int | None]]] = {}
         for agent, path in paths.items():
@@ -114,6 +115,7 @@ class DependencyGraph:
             raise ValueError(f"{agent}: move {m.index} completed before it was allowed")
         m.done = True
         self._next[agent] += 1
+        self.version += 1
         return m
 
     def finished(self) -> bool:

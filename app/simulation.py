@@ -49,6 +49,9 @@ FINAL = (TaskStatus.COMPLETED, TaskStatus.FAILED, TaskStatus.CANCELED)
 """Statuses a task never leaves."""
 
 
+_OPEN = (TaskStatus.QUEUED, TaskStatus.ASSIGNED)  # released, waiting to start
+
+
 @dataclass
 class TaskRecord:
     """One task's life in a run."""
@@ -182,6 +185,8 @@ class Simulation:
         self._events = sorted(scenario.events, key=lambda e: e.time)
         self.decisions: list[Decision] = []
         self.timers = {"allocation": 0.0}
+        self._open = 0  # tasks released and waiting to start (queued or assigned)
+        self.idle_with_work_s = 0.0  # robot-seconds idle while some task waits
         self._done: set[str] = set()
         self.pace = Pace()
         # the newest executor events (a service runs for weeks: keep a window)
@@ -305,6 +310,7 @@ class Simulation:
             self.executor.forget(task_id)
 
     def _set(self, rec: TaskRecord, status: TaskStatus, detail: str) -> None:
+        self._open += (status in _OPEN) - (rec.status in _OPEN)
         rec.status = status
         if self.listener is not None:
             self.listener(rec, status, detail)
@@ -334,6 +340,8 @@ class Simulation:
             self.charging.step(now, self.executor, self.dispatcher)
         if watch:
             self._watch_deadlines(now)
+        if self._open > 0:
+            self.idle_with_work_s += self.executor.idle_count() * self.world.dt
         for ev in self.executor.step():
             if ev.kind == "flat":  # the executor stops it; the dispatcher hears first
                 self._robot_gone(ev.robots[0], now, ev.detail)
@@ -693,6 +701,18 @@ class Simulation:
                 "waiting_s": round(ex.waiting_s, 1),
                 "planned_travel_s": round(planned, 1),
                 "replans": ex.replans,
+                "pibt_step_ms": None
+                if ex.pibt_step_ms is None
+                else round(ex.pibt_step_ms, 3),
+                # where robot-seconds went that the free-flow plan does not spend
+                "lost_robot_s": {
+                    "travel_slower_than_planned": round(
+                        max(0.0, ex.driving_s - planned), 1
+                    ),
+                    "waiting_in_traffic": round(ex.waiting_s, 1),
+                    "team_members_waiting": round(ex.team_wait_s, 1),
+                    "idle_while_work_waits": round(self.idle_with_work_s, 1),
+                },
             },
             "deadlocks": {"detected": ex.deadlocks, "resolved": ex.deadlocks_resolved},
             "replans": ex.replans,

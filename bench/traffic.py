@@ -82,8 +82,10 @@ def measure(case: Case, max_time: float, traffic: str) -> dict[str, Any]:
     plan = allocate(build_world(sc).problem(), "auto", "completion", 1.0, 0)
     t0 = time.perf_counter()
     params = ExecutorParams(traffic=traffic)
-    m = Simulation(sc, seed=0, executor=params).run(max_time).metrics
+    sim = Simulation(sc, seed=0, executor=params)
+    m = sim.run(max_time).metrics
     wall = time.perf_counter() - t0
+    spent = sum(sim.executor.timers.values()) + sim.timers["allocation"]
     failures = m["failures"].values()
     makespan = m["makespan_s"]
     free = plan.objectives.makespan_s
@@ -115,6 +117,13 @@ def measure(case: Case, max_time: float, traffic: str) -> dict[str, Any]:
         if free
         else None,
         "waiting_s": m["traffic"]["waiting_s"],
+        "lost_per_robot_s": {
+            k: round(v / case.robots, 1)
+            for k, v in m["traffic"]["lost_robot_s"].items()
+        },
+        "replans": m["traffic"]["replans"],
+        "pibt_step_ms": m["traffic"]["pibt_step_ms"],
+        "planning_s": round(m["time_share"]["planning"] * spent, 2),
         "sim_time_s": m["sim_time_s"],
         "wall_s": round(wall, 1),
     }
@@ -160,6 +169,30 @@ def main() -> int:
             f"{r['tasks_per_robot_hour']} tasks per robot-hour (free-flow bound "
             f"{r['free_flow_per_robot_hour']}); {r['sim_time_s']} s simulated in "
             f"{r['wall_s']} s"
+        )
+        lost = r["lost_per_robot_s"]
+        over = (
+            round(r["makespan_s"] - r["free_flow_makespan_s"], 1)
+            if r["makespan_s"]
+            else None
+        )
+        print(
+            f"  makespan lost over the plan: {over} s; per robot: travel slower than "
+            f"planned {lost['travel_slower_than_planned']} s, waiting in traffic "
+            f"{lost['waiting_in_traffic']} s, team members waiting "
+            f"{lost['team_members_waiting']} s, idle while work waits "
+            f"{lost['idle_while_work_waits']} s"
+        )
+        per = r["planning_s"] / max(r["replans"], 1) * 1e3
+        print(
+            f"  planning {r['planning_s']} s over {r['replans']} plans: "
+            f"{per:.1f} ms per plan and its execution"
+            + (
+                f"; one PIBT step of the fleet {r['pibt_step_ms']} ms "
+                f"(<= 1 ms at 80 robots, 5 ms at 500)"
+                if r["pibt_step_ms"] is not None
+                else ""
+            )
         )
         sys.stdout.flush()
     return 0

@@ -101,6 +101,9 @@ class Executor:
         self.timers = {"control": 0.0, "planning": 0.0, "world": 0.0}
         # robot-seconds on a task standing still on the way (_count_waiting)
         self.waiting_s = 0.0
+        # robot-seconds on a task driving, and team members waiting for each other
+        self.driving_s = 0.0
+        self.team_wait_s = 0.0
 
     # -- what the runtime reads --------------------------------------------------
 
@@ -144,6 +147,14 @@ class Executor:
     def deadlocks_resolved(self) -> int:
         """Deadlock episodes that ended with the robot moving again."""
         return self.fleet.counts.deadlocks_resolved
+
+    @property
+    def pibt_step_ms(self) -> float | None:
+        """Mean wall time of one PIBT step of the whole fleet (None: no PIBT)."""
+        tr = self._ctx.traffic
+        if tr is None or not tr.steps:
+            return None
+        return 1e3 * tr.step_s / tr.steps
 
     @property
     def replans(self) -> int:
@@ -397,18 +408,38 @@ class Executor:
 
     def _count_waiting(self, still: np.ndarray) -> None:
         """Robot-seconds standing ``still`` on the way (to a pickup, a slot, or with
-        the load on), not at the load while the shape forms: time lost to traffic."""
+        the load on), not at the load while the shape forms: time lost to traffic;
+        and those driving on a task, and of members waiting for their team-mates
+        (at their slots, or while the shape forms)."""
         fleet = self.fleet
-        n = 0
+        n = driving = team = 0
         for t in fleet.tasks.values():
             if t.phase is Phase.FORMING:
+                team += len(t.members)
                 continue
             if t.team is not None and t.phase is Phase.GATHERING:
                 rows = [m for m in t.members if m not in t.team.at_slot]
+                team += len(t.members) - len(rows)
             else:
                 rows = t.members
-            n += int(still[rows].sum())
-        self.waiting_s += n * self.world.dt
+            k = int(still[rows].sum())
+            n += k
+            driving += len(rows) - k
+        dt = self.world.dt
+        self.waiting_s += n * dt
+        self.driving_s += driving * dt
+        self.team_wait_s += team * dt
+
+    def idle_count(self) -> int:
+        """Robots online with no task, not charging: those that could take work."""
+        b = self.batteries
+        return sum(
+            1
+            for r in self.fleet.robots
+            if r.online
+            and r.task is None
+            and not (b is not None and b.charging(r.index))
+        )
 
     def _drain(self, moving: np.ndarray) -> None:
         """Batteries after the step (``moving``: who drove in it); a robot that ran

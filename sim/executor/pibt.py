@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -109,6 +110,7 @@ def plan(ctx: Context, st: TrafficState, sv: Survey) -> dict[str, list[int]]:
             *(covers[tid][0] for tid, path in team_paths.items() if len(set(path)) == 1)
         )
         agents = _agents(ctx, st, guide, robots, sv.shares, zone_of, all_zones, still)
+        t0 = time.perf_counter()
         paths = rollout(
             g.adjacency,
             guide.costs,
@@ -119,6 +121,8 @@ def plan(ctx: Context, st: TrafficState, sv: Survey) -> dict[str, list[int]]:
             p.traffic_turn_cost,
             st.replans,
         )
+        st.step_s += time.perf_counter() - t0
+        st.steps += steps
         blocked, blockers = _in_the_way(teams, covers, robots, paths)
         if not blocked:
             break
@@ -148,10 +152,19 @@ def _plan_teams(
 ) -> dict[str, list[int]]:
     """Carrying teams' timed cells by windowed space-time A*, round what stands
     and the floor teams hold, robots where they are for a step (PIBT clears them).
-    Every team stands where it is until it has planned (for the whole window if it
-    found no way last time, and it plans first); a team that finds none sends the
-    others round it in a second pass, so nobody plans through a team that stands."""
-    order = sorted(teams, key=lambda m: m[1].id not in st.promoted)
+    Teams plan nearest their drop first, each standing where it is for a step
+    until it plans (for the whole window if it found no way last time, and then it
+    plans first); one with no way to its drop in the window gives way to those
+    before it, to the nearest floor nobody needs; one that cannot move at all sends
+    the others round it in a second pass, so nobody plans through it."""
+    g = st.graph
+
+    def left(m: tuple) -> float:
+        a = m[1]
+        return float(sv.graphs.get(a.id, g).distances_to(a.goal)[a.start])
+
+    # nearest its drop first: once it sets down, its members leave its floor
+    order = sorted(teams, key=lambda m: (m[1].id not in st.promoted, left(m)))
     out, stuck = _team_pass(ctx, st, sv, robots, order, steps, set(st.promoted))
     if stuck and [m[1].id for m in order[: len(stuck)]] != stuck:
         order.sort(key=lambda m: m[1].id not in stuck)
@@ -194,7 +207,12 @@ def _team_pass(
     stuck: list[str] = []
     for _, a, _ in teams:
         table.release(a.id)
-        path = plan_reserved(sv.graphs.get(a.id, g), table, a, params)
+        tg = sv.graphs.get(a.id, g)
+        path = plan_reserved(tg, table, a, params)
+        if path is None:
+            # no way on this window: out of the way of those planned before it,
+            # to the nearest floor nobody needs (it tries its drop again next plan)
+            path = plan_reserved(tg, table, replace(a, anywhere=True), params)
         if path is None:
             stuck.append(a.id)
             path = [a.start]

@@ -58,6 +58,8 @@ class TrafficState:
     home: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     snapped: dict[tuple[float, float], np.ndarray] = field(default_factory=dict)
     applied: tuple[int, int] = (-1, -1)  # the dependency graph's (id, version) seen
+    step_s: float = 0.0  # wall time in PIBT steps (the fleet's, all plans)
+    steps: int = 0
     guidance: Guidance | None = None  # PIBT's move costs on ``graph``
     since: dict[str, tuple[object, float]] = field(default_factory=dict)  # goal set
     clear_of: dict[str, frozenset[int]] = field(default_factory=dict)  # a team's way

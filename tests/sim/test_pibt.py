@@ -180,7 +180,13 @@ def test_pibt_runs_a_generated_warehouse_to_the_end() -> None:
     m = sim.run(1500.0).metrics
     assert m["tasks_completed"] == m["tasks_total"] == 40
     assert sum(m["collisions"].values()) == 0
-    assert m["traffic"]["mode"] == "pibt"
+    traffic = m["traffic"]
+    assert traffic["mode"] == "pibt"
+    assert traffic["pibt_step_ms"] > 0
+    lost = traffic["lost_robot_s"]
+    assert lost["team_members_waiting"] == 0  # single-robot work only
+    assert 0 <= lost["idle_while_work_waits"] <= 10 * m["sim_time_s"]
+    assert lost["waiting_in_traffic"] == traffic["waiting_s"]
 
 
 def test_pibt_is_a_traffic_mode_and_others_are_refused() -> None:
@@ -284,4 +290,6 @@ def test_a_team_carrying_past_robots_never_waits_on_them_in_a_circle() -> None:
             checked += 1
     assert done == {"team", "a", "b"}
     assert checked > 0
+    assert ex.team_wait_s > 0  # the first member at its slot waited for the other
+    assert ex.driving_s > 0
     assert world.collisions.robot_robot == 0

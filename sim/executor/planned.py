@@ -743,23 +743,34 @@ def _drive_path(
 def _gates_blocked(
     fleet: Fleet, st: TrafficState, agents: list[str], pts: np.ndarray, gate: float
 ) -> set[str]:
-    """Which of ``agents`` have a robot outside their group on the cell their next
-    move enters (a body the plan did not know of: the last guard against a stale
-    plan), all tested at once."""
+    """Which of ``agents`` have a robot outside their group where their next move
+    takes them: on the cell a robot enters, or where a team's members will stand
+    once its centre is on the cell it enters (the load's middle is empty floor). A
+    body the plan did not know of: the last guard against a stale plan. All tested
+    at once."""
     if not agents or st.adg is None:
         return set()
     adg, g = st.adg, st.graph
-    centres = np.array(
-        [g.center(adg.moves[a][st.plans[a].ahead[0]].dst) for a in agents]  # type: ignore[index]
-    )
-    d = np.hypot(
-        pts[None, :, 0] - centres[:, None, 0], pts[None, :, 1] - centres[:, None, 1]
-    )
+    owner: list[int] = []
+    targets: list[np.ndarray] = []
+    for k, a in enumerate(agents):
+        plan = st.plans[a]
+        assert plan.ahead is not None
+        c = np.array(g.center(adg.moves[a][plan.ahead[0]].dst))
+        if len(plan.rows) > 1:
+            members = pts[plan.rows]
+            targets.append(members + (c - members.mean(axis=0)))
+            owner.extend([k] * len(plan.rows))
+        else:
+            targets.append(c[None, :])
+            owner.append(k)
+    at = np.vstack(targets)
+    d = np.hypot(pts[None, :, 0] - at[:, None, 0], pts[None, :, 1] - at[:, None, 1])
     out = set()
     ks, js = np.nonzero(d < gate)
     robots = fleet.robots
-    for k, j in zip(ks.tolist(), js.tolist(), strict=True):
-        aid = agents[k]
+    for i, j in zip(ks.tolist(), js.tolist(), strict=True):
+        aid = agents[owner[i]]
         plan = st.plans[aid]
         if aid in out or j in plan.rows:
             continue

@@ -151,23 +151,22 @@ def line(name: str, m: dict[str, Any], hours: float) -> str:
     )
 
 
+def _git(*args: str) -> str:
+    """What ``git args`` prints in the bench's checkout."""
+    return subprocess.run(
+        ["git", *args],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parent,
+        check=True,
+    ).stdout.strip()
+
+
 def commit() -> str:
     """The commit measured (``+``: with changes not committed)."""
     try:
-        head = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            cwd=Path(__file__).resolve().parent,
-            check=True,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            cwd=Path(__file__).resolve().parent,
-            check=True,
-        ).stdout.strip()
+        head = _git("rev-parse", "--short", "HEAD")
+        dirty = _git("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return head + ("+" if dirty else "")

@@ -447,11 +447,15 @@ class Dispatcher:
         ends: Mapping[str, tuple[Point, float, float]],
     ) -> EnergyBudget:
         """What each robot may spend on new work after what it holds: its charge
-        above the reserve, less its started and queued work."""
+        above the reserve, less its started and queued work. Work is priced at
+        free-flow times; it takes ``pace`` times longer, so what may be spent is
+        scaled down by the pace."""
         model = self.energy
         assert model is not None
         budget = [
-            model.usable_wh(self._robots[r.id].soc) - ends[r.id][2] for r in robots
+            model.usable_wh(self._robots[r.id].soc) / max(1.0, self.pace)
+            - ends[r.id][2]
+            for r in robots
         ]
         return EnergyBudget.of(
             model,

@@ -28,7 +28,8 @@ class EnergyModel:
     Driving with a load costs ``moving_w`` plus the robot's share of
     ``carrying_w - moving_w`` (a team of n shares a load: each carries 1/n).
     ``reserve`` is the share of ``capacity_wh`` a robot keeps when it reaches a
-    charger after its work.
+    charger after its work; ``charger_wait_s`` the longest it may then stand
+    there before a charger is free, whose idle draw is kept back as well.
     """
 
     capacity_wh: float
@@ -36,6 +37,7 @@ class EnergyModel:
     moving_w: float
     carrying_w: float
     reserve: float = 0.1
+    charger_wait_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not (self.capacity_wh > 0 and math.isfinite(self.capacity_wh)):
@@ -46,10 +48,14 @@ class EnergyModel:
                 raise InvalidInput(f"energy.{name}: must be finite and >= 0")
         if not 0.0 <= self.reserve < 1.0:
             raise InvalidInput("energy.reserve: must lie in [0, 1)")
+        if not (self.charger_wait_s >= 0 and math.isfinite(self.charger_wait_s)):
+            raise InvalidInput("energy.charger_wait_s: must be finite and >= 0")
 
     def usable_wh(self, soc: float) -> float:
-        """What a robot at state of charge ``soc`` may spend before its reserve."""
-        return (float(soc) - self.reserve) * self.capacity_wh
+        """What a robot at state of charge ``soc`` may spend on work before its
+        reserve, less what waiting for a charger after it may take."""
+        wait_wh = self.idle_w * self.charger_wait_s / 3600.0
+        return (float(soc) - self.reserve) * self.capacity_wh - wait_wh
 
     def work_wh(
         self, span_s: float, empty_s: float, carry_s: float, share: float = 1.0

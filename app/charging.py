@@ -8,8 +8,12 @@ Once a second the policy looks at the idle robots (nothing started, nothing queu
 - above that, an idle robot below ``top_up_below`` tops up where a charger is free.
 
 A robot leaves its charger when the dispatcher gives it work (which it does only
-when the robot has the charge for it) or when it is full. A charger taken out of
-service sends its robot to another one, or to the queue.
+when the robot has the charge for it), when it is full, or when it holds more than
+``make_way`` and a robot below ``charge_below`` waits for a charger: so no robot
+waits longer than a charger takes from the reserve to ``make_way``
+(:meth:`ChargePolicy.longest_wait_s`), and the allocation keeps that wait's draw
+back with the reserve. A charger taken out of service sends its robot to another
+one, or to the queue.
 """
 
 from __future__ import annotations
@@ -33,15 +37,31 @@ class ChargePolicy:
 
     reserve: float = 0.1
     charge_below: float = 0.3
+    make_way: float = 0.5
     top_up_below: float = 0.8
     full: float = 0.98
     period_s: float = 1.0
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.reserve < self.charge_below <= self.top_up_below <= 1.0:
+        if not (
+            0.0
+            <= self.reserve
+            < self.charge_below
+            <= self.make_way
+            <= self.top_up_below
+            <= 1.0
+        ):
             raise ValueError(
-                "charging: needs 0 <= reserve < charge_below <= top_up_below <= 1"
+                "charging: needs 0 <= reserve < charge_below <= make_way <= "
+                "top_up_below <= 1"
             )
+
+    def longest_wait_s(self, capacity_wh: float, charge_w: float) -> float:
+        """How long a robot below ``charge_below`` may wait for a charger: until a
+        robot that came in at the reserve holds ``make_way`` and leaves."""
+        if charge_w <= 0:
+            return 0.0
+        return (self.make_way - self.reserve) * capacity_wh * 3600.0 / charge_w
 
 
 @dataclass
@@ -111,11 +131,7 @@ class Charging:
                 if rid in idle:
                     ex.recall(rid)
         self.queue = [r for r in self.queue if r in idle]
-        if self.queue:  # robots topping up make way for those that need it
-            for k, rid in list(self.booked.items()):
-                if (ex.charge(rid) or 0.0) >= p.top_up_below:
-                    del self.booked[k]
-                    ex.recall(rid)
+        self._make_way(ex)
         pool_waits = bool(dispatcher.starved)
         booked = set(self.booked.values())
         for rid in sorted(idle - booked, key=lambda r: ex.charge(r) or 1.0):
@@ -137,6 +153,23 @@ class Charging:
             ex.send(rid, (float(pt[0]), float(pt[1])))
         # the queue is served lowest charge first
         self.queue.sort(key=lambda r: ex.charge(r) or 1.0)
+
+    def _make_way(self, ex: Executor) -> None:
+        """Robots topping up leave their chargers to those queued; for one below
+        ``charge_below``, so do those charged above ``make_way``, fullest first."""
+        if not self.queue:
+            return
+        p = self.policy
+        needy = sum((ex.charge(r) or 1.0) < p.charge_below for r in self.queue)
+        by_charge = sorted(
+            self.booked.items(), key=lambda kv: -(ex.charge(kv[1]) or 0.0)
+        )
+        for k, rid in by_charge:
+            charge = ex.charge(rid) or 0.0
+            if charge >= p.top_up_below or (needy > 0 and charge >= p.make_way):
+                needy -= 1
+                del self.booked[k]
+                ex.recall(rid)
 
     def _free_near(self, where: tuple[float, float], charge: float) -> int | None:
         """The free charger in service nearest by travel, if the robot has the

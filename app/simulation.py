@@ -160,6 +160,7 @@ class Simulation:
                 battery.moving_w,
                 battery.carrying_w,
                 policy.reserve,
+                policy.longest_wait_s(battery.capacity_wh, battery.charge_w),
             )
             self.charging = Charging(
                 tuple(loc.name for loc in places),

@@ -534,7 +534,9 @@ class Executor:
                 )
 
     def _aside_progress(self, r: RobotRun, p: np.ndarray) -> None:
-        """An idle robot sent aside is there (or as close as it gets)."""
+        """An idle robot sent aside is there (or as close as it gets). One on an
+        errand (a charger) that is not there yet sets off for it again, stuck or
+        not: whatever blocked it (a robot leaving the charger) moves on."""
         if r.aside and (
             r.stuck
             or (
@@ -542,10 +544,9 @@ class Executor:
                 and arrived(self._ctx, r, p, self.params.aside_arrive_m)
             )
         ):
-            stuck = r.stuck
             r.aside = False
             r.clear_motion()
             e = r.errand
-            if e is not None and not stuck and float(np.hypot(*(p - e))) > 0.5:
-                r.aside = True  # sent aside on the way: on to the errand again
+            if e is not None and float(np.hypot(*(p - e))) > 0.5:
+                r.aside = True
                 route(self._ctx, r, (float(e[0]), float(e[1])))

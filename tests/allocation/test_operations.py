@@ -148,6 +148,29 @@ def test_task_nobody_can_afford_is_left_out() -> None:
     assert decision is not None and decision.assignments == {"t": ("r",)}
 
 
+def test_congestion_shrinks_what_a_robot_may_spend() -> None:
+    """A task that fits the charge at free-flow times is left pooled when work
+    takes twice as long as planned (the pace): it would eat into the reserve."""
+    robots = [Robot("r", (0.0, 0.0))]
+    # 1 s to the pickup, 40 s carrying, 41 s back: 0.01 + 0.8 + 0.41 Wh = 1.22 Wh
+    task = Task("t", (1.0, 0.0), (41.0, 0.0))
+    for pace, given in ((1.0, True), (2.0, False)):
+        d = Dispatcher(robots, ORACLE, DispatcherParams(), MODEL, [(0.0, 0.0)])
+        d.set_charge("r", 0.115)  # 1.5 Wh above the reserve
+        d.set_pace(pace)
+        d.submit(task, 0.0)
+        d.batch(0.0)
+        assert (d.queue("r") == ("t",)) is given, pace
+
+
+def test_the_wait_for_a_charger_is_kept_back_with_the_reserve() -> None:
+    """``charger_wait_s`` of standing at the idle draw is not spent on work."""
+    model = EnergyModel(100.0, 36.0, 36.0, 72.0, reserve=0.1, charger_wait_s=600.0)
+    assert model.usable_wh(0.5) == pytest.approx(40.0 - 6.0)
+    with pytest.raises(InvalidInput, match="charger_wait_s"):
+        EnergyModel(100.0, 0.0, 1.0, 2.0, charger_wait_s=-1.0)
+
+
 def test_team_member_low_on_charge_is_not_picked() -> None:
     """Of three robots for a two-robot load, the nearest one is nearly flat: the
     team is the other two."""

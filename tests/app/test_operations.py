@@ -208,3 +208,77 @@ def test_a_charger_inside_a_rack_is_refused() -> None:
     with pytest.raises(MapError) as exc:
         build_world(parse_scenario(doc))
     assert "charger-1" in str(exc.value)
+
+
+def test_a_robot_stuck_on_its_way_to_a_charger_sets_off_again(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A robot booked on a charger that gets stuck on the way (in a shift, a
+    robot moving off the charger stood in its path) sets off for it again: it
+    does not stand booked and draining in front of a free charger."""
+    from sim.executor import core
+
+    doc = _doc(robots=[{"id": "r1", "pose": [12.0, 10.0, 0.0], "battery": 0.2}])
+    doc["events"] = [{"time": 0.0, "type": "charger_offline", "charger": "charger-2"}]
+    sim = Simulation(parse_scenario(doc))
+    ch = sim.charging
+    assert ch is not None
+    _advance(sim, 3.0)
+    assert ch.charger_of("r1") == "charger-1"
+    real = core.watch_progress
+    blocked = {"r1"}
+
+    def watch(ctx: Any, r: Any, p: Any) -> None:
+        real(ctx, r, p)
+        if r.id in blocked:  # what the watch concludes when something blocks it
+            r.stuck = True
+
+    monkeypatch.setattr(core, "watch_progress", watch)
+    sim.tick()
+    blocked.clear()
+    run = sim.executor.fleet.by_id["r1"]
+    assert run.goal is not None and abs(run.goal[0] - 4.0) < 0.6
+    _advance(sim, 40.0)
+    assert (sim.executor.charge("r1") or 0.0) > 0.9  # it got there and charged
+
+
+def test_a_robot_charged_past_make_way_leaves_for_one_below_charge_below() -> None:
+    """One charger: r2 tops up on it, past ``make_way`` but far from the top-up
+    level. r1 ends an urgent carry below ``charge_below``: r2 gives it the
+    charger at once, rather than after the minutes it takes to top up."""
+    doc = _doc(
+        robots=[
+            {"id": "r1", "pose": [20.0, 10.0, 0.0], "battery": 0.32},
+            {"id": "r2", "pose": [4.0, 10.0, 0.0], "battery": 0.55},
+        ],
+        tasks=[
+            {"id": "t", "pickup": [30.0, 16.0], "dropoff": [36.0, 4.0], "priority": 90}
+        ],
+    )
+    doc["robot_model"]["battery"]["charge_w"] = 40.0  # 0.55 to 0.8 takes 7 minutes
+    doc["events"] = [{"time": 0.0, "type": "charger_offline", "charger": "charger-2"}]
+    sim = Simulation(parse_scenario(doc))
+    ch, ex = sim.charging, sim.executor
+    assert ch is not None
+    _advance(sim, 2.0)
+    assert ch.charger_of("r2") == "charger-1" and ex.charging("r2")
+    _advance(sim, 130.0)  # r1 was done, at 0.28, after about 40 s
+    assert sim.records["t"].status == "completed"
+    assert ch.charger_of("r1") == "charger-1" and ex.charging("r1")
+    assert ch.charger_of("r2") is None and (ex.charge("r2") or 0.0) < 0.8
+
+
+def test_the_allocation_keeps_a_charger_wait_back_with_the_reserve() -> None:
+    """The energy model a run plans with holds back the idle draw of the longest
+    wait for a charger, so a robot that queues still has its reserve."""
+    sim = Simulation(parse_scenario(_doc()))
+    energy = sim.dispatcher.energy
+    assert energy is not None
+    p = sim.charging.policy if sim.charging is not None else None
+    assert p is not None
+    wait = (p.make_way - p.reserve) * BATTERY["capacity_wh"] * 3600 / 2000.0
+    assert energy.charger_wait_s == pytest.approx(wait)
+    held = BATTERY["idle_w"] * wait / 3600.0
+    assert energy.usable_wh(0.5) == pytest.approx(
+        (0.5 - p.reserve) * BATTERY["capacity_wh"] - held
+    )

@@ -9,7 +9,10 @@ compute it costs (Eq. 3.5-3.8, the trade-off of Fig. 3.16). Tasks a robot has
 started are never taken from it.
 
 A task with a deadline is urgent by its slack as well as its priority: once less
-than ``urgent_slack_s`` would be left after its carry, it is auctioned at once. With
+than ``urgent_slack_s`` would be left after its carry, it is auctioned at once. By
+default (``objective`` and ``replan_queued`` ``"auto"``) deadlines also count without
+being asked: a batch or auction that holds a task with a deadline minimises lateness,
+and the batch allocates queued work again with the pool. With
 an energy model, robots report their state of charge (``set_charge``) and are given
 only work they can finish and still reach a charger with the reserve; work nobody
 can afford waits in the pool.
@@ -25,9 +28,10 @@ from typing import Literal
 import numpy as np
 
 from allocation.contract_net import Award, CNPResult, contract_net
-from allocation.cost import Problem, QueueCosts, TravelTimeOracle
+from allocation.cost import Problem, QueueCosts
 from allocation.energy import EnergyBudget, EnergyModel
 from allocation.errors import InfeasibleTask, InvalidInput, InvalidPlan
+from allocation.oracle import TravelTimeOracle
 from allocation.problem import Objective, Objectives, Plan, Robot, Task
 from allocation.schedule import Schedule
 from allocation.stop import FirstOf, MaxIterations, MaxRuntime, NetGain
@@ -47,6 +51,7 @@ __all__ = [
 
 Method = Literal["cnp", "tabu", "auto"]
 Point = tuple[float, float]
+Auto = Literal["auto"]
 
 
 @dataclass(frozen=True)
@@ -186,20 +191,23 @@ def allocate(
 class DispatcherParams:
     """Knobs of the two-level dispatcher (thesis §3.2).
 
+    ``objective``: what allocation minimises; ``"auto"`` is ``lateness`` for work
+    that holds a task with a deadline and ``completion`` otherwise.
     ``replan_queued``: each batch allocates the robots' queued, unstarted work
     again together with the pool (a task due soon can then go ahead of work queued
-    before it), as long as both fit in ``max_batch``.
+    before it), as long as both fit in ``max_batch``; ``"auto"`` does so when the
+    pool or the queues hold a task with a deadline.
     """
 
     urgent_threshold: int = 80
     batch_period_s: float = 5.0
     method: Method = "auto"
-    objective: Objective = Objective.COMPLETION
+    objective: Objective | str = "auto"
     time_budget_s: float = 0.2
     seed: int = 0
     max_batch: int = 200
     urgent_slack_s: float = 120.0
-    replan_queued: bool = False
+    replan_queued: bool | Auto = "auto"
 
     def __post_init__(self) -> None:
         if not 0 <= self.urgent_threshold <= 101:
@@ -214,7 +222,23 @@ class DispatcherParams:
             raise InvalidInput("max_batch: must be at least 1")
         if not (self.urgent_slack_s >= 0 and math.isfinite(self.urgent_slack_s)):
             raise InvalidInput("urgent_slack_s: must be finite and >= 0")
-        object.__setattr__(self, "objective", Objective(self.objective))
+        if self.objective != "auto":
+            try:
+                object.__setattr__(self, "objective", Objective(self.objective))
+            except ValueError:
+                names = ", ".join(o.value for o in Objective)
+                raise InvalidInput(
+                    f"objective: must be auto, {names}, not {self.objective!r}"
+                ) from None
+        if self.replan_queued not in (True, False, "auto"):
+            raise InvalidInput("replan_queued: must be true, false or auto")
+
+    def objective_for(self, tasks: Sequence[Task]) -> Objective:
+        """The objective allocating ``tasks`` minimises (``auto`` resolved)."""
+        if isinstance(self.objective, Objective):
+            return self.objective
+        due = any(t.deadline is not None for t in tasks)
+        return Objective.LATENESS if due else Objective.COMPLETION
 
 
 @dataclass(frozen=True)
@@ -241,6 +265,7 @@ class Decision:
     compute_s: float
     awards: tuple[Award, ...]
     reason: str
+    objective: Objective = Objective.COMPLETION
 
 
 @dataclass
@@ -416,7 +441,8 @@ class Dispatcher:
             ends = self._queue_ends(ids, now)
             energy = self._budget(robots, [task], ends)
         problem = Problem.build(robots, [self._planned(task, now)], self.oracle, energy)
-        res = contract_net(problem, self.params.objective)
+        objective = self.params.objective_for([task])
+        res = contract_net(problem, objective)
         winners = res.plan.robots_of(task.id)
         if not winners:
             return None
@@ -438,6 +464,7 @@ class Dispatcher:
             res.compute_s,
             res.awards,
             f"urgent: {why}, auctioned at once",
+            objective,
         )
 
     def _budget(
@@ -513,7 +540,7 @@ class Dispatcher:
         ends = self._queue_ends(ids, now)
         robots = [Robot(rid, ends[rid][0], ends[rid][1]) for rid in ids]
         problem = Problem.build(robots, [task], self.oracle)
-        res = contract_net(problem, self.params.objective)
+        res = contract_net(problem, self.params.objective_for([task]))
         winners = res.plan.robots_of(task.id)
         carry = float(self.oracle.times([task.pickup], [task.dropoff])[0, 0])
         arrive = self.oracle.times([ends[r][0] for r in winners], [task.pickup])[:, 0]
@@ -560,16 +587,18 @@ class Dispatcher:
             todo = sorted(todo, key=lambda t: (-self._tasks[t].priority, order[t]))
             todo = todo[: self.params.max_batch]
         before: dict[str, tuple[str, ...]] = {}
-        if self.params.replan_queued:
-            queued = list(
-                dict.fromkeys(t for rid in ids for t in self._robots[rid].queue)
-            )
-            if queued and len(queued) + len(todo) <= self.params.max_batch:
-                for tid in queued:
-                    before[tid] = tuple(self._holders.get(tid, ()))
-                for rid in ids:
-                    self._robots[rid].queue.clear()
-                todo = queued + todo
+        queued = list(dict.fromkeys(t for rid in ids for t in self._robots[rid].queue))
+        held = [self._tasks[t] for t in todo + queued]
+        objective = self.params.objective_for(held)
+        replan = self.params.replan_queued
+        if replan == "auto":
+            replan = any(t.deadline is not None for t in held)
+        if replan and queued and len(queued) + len(todo) <= self.params.max_batch:
+            for tid in queued:
+                before[tid] = tuple(self._holders.get(tid, ()))
+            for rid in ids:
+                self._robots[rid].queue.clear()
+            todo = queued + todo
         ends = self._queue_ends(ids, now)
         robots = [Robot(rid, ends[rid][0], ends[rid][1]) for rid in ids]
         tasks = [self._planned(self._tasks[t], now) for t in todo]
@@ -578,7 +607,7 @@ class Dispatcher:
         res = allocate(
             problem,
             self.params.method,
-            self.params.objective,
+            objective,
             self.params.time_budget_s,
             self.params.seed,
         )
@@ -604,6 +633,11 @@ class Dispatcher:
         self._starved = {t for t in todo if t not in taken}
         if not changed:
             return None  # nobody can afford any of it yet, or nothing moved
+        reason = res.reason
+        if self.params.objective == "auto" and objective is Objective.LATENESS:
+            reason = f"deadlines in the batch: lateness objective; {reason}"
+        if self.params.replan_queued == "auto" and before:
+            reason = f"{reason}; queued work planned again with the pool"
         return Decision(
             2,
             now,
@@ -613,7 +647,8 @@ class Dispatcher:
             res.cnp_objectives,
             res.compute_s,
             res.awards,
-            res.reason,
+            reason,
+            objective,
         )
 
     def _queued(

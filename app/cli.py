@@ -7,7 +7,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import scenarios
 from allocation import AllocationError, DispatcherParams, Objective, allocate
@@ -93,6 +93,9 @@ def _port(value: str) -> int:
     return port
 
 
+_SWITCH: dict[str, bool | Literal["auto"]] = {"auto": "auto", "on": True, "off": False}
+
+
 def _positive(value: str) -> float:
     x = _non_negative(value)
     if x == 0:
@@ -111,8 +114,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         noise=noise,
         dispatcher=DispatcherParams(
             seed=args.seed,
-            objective=Objective(args.objective),
-            replan_queued=args.replan_queued,
+            objective=args.objective,
+            replan_queued=_SWITCH[args.replan_queued],
         ),
         executor=ExecutorParams(traffic=args.traffic),
     )
@@ -373,15 +376,19 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--objective",
-        choices=[o.value for o in Objective],
-        default=Objective.COMPLETION.value,
-        help="what the batch allocation minimises (default completion; lateness "
-        "for tasks with deadlines)",
+        choices=["auto", *(o.value for o in Objective)],
+        default="auto",
+        help="what the batch allocation minimises (default auto: lateness when "
+        "the work holds a task with a deadline, else completion)",
     )
     p.add_argument(
         "--replan-queued",
-        action="store_true",
-        help="each batch allocates queued, unstarted work again with the pool",
+        choices=["auto", "on", "off"],
+        nargs="?",
+        const="on",
+        default="auto",
+        help="each batch allocates queued, unstarted work again with the pool "
+        "(default auto: when some task has a deadline; the bare flag: on)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_simulate)

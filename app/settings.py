@@ -72,8 +72,8 @@ class Settings(BaseSettings):
     urgent_threshold: int = 80
     batch_period_s: float = 5.0
     method: Literal["cnp", "tabu", "auto"] = "auto"
-    objective: Literal["travel", "makespan", "completion", "lateness"] = "completion"
-    replan_queued: bool = False
+    objective: Literal["auto", "travel", "makespan", "completion", "lateness"] = "auto"
+    replan_queued: bool | Literal["auto"] = "auto"
     traffic: Literal["reactive", "planned", "pibt"] = "reactive"
     time_budget_s: float = 0.2
     retry_budget: int = 2

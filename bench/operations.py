@@ -60,18 +60,22 @@ BATTERY = {
 
 
 def shift(
-    robots: int, hours: float, per_hour: float, seed: int = 0, battery: bool = True
+    robots: int,
+    hours: float,
+    per_hour: float,
+    seed: int = 0,
+    battery: bool = True,
+    due_share: float = 0.3,
+    due_in_s: tuple[float, float] = (120.0, 300.0),
+    open_floor: bool = True,
 ) -> Scenario:
-    """The shift's scenario (see the module docstring)."""
+    """The shift's scenario (see the module docstring): ``due_share`` of the tasks
+    due ``due_in_s`` after posting; ``open_floor`` False keeps the generator's
+    default layout (no cross aisles, team spots close together)."""
     tasks = round(per_hour * hours)
+    layout = {"cross_aisle_m": 4.0, "team_spacing_m": 5.0} if open_floor else {}
     base = generate_scenario(
-        robots,
-        tasks,
-        0.05,
-        seed=seed,
-        release_span_s=hours * 3600.0,
-        cross_aisle_m=4.0,
-        team_spacing_m=5.0,
+        robots, tasks, 0.05, seed=seed, release_span_s=hours * 3600.0, **layout
     )
     doc = base.model_dump(mode="json", exclude_none=True)
     m = base.map
@@ -100,8 +104,9 @@ def shift(
     for t in doc["tasks"]:
         t.pop("pickup_location", None)
         t.pop("dropoff_location", None)
-        if rng.random() < 0.3:
-            t["deadline"] = round(t.get("release_time", 0.0) + rng.uniform(120, 300), 1)
+        if rng.random() < due_share:
+            due = rng.uniform(*due_in_s)
+            t["deadline"] = round(t.get("release_time", 0.0) + due, 1)
     if battery:
         doc["robot_model"]["battery"] = dict(BATTERY)
         for r in doc["robots"]:

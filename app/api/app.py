@@ -18,7 +18,7 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 import scenarios
-from allocation import DispatcherParams, Objective
+from allocation import DispatcherParams
 from app.api import events, fleet, layout, ops, robots, tasks, webhooks
 from app.api.errors import error_docs, install_handlers
 from app.api.middleware import BodyLimit, RequestTimer
@@ -67,7 +67,7 @@ def create_app(
             urgent_threshold=settings.urgent_threshold,
             batch_period_s=settings.batch_period_s,
             method=settings.method,
-            objective=Objective(settings.objective),
+            objective=settings.objective,
             time_budget_s=settings.time_budget_s,
             replan_queued=settings.replan_queued,
         ),

@@ -241,6 +241,7 @@ def _decision_rows(d: Decision, at: Any) -> list[dict[str, Any]]:
         data: dict[str, Any] = {
             "time_s": d.time,
             "compute_s": d.compute_s,
+            "objective": d.objective.value,
             "objectives": d.objectives.as_dict(),
             "cnp_objectives": d.cnp_objectives.as_dict(),
             "batch_size": len(d.assignments),

@@ -168,6 +168,7 @@ class SnapshotBuilder:
             "method": last.method,
             "level": last.level,
             "compute_s": last.compute_s,
-            "objective_s": last.objectives.of(sim.dispatcher.params.objective),
+            "objective": last.objective.value,
+            "objective_s": last.objectives.of(last.objective),
             "reason": last.reason,
         }

@@ -154,3 +154,46 @@ def test_auto_searches_when_it_pays(rng: np.random.Generator) -> None:
     res = allocate(p, "auto", Objective.TRAVEL, time_budget_s=0.5)
     assert res.method == "tabu"
     assert res.objectives.travel_s < res.cnp_objectives.travel_s
+
+
+def _due_behind_queued_work(**params: object) -> tuple[Dispatcher, object]:
+    """One robot with two far tasks queued; then a task due in 130 s arrives,
+    which would end 7 s late behind them (and is not urgent yet: 128 s slack)."""
+    d = Dispatcher(
+        [Robot("r", (0.0, 0.0))], EuclideanOracle(1.0), DispatcherParams(**params)
+    )
+    d.submit(Task("a", (-60.0, 0.0), (-61.0, 0.0)), 0.0)
+    d.submit(Task("b", (-62.0, 0.0), (-63.0, 0.0)), 0.0)
+    d.batch(0.0)
+    assert d.queue("r") == ("a", "b")
+    assert d.submit(Task("c", (10.0, 0.0), (11.0, 0.0), deadline=130.0), 1.0) is None
+    return d, d.batch(1.0)
+
+
+def test_deadlines_count_by_default() -> None:
+    """With the default settings the batch plans for the deadline: the lateness
+    objective, and queued work planned again so the due task goes first; the
+    explanation says so."""
+    d, decision = _due_behind_queued_work()
+    assert d.queue("r") == ("c", "a", "b")
+    assert decision is not None and decision.objective is Objective.LATENESS
+    assert "deadlines in the batch" in decision.reason
+    assert "queued work planned again" in decision.reason
+    d, decision = _due_behind_queued_work(replan_queued=False)
+    assert d.queue("r") == ("a", "b", "c")  # what it did by default before
+
+
+def test_without_deadlines_auto_minimises_completion() -> None:
+    """No task has a deadline: ``auto`` is the completion objective, and queued
+    work stays where it was; an objective asked for is kept."""
+    d = _dispatcher([Robot("r", (0.0, 0.0))])
+    d.submit(Task("a", (5.0, 0.0), (6.0, 0.0)), 0.0)
+    decision = d.batch(0.0)
+    assert decision is not None and decision.objective is Objective.COMPLETION
+    assert "deadlines" not in decision.reason
+    params = DispatcherParams(objective="makespan")
+    assert params.objective_for([Task("t", (0, 0), (1, 0), deadline=5.0)]) is (
+        Objective.MAKESPAN
+    )
+    with pytest.raises(InvalidInput, match="objective"):
+        DispatcherParams(objective="fastest")

@@ -246,3 +246,18 @@ def test_serve_refuses_a_busy_port(capsys: pytest.CaptureFixture[str]) -> None:
         busy = s.getsockname()[1]
         code, _, err = _run(capsys, "serve", "--no-dashboard", "--port", str(busy))
     assert code == 2 and f"--port {busy}: cannot listen" in err
+
+
+def test_simulate_takes_the_deadline_switches() -> None:
+    """``--objective`` and ``--replan-queued`` default to ``auto``; the bare flag
+    still turns replanning on, and a wrong value is refused."""
+    from app.cli import _parser
+
+    args = _parser().parse_args(["simulate", "warehouse-demo"])
+    assert (args.objective, args.replan_queued) == ("auto", "auto")
+    args = _parser().parse_args(["simulate", "warehouse-demo", "--replan-queued"])
+    assert args.replan_queued == "on"
+    args = _parser().parse_args(["simulate", "x", "--replan-queued", "off"])
+    assert args.replan_queued == "off"
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["simulate", "x", "--replan-queued", "sometimes"])

@@ -5,7 +5,7 @@ A pure library: it is handed a travel-time oracle and never sees a map or a cloc
 
 from allocation.bound import assignment_bound
 from allocation.contract_net import Award, CNPResult, announcement_order, contract_net
-from allocation.cost import CostMatrix, EuclideanOracle, Problem, TravelTimeOracle
+from allocation.cost import CostMatrix, Problem
 from allocation.dispatcher import (
     AllocationResult,
     Decision,
@@ -16,6 +16,7 @@ from allocation.dispatcher import (
     allocate,
 )
 from allocation.errors import AllocationError, InfeasibleTask, InvalidInput, InvalidPlan
+from allocation.oracle import EuclideanOracle, TravelTimeOracle
 from allocation.problem import Objective, Objectives, Plan, Robot, Task, priority_weight
 from allocation.schedule import Schedule, evaluate, queues_of
 from allocation.stop import (

@@ -10,47 +10,15 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
-from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from allocation.energy import EnergyBudget
 from allocation.errors import InfeasibleTask, InvalidInput
+from allocation.oracle import TravelTimeOracle
 from allocation.problem import Robot, Task
 
-if TYPE_CHECKING:
-    from allocation.energy import EnergyBudget
-
-__all__ = ["CostMatrix", "EuclideanOracle", "Problem", "TravelTimeOracle"]
-
-
-class TravelTimeOracle(Protocol):
-    """Anything that answers travel times in seconds between two lists of points."""
-
-    def times(
-        self, sources: Sequence[Sequence[float]], targets: Sequence[Sequence[float]]
-    ) -> np.ndarray:
-        """Shape ``(len(sources), len(targets))``; ``inf`` where unreachable."""
-        ...
-
-
-class EuclideanOracle:
-    """Straight-line travel at ``speed`` m/s: for tests and maps without obstacles."""
-
-    def __init__(self, speed: float = 1.0) -> None:
-        if not (speed > 0 and math.isfinite(speed)):
-            raise InvalidInput("speed: must be a positive finite number")
-        self.speed = float(speed)
-
-    def times(
-        self, sources: Sequence[Sequence[float]], targets: Sequence[Sequence[float]]
-    ) -> np.ndarray:
-        """Euclidean distance divided by the speed."""
-        s = np.asarray(sources, dtype=float).reshape(-1, 2)
-        t = np.asarray(targets, dtype=float).reshape(-1, 2)
-        return (
-            np.hypot(s[:, None, 0] - t[None, :, 0], s[:, None, 1] - t[None, :, 1])
-            / self.speed
-        )
+__all__ = ["CostMatrix", "Problem", "QueueCosts"]
 
 
 @dataclass(frozen=True, eq=False)

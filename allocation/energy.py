@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from allocation.cost import TravelTimeOracle
 from allocation.errors import InvalidInput
+from allocation.oracle import TravelTimeOracle
 
 __all__ = ["EnergyBudget", "EnergyModel"]
 

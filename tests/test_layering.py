@@ -100,6 +100,56 @@ def test_executor_behaviours_do_not_import_the_executor_back() -> None:
         visit(module, ())
 
 
+def _module_graph() -> dict[str, set[str]]:
+    """Each of our modules (a package as its ``__init__``) and the modules of ours
+    it imports, TYPE_CHECKING ones too; ``from a.b import c`` names ``a.b.c`` when
+    that is a module, else ``a.b``. A parent package imported on the way to its
+    module is not counted, as import-linter does not count it."""
+    files = {
+        ".".join(f.relative_to(ROOT).with_suffix("").parts).removesuffix(
+            ".__init__"
+        ): f
+        for top in sorted(OURS)
+        for f in (ROOT / top).rglob("*.py")
+    }
+    graph: dict[str, set[str]] = {}
+    for module, path in files.items():
+        deps: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                deps.update(a.name for a in node.names if a.name in files)
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                for a in node.names:
+                    sub = f"{node.module}.{a.name}"
+                    if sub in files:
+                        deps.add(sub)
+                    elif node.module in files:
+                        deps.add(node.module)
+        graph[module] = deps - {module}
+    return graph
+
+
+def test_no_import_circle_anywhere() -> None:
+    """The import graph of our modules is a DAG: a circle (allocation.cost and
+    allocation.energy importing each other was one) names its modules."""
+    graph = _module_graph()
+    assert "allocation.energy" in graph["allocation.cost"]  # the graph sees imports
+    done: set[str] = set()
+
+    def visit(module: str, trail: tuple[str, ...]) -> None:
+        assert module not in trail, " -> ".join(
+            (*trail[trail.index(module) :], module)
+        )
+        if module in done:
+            return
+        for dep in sorted(graph.get(module, ())):
+            visit(dep, (*trail, module))
+        done.add(module)
+
+    for module in sorted(graph):
+        visit(module, ())
+
+
 def test_every_package_is_installed() -> None:
     """pyproject.toml lists packages by name: a new sub-package missing there would
     import in the editable test install but not from ``pip install .``."""

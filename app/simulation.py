@@ -202,6 +202,11 @@ class Simulation:
         """Simulated seconds."""
         return self.world.time
 
+    @property
+    def ended(self) -> int:
+        """How many tasks have ended (completed, failed or canceled)."""
+        return len(self._done)
+
     def finished(self) -> bool:
         """Every task has ended (completed or failed)."""
         return len(self._done) == len(self.records)

@@ -33,6 +33,7 @@ import argparse
 import json
 import subprocess
 import sys
+import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -127,8 +128,18 @@ def run(name: str, robots: int, hours: float, per_hour: float) -> dict[str, Any]
         else DispatcherParams(objective=Objective.LATENESS, replan_queued=True)
     )
     sim = Simulation(scenario, seed=0, dispatcher=params)
+    wall0 = time.perf_counter()
+    mark = [1800.0]
+
+    def progress(s: Simulation) -> None:
+        if s.time >= mark[0]:
+            mark[0] += 1800.0
+            done = s.ended
+            rtf = s.time / max(1e-9, time.perf_counter() - wall0)
+            print(f"  {name}: t={s.time / 3600:.1f} h, {done} ended, RTF {rtf:.1f}")
+
     try:
-        res = sim.run(max_time=hours * 3600.0 + 1800.0)
+        res = sim.run(max_time=hours * 3600.0 + 1800.0, on_tick=progress)
     except Exception as exc:  # some errors do not survive the trip between processes
         raise RuntimeError(
             f"{name} at t={sim.time:.1f} s:\n{traceback.format_exc()}"

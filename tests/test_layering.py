@@ -106,9 +106,7 @@ def _module_graph() -> dict[str, set[str]]:
     that is a module, else ``a.b``. A parent package imported on the way to its
     module is not counted, as import-linter does not count it."""
     files = {
-        ".".join(f.relative_to(ROOT).with_suffix("").parts).removesuffix(
-            ".__init__"
-        ): f
+        ".".join(f.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"): f
         for top in sorted(OURS)
         for f in (ROOT / top).rglob("*.py")
     }
@@ -137,9 +135,7 @@ def test_no_import_circle_anywhere() -> None:
     done: set[str] = set()
 
     def visit(module: str, trail: tuple[str, ...]) -> None:
-        assert module not in trail, " -> ".join(
-            (*trail[trail.index(module) :], module)
-        )
+        assert module not in trail, " -> ".join((*trail[trail.index(module) :], module))
         if module in done:
             return
         for dep in sorted(graph.get(module, ())):

@@ -25,11 +25,11 @@ from typing import Any
 
 import numpy as np
 import viser
-from fastapi import HTTPException
 from pydantic import ValidationError
 from sqlalchemy import select
 
 from app.db import TaskRow, session_factory
+from app.errors import ServiceError
 from app.runtime import RobotView, Runtime, Snapshot, TeamView
 from app.schemas import TaskIn
 from app.service import TaskService, describe_error
@@ -560,7 +560,7 @@ class Dashboard:
         """Submit ``body`` as the API would; the panel's message, errors named."""
         try:
             task, _ = self.service.submit(TaskIn.model_validate(body))
-        except (ValidationError, HTTPException) as exc:
+        except (ValidationError, ServiceError) as exc:
             return "**Rejected**\n\n" + describe_error(exc).replace("\n", "\n\n")
         return f"**Posted** `{task.id}` ({task.status}, priority {task.priority})"
 
@@ -573,7 +573,7 @@ class Dashboard:
         rid = robot_id or str(self.dd_robot.value)
         try:
             robot = self.service.set_online(rid, online)
-        except HTTPException as exc:
+        except ServiceError as exc:
             msg = f"**Refused**: {describe_error(exc)}"
         except Exception as exc:  # the runtime did not answer in time
             msg = f"**Refused**: {exc}"

@@ -2,8 +2,8 @@
 dashboard's form both submit tasks and take robots in and out of service here, so both
 get the same validation, the same stored rows and the same errors.
 
-Errors are :class:`fastapi.HTTPException` with the API's ``detail`` shape (a list of
-``{loc, msg, type}`` for bad input), which the dashboard shows as text.
+Errors are the service's own (:mod:`app.errors`: a list of ``{loc, msg, type}`` for
+bad input); the API maps them to HTTP statuses, the dashboard shows them as text.
 """
 
 from __future__ import annotations
@@ -16,8 +16,6 @@ from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from fastapi import HTTPException
-from fastapi.encoders import jsonable_encoder
 from pydantic import ValidationError
 from sqlalchemy import insert, select
 from sqlalchemy.exc import IntegrityError
@@ -31,6 +29,14 @@ from app.db import (
     now_utc,
     session_factory,
     table,
+)
+from app.errors import (
+    Conflict,
+    InvalidField,
+    NotFound,
+    Overloaded,
+    ServiceError,
+    invalid_field,
 )
 from app.metrics import ServiceMetrics
 from app.runtime import RobotView, Runtime
@@ -86,13 +92,13 @@ def task_out(row: TaskRow) -> TaskOut:
 def resolve(
     scenario: Scenario, where: Point | LocationRef, loc: Loc
 ) -> tuple[tuple[float, float], str | None]:
-    """A task end as a point and the place's name (None for raw coordinates); 422
-    naming the field when the place is unknown."""
+    """A task end as a point and the place's name (None for raw coordinates);
+    :class:`InvalidField` naming the field when the place is unknown."""
     if isinstance(where, Point):
         return (where.x, where.y), None
     place = scenario.location(where.location)
     if place is None:
-        raise _invalid(
+        raise invalid_field(
             [*loc, "location"],
             f"unknown location {where.location!r} (GET /v1/layout lists them)",
             "value_error.location",
@@ -101,15 +107,15 @@ def resolve(
 
 
 def deadline_of(body: TaskIn, now: datetime, loc: Loc = ("body",)) -> datetime | None:
-    """When the task is due (UTC), from ``deadline_at`` or ``deadline_in_s``; 422
-    naming the field for a time already past."""
+    """When the task is due (UTC), from ``deadline_at`` or ``deadline_in_s``;
+    :class:`InvalidField` naming the field for a time already past."""
     if body.deadline_in_s is not None:
         return now + timedelta(seconds=body.deadline_in_s)
     if body.deadline_at is None:
         return None
     due = body.deadline_at.astimezone(UTC)
     if due <= now:
-        raise _invalid(
+        raise invalid_field(
             [*loc, "deadline_at"],
             f"{due.isoformat()} is in the past",
             "value_error.deadline",
@@ -146,26 +152,22 @@ def spec_of(
     )
 
 
-def _invalid(loc: Sequence[str | int], msg: str, kind: str) -> HTTPException:
-    return HTTPException(422, [{"loc": list(loc), "msg": msg, "type": kind}])
-
-
-def geometry_error(exc: Exception, loc: Loc = ("body",)) -> HTTPException:
-    """A map or fleet problem as 422 naming the field."""
+def geometry_error(exc: Exception, loc: Loc = ("body",)) -> InvalidField:
+    """A map or fleet problem as bad input naming the field."""
     if isinstance(exc, MapError):
         field = "dropoff" if "dropoff" in exc.what else "pickup"
         msg = f"{field} ({exc.point[0]:g}, {exc.point[1]:g}) {exc.reason}"
-        return _invalid([*loc, field], msg, "value_error.map")
+        return invalid_field([*loc, field], msg, "value_error.map")
     if isinstance(exc, InfeasibleTask):
-        return _invalid([*loc, "robots_required"], exc.reason, "value_error.fleet")
-    return _invalid(list(loc), str(exc), "value_error")
+        return invalid_field([*loc, "robots_required"], exc.reason, "value_error.fleet")
+    return invalid_field(list(loc), str(exc), "value_error")
 
 
 def describe_error(exc: Exception) -> str:
     """One line per problem, each naming its field: for people reading a panel."""
     if isinstance(exc, ValidationError):
-        items: Any = jsonable_encoder(exc.errors(include_url=False))
-    elif isinstance(exc, HTTPException):
+        items: Any = exc.errors(include_url=False, include_context=False)
+    elif isinstance(exc, ServiceError):
         items = exc.detail
     else:
         return str(exc)
@@ -187,14 +189,12 @@ class Admission:
     max_batch: int = 200
 
 
-class _Overloaded(HTTPException):
-    def __init__(self, open_tasks: int, limit: int, asked: int) -> None:
-        super().__init__(
-            503,
-            f"the backlog is full: {open_tasks} open tasks, at most {limit}; "
-            f"this request adds {asked}. Retry later.",
-            headers={"Retry-After": "5"},
-        )
+def _overloaded(open_tasks: int, limit: int, asked: int) -> Overloaded:
+    return Overloaded(
+        f"the backlog is full: {open_tasks} open tasks, at most {limit}; "
+        f"this request adds {asked}. Retry later.",
+        retry_after_s=5,
+    )
 
 
 class TaskService:
@@ -220,7 +220,7 @@ class TaskService:
 
     def spec(self, task_id: str, body: TaskIn, loc: Loc = ("body",)) -> TaskSpec:
         """The task ``body`` describes, its places resolved and checked against the
-        map and the fleet; 422 naming the field otherwise."""
+        map and the fleet; :class:`InvalidField` naming the field otherwise."""
         now = datetime.now(UTC)
         rt = self.runtime
         due = sim_deadline(deadline_of(body, now, loc), now, rt.sim.time, rt.speed)
@@ -235,7 +235,7 @@ class TaskService:
                 robot = snap.robot(rid)
                 if robot is None or not robot.online:
                     why = "unknown robot" if robot is None else "offline robot"
-                    raise _invalid(
+                    raise invalid_field(
                         [*loc, "assign_to"], f"{why} {rid!r}", "value_error.robot"
                     )
         return spec
@@ -244,9 +244,9 @@ class TaskService:
         self, body: TaskIn, idempotency_key: str | None = None
     ) -> tuple[TaskOut, bool]:
         """Store the task and hand it to the runtime; ``(task, replayed)``. The same
-        ``idempotency_key`` with the same body returns the first task (409 with
-        another body). Nothing is stored unless validation passes; 503 when the
-        backlog is full."""
+        ``idempotency_key`` with the same body returns the first task
+        (:class:`Conflict` with another body). Nothing is stored unless validation
+        passes; :class:`Overloaded` when the backlog is full."""
         digest = _digest(body.model_dump(mode="json"))
         tasks, replayed = self._accept([body], idempotency_key, digest, batch=False)
         return tasks[0], replayed
@@ -255,10 +255,11 @@ class TaskService:
         self, bodies: Sequence[TaskIn], idempotency_key: str | None = None
     ) -> tuple[list[TaskOut], bool]:
         """Store every task of a batch in one transaction, or none: any bad item is
-        a 422 whose ``loc`` holds its index. Idempotent as :meth:`submit`."""
+        an :class:`InvalidField` whose ``loc`` holds its index. Idempotent as
+        :meth:`submit`."""
         limit = self.admission.max_batch
         if len(bodies) > limit:
-            raise _invalid(
+            raise invalid_field(
                 ["body", "tasks"],
                 f"a batch holds at most {limit} tasks, this one {len(bodies)}",
                 "too_long",
@@ -290,7 +291,7 @@ class TaskService:
         if not self.runtime.reserve(n, limit):
             if self.metrics is not None:
                 self.metrics.admission_refused.inc()
-            raise _Overloaded(self.runtime.open_tasks, limit, n)
+            raise _overloaded(self.runtime.open_tasks, limit, n)
         at = now_utc()
         rows = [
             _row_values(spec, body, at)
@@ -428,9 +429,7 @@ class TaskService:
             if idem is None:
                 return None
             if idem.request_hash != digest:
-                raise HTTPException(
-                    409, "Idempotency-Key was used before with a different body"
-                )
+                raise Conflict("Idempotency-Key was used before with a different body")
             ids = idem.task_ids or [idem.task_id]
             rows = {
                 r.id: r for r in s.scalars(select(TaskRow).where(TaskRow.id.in_(ids)))
@@ -442,10 +441,10 @@ class TaskService:
     # -- robots --------------------------------------------------------------
 
     def robot(self, robot_id: str) -> RobotView:
-        """The robot as the latest snapshot shows it; 404 if there is none."""
+        """The robot as the latest snapshot shows it; :class:`NotFound` if none."""
         robot = self.runtime.snapshot.robot(robot_id)
         if robot is None:
-            raise HTTPException(404, f"no robot {robot_id!r}")
+            raise NotFound(f"no robot {robot_id!r}")
         return robot
 
     def set_online(self, robot_id: str, online: bool) -> RobotView:

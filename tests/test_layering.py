@@ -162,3 +162,21 @@ def test_every_package_is_installed() -> None:
         for init in (ROOT / top).rglob("__init__.py")
     }
     assert found - listed == set()
+
+
+def test_the_service_layer_speaks_no_http() -> None:
+    """app/service.py raises the project's own errors (app/errors.py) and
+    app/api/errors.py alone maps them to HTTP: neither imports FastAPI."""
+    for name in ("service.py", "errors.py"):
+        tree = ast.parse((ROOT / "app" / name).read_text(encoding="utf-8"))
+        mods = {
+            (n.module or "").split(".")[0]
+            for n in ast.walk(tree)
+            if isinstance(n, ast.ImportFrom)
+        } | {
+            a.name.split(".")[0]
+            for n in ast.walk(tree)
+            if isinstance(n, ast.Import)
+            for a in n.names
+        }
+        assert not mods & {"fastapi", "starlette"}, name

@@ -13,6 +13,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import BaseRoute, Match
 
+from app.errors import Conflict, InvalidField, NotFound, Overloaded, ServiceError
 from app.schemas import ErrorOut, clean_loc
 
 __all__ = ["MAX_ID", "error_docs", "error_response", "install_handlers", "invalid"]
@@ -47,9 +48,31 @@ def invalid(loc: list[str], msg: str, kind: str = "value_error") -> HTTPExceptio
     return HTTPException(422, [{"loc": loc, "msg": msg, "type": kind}])
 
 
+_STATUS: dict[type[ServiceError], int] = {
+    InvalidField: 422,
+    NotFound: 404,
+    Conflict: 409,
+    Overloaded: 503,
+}
+
+
+def status_of(exc: ServiceError) -> int:
+    """The HTTP status of one of the service's errors."""
+    return next((c for t, c in _STATUS.items() if isinstance(exc, t)), 400)
+
+
 def install_handlers(app: FastAPI) -> None:
-    """422 bodies in the one shape; a body that is not JSON at all is a 422 too; a 405
-    lists every method the path takes."""
+    """The service's errors as their statuses; 422 bodies in the one shape; a body
+    that is not JSON at all is a 422 too; a 405 lists every method the path takes."""
+
+    @app.exception_handler(ServiceError)
+    async def _service(request: Request, exc: ServiceError) -> JSONResponse:
+        headers = {}
+        if isinstance(exc, Overloaded):
+            headers["Retry-After"] = str(exc.retry_after_s)
+        return JSONResponse(
+            {"detail": exc.detail}, status_code=status_of(exc), headers=headers
+        )
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -7,10 +7,12 @@ import hashlib
 import ipaddress
 import json
 import math
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from app.webhooks import Destinations
 
 __all__ = ["MAX_SPEED", "ApiKey", "Role", "Settings", "hash_key"]
 
@@ -94,6 +96,9 @@ class Settings(BaseSettings):
     max_batch: int = 200
     webhooks: bool = True
     webhook_allow_private: bool = False
+    webhook_allowed_networks: Annotated[list[str], NoDecode] = Field(
+        default_factory=list
+    )
     webhook_timeout_s: float = 5.0
     webhook_max_attempts: int = 10
     webhook_retry_base_s: float = 2.0
@@ -105,6 +110,28 @@ class Settings(BaseSettings):
         if isinstance(value, str):
             return json.loads(value) if value.strip() else []
         return value
+
+    @field_validator("webhook_allowed_networks", mode="before")
+    @classmethod
+    def _split_networks(cls, value: object) -> object:
+        if isinstance(value, str):  # the environment: a JSON list or "a, b"
+            text = value.strip()
+            if text.startswith("["):
+                return json.loads(text)
+            return [x.strip() for x in text.split(",") if x.strip()]
+        return value
+
+    @field_validator("webhook_allowed_networks", mode="after")
+    @classmethod
+    def _networks(cls, value: list[str]) -> list[str]:
+        Destinations.parse(value)
+        return value
+
+    def webhook_destinations(self) -> Destinations:
+        """The private webhook destinations these settings allow."""
+        return Destinations.parse(
+            self.webhook_allowed_networks, self.webhook_allow_private
+        )
 
     @field_validator(
         "speed",

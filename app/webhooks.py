@@ -23,11 +23,12 @@ import ipaddress
 import json
 import logging
 import random
+import re
 import socket
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
@@ -47,6 +48,7 @@ __all__ = [
     "EVENT_TYPES",
     "DeliveryPolicy",
     "DeliveryWorker",
+    "Destinations",
     "EventType",
     "Subscriptions",
     "WebhookEvent",
@@ -136,11 +138,62 @@ def _private(address: str) -> bool:
     return not ip.is_global or ip.is_multicast
 
 
-def url_problem(url: str, allow_private: bool) -> str | None:
+_HOST = re.compile(r"^(?=.{1,253}$)([a-z0-9]([a-z0-9-]{0,61}[a-z0-9])?\.?)+$", re.I)
+_HOW = (
+    "list it in DISPATCHER_WEBHOOK_ALLOWED_NETWORKS, or set "
+    "DISPATCHER_WEBHOOK_ALLOW_PRIVATE=true to allow every private address"
+)
+
+
+@dataclass(frozen=True)
+class Destinations:
+    """Which private webhook destinations are allowed: all of them
+    (``allow_private``), or those in ``networks`` and those the URL names by one of
+    ``hosts``; every other private, loopback, link-local or reserved one is refused."""
+
+    allow_private: bool = False
+    networks: tuple[ipaddress.IPv4Network | ipaddress.IPv6Network, ...] = ()
+    hosts: frozenset[str] = frozenset()
+
+    @classmethod
+    def parse(cls, entries: Sequence[str], allow_private: bool = False) -> Destinations:
+        """From CIDRs (``10.20.0.0/16``), addresses and host names; ValueError
+        naming an entry that is none of them."""
+        networks, hosts = [], set()
+        for raw in entries:
+            entry = raw.strip()
+            try:
+                networks.append(ipaddress.ip_network(entry, strict=False))
+                continue
+            except ValueError:
+                pass
+            if "/" in entry or not _HOST.match(entry):
+                raise ValueError(
+                    f"{raw!r} is not a network (CIDR such as 10.20.0.0/16), an "
+                    "address or a host name"
+                )
+            hosts.add(entry.lower().rstrip("."))
+        return cls(allow_private, tuple(networks), frozenset(hosts))
+
+    def named(self, host: str) -> bool:
+        """Whether ``host`` is one of the allowed host names."""
+        return host.lower().rstrip(".") in self.hosts
+
+    def allows(self, host: str, address: str) -> bool:
+        """Whether a URL naming ``host`` may be delivered to ``address``."""
+        if self.allow_private or not _private(address) or self.named(host):
+            return True
+        ip = ipaddress.ip_address(address)
+        return any(ip in net for net in self.networks if net.version == ip.version)
+
+
+def url_problem(url: str, allowed: Destinations | bool = False) -> str | None:
     """Why ``url`` cannot be a webhook target, or None. Only ``http(s)`` with a host
     and no credentials; a host that is a private, loopback, link-local or reserved
-    address (or ``localhost``) only with ``allow_private``. Host names are resolved,
-    and checked again, at each delivery."""
+    address (or ``localhost``) only where ``allowed`` allows it (True: all). Host
+    names are resolved, and checked again, at each delivery."""
+    if isinstance(allowed, bool):
+        allowed = Destinations(allowed)
     try:
         parts = urlsplit(url)
         port = parts.port
@@ -155,26 +208,20 @@ def url_problem(url: str, allow_private: bool) -> str | None:
         return "credentials in the URL are not accepted (they would be shown)"
     if port == 0:
         return "port 0 is not a port"
-    if allow_private:
+    if allowed.allow_private or allowed.named(host):
         return None
     if host == "localhost" or host.endswith(".localhost"):
-        return (
-            "a loopback host is refused (set DISPATCHER_WEBHOOK_ALLOW_PRIVATE=true to "
-            "allow private addresses)"
-        )
+        return f"a loopback host is refused ({_HOW})"
     try:
-        if _private(host):
-            return (
-                f"{host} is a private or reserved address (set "
-                "DISPATCHER_WEBHOOK_ALLOW_PRIVATE=true to allow those)"
-            )
+        if not allowed.allows(host, host):
+            return f"{host} is a private or reserved address ({_HOW})"
     except ValueError:
         pass  # a name: resolved when delivering
     return None
 
 
-def _resolves_private(url: str) -> str | None:
-    """At delivery: the private address a host name resolves to, if any."""
+def _resolves_private(url: str, allowed: Destinations) -> str | None:
+    """At delivery: the private address, not allowed, a host name resolves to."""
     host = urlsplit(url).hostname or ""
     try:
         infos = socket.getaddrinfo(host, None)
@@ -182,7 +229,7 @@ def _resolves_private(url: str) -> str | None:
         raise httpx.ConnectError(f"cannot resolve {host}: {exc}") from None
     for info in infos:
         address = str(info[4][0])
-        if _private(address):
+        if not allowed.allows(host, address):
             return address
     return None
 
@@ -285,13 +332,13 @@ def write_deliveries(
 class DeliveryPolicy:
     """How deliveries are made: the request timeout (s), the most attempts, the
     backoff after the n-th failure (``base_s * 2**(n-1)``, at most ``max_s``, with
-    jitter: a random 50-100% of it), and whether private addresses are allowed."""
+    jitter: a random 50-100% of it), and which private destinations are allowed."""
 
     timeout_s: float = 5.0
     max_attempts: int = 10
     base_s: float = 2.0
     max_s: float = 600.0
-    allow_private: bool = False
+    allowed: Destinations = Destinations()
 
     def backoff(self, attempts: int, rng: random.Random) -> float:
         """Seconds to wait after the ``attempts``-th failed attempt."""
@@ -410,8 +457,8 @@ class DeliveryWorker:
         error = ""
         retry = False
         try:
-            if not self.policy.allow_private:
-                private = _resolves_private(url)
+            if not self.policy.allowed.allow_private:
+                private = _resolves_private(url, self.policy.allowed)
                 if private is not None:
                     raise _Refused(f"refused: {url} resolves to {private}, private")
             ts = int(time.time())

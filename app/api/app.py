@@ -107,7 +107,7 @@ def create_app(
                 max_attempts=settings.webhook_max_attempts,
                 base_s=settings.webhook_retry_base_s,
                 max_s=settings.webhook_retry_max_s,
-                allow_private=settings.webhook_allow_private,
+                allowed=settings.webhook_destinations(),
             ),
             on_result=metrics.webhook_result,
         )

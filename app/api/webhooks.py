@@ -40,7 +40,7 @@ def create_webhook(
 ) -> WebhookOut:
     """Subscribe ``url`` to ``events``; deliveries are signed with ``secret``, which
     is kept but never shown again."""
-    problem = url_problem(body.url, settings.webhook_allow_private)
+    problem = url_problem(body.url, settings.webhook_destinations())
     if problem is not None:
         raise invalid(["body", "url"], problem, "value_error.url")
     wid, at = "wh-" + secrets.token_hex(8), now_utc()

@@ -12,9 +12,18 @@ from typing import Any, get_args
 
 import pytest
 from fastapi.testclient import TestClient
+from pydantic import ValidationError
 
 from app.api import create_app
-from app.webhooks import EVENT_TYPES, EventType, sign, url_problem, verify
+from app.settings import Settings
+from app.webhooks import (
+    EVENT_TYPES,
+    Destinations,
+    EventType,
+    sign,
+    url_problem,
+    verify,
+)
 from tests.app.conftest import AUTH, READ, advance, make_settings, run_until
 from tests.app.receiver import Receiver, receiver
 
@@ -24,12 +33,9 @@ SINGLE = {"pickup": {"x": 46.0, "y": 2.0}, "dropoff": {"x": 22.43, "y": 13.1}}
 
 @contextmanager
 def _service(db_url: str, **kw: Any) -> Iterator[TestClient]:
+    kw = {"webhook_allow_private": True} | kw  # the receiver is on loopback
     settings = make_settings(
-        db_url,
-        webhook_allow_private=True,  # the receiver is on loopback
-        webhook_retry_base_s=0.01,
-        webhook_retry_max_s=0.05,
-        **kw,
+        db_url, webhook_retry_base_s=0.01, webhook_retry_max_s=0.05, **kw
     )
     with TestClient(create_app(settings, threaded=False)) as c:
         yield c
@@ -236,9 +242,51 @@ def test_private_addresses_need_the_setting() -> None:
         "http://169.254.169.254/latest",
         "http://[::1]/x",
     ):
-        assert url_problem(url, allow_private=False) is not None, url
-        assert url_problem(url, allow_private=True) is None, url
-    assert url_problem("https://wms.example.com/hook", allow_private=False) is None
+        assert url_problem(url, False) is not None, url
+        assert url_problem(url, True) is None, url
+    assert url_problem("https://wms.example.com/hook", False) is None
+
+
+def test_listed_networks_and_hosts_are_allowed_and_nothing_else_private() -> None:
+    """``DISPATCHER_WEBHOOK_ALLOWED_NETWORKS`` lets the on-site WMS in (its network
+    or its host name) while other private addresses stay refused, the message
+    naming the setting; a bad entry names the field."""
+    allowed = Destinations.parse(["10.20.0.0/16", "fd00::/64", "WMS.site.local"])
+    for url in (
+        "http://10.20.4.5/hook",
+        "http://[fd00::7]/x",
+        "http://wms.site.local/h",
+    ):
+        assert url_problem(url, allowed) is None, url
+    for url in ("http://10.30.0.1/x", "http://127.0.0.1/x", "http://169.254.169.254/"):
+        problem = url_problem(url, allowed)
+        assert problem is not None and "WEBHOOK_ALLOWED_NETWORKS" in problem, url
+    # at delivery, a listed name may resolve privately; an unlisted one may not
+    assert allowed.allows("wms.site.local", "192.168.9.9")
+    assert not allowed.allows("other.example", "192.168.9.9")
+    assert allowed.allows("other.example", "10.20.0.9")
+    with pytest.raises(ValidationError, match="webhook_allowed_networks"):
+        Settings(webhook_allowed_networks=["10.0.0.0/33"])
+    env = Settings(webhook_allowed_networks="10.20.0.0/16, wms.site.local")  # type: ignore[arg-type]
+    assert env.webhook_destinations() == Destinations.parse(
+        ["10.20.0.0/16", "wms.site.local"]
+    )
+
+
+def test_a_receiver_in_an_allowed_network_gets_its_deliveries(db_url: str) -> None:
+    """Private addresses refused, but loopback listed: the receiver on 127.0.0.1
+    is subscribed and delivered to, the worker checking again at delivery."""
+    with (
+        receiver() as rcv,
+        _service(
+            db_url,
+            webhook_allow_private=False,
+            webhook_allowed_networks=["127.0.0.0/8"],
+        ) as c,
+    ):
+        _subscribe(c, rcv.url, ["task.created"])
+        c.post("/v1/tasks", json=SINGLE, headers=AUTH)
+        _deliver(c, lambda: len(rcv.received) >= 1)
 
 
 def test_secrets_are_never_echoed_nor_logged(

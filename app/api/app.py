@@ -22,6 +22,7 @@ from allocation import DispatcherParams
 from app.api import events, fleet, layout, ops, robots, tasks, webhooks
 from app.api.errors import error_docs, install_handlers
 from app.api.middleware import BodyLimit, RequestTimer
+from app.api.ratelimit import RateLimiter
 from app.db import create_engine_for, session_factory, write_lock
 from app.metrics import ServiceMetrics
 from app.migrate import upgrade
@@ -163,7 +164,7 @@ def create_app(
     app.state.sessions = session_factory(engine)
     app.state.metrics = metrics
     app.state.keys = settings.keys()
-    app.state.rates = {}
+    app.state.rates = RateLimiter(settings.rate_limit_per_s)
     app.state.service = service
     app.state.subscriptions = subscriptions
     app.state.write_lock = lock

@@ -4,7 +4,6 @@ and the service's parts, taken from the app that ``create_app`` built."""
 from __future__ import annotations
 
 import hmac
-import time
 from typing import Annotated
 
 from fastapi import Depends, Header, HTTPException, Request
@@ -45,9 +44,10 @@ async def caller(
             role = r
     if role is None:
         raise HTTPException(401, "unknown key", headers={"WWW-Authenticate": "Bearer"})
-    limit = request.app.state.settings.rate_limit_per_s
-    if limit > 0:
-        _rate_limit(request.app.state.rates, digest, limit)
+    if not request.app.state.rates.take(digest):
+        raise HTTPException(
+            429, "too many requests for this key", headers={"Retry-After": "1"}
+        )
     return role
 
 
@@ -56,21 +56,6 @@ async def _writer(role: Annotated[Role, Depends(caller)]) -> Role:
     if role != "operator":
         raise HTTPException(403, "this key is read-only")
     return role
-
-
-def _rate_limit(
-    rates: dict[str, tuple[float, float]], digest: str, per_s: float
-) -> None:
-    """A token bucket per key: ``per_s`` requests a second, bursts of that many."""
-    now = time.monotonic()
-    tokens, last = rates.get(digest, (per_s, now))
-    tokens = min(per_s, tokens + (now - last) * per_s)
-    if tokens < 1.0:
-        rates[digest] = (tokens, now)
-        raise HTTPException(
-            429, "too many requests for this key", headers={"Retry-After": "1"}
-        )
-    rates[digest] = (tokens - 1.0, now)
 
 
 async def _runtime(request: Request) -> Runtime:

@@ -10,6 +10,7 @@ from fastapi.testclient import TestClient
 
 import app.api
 from app.api import create_app
+from app.api.ratelimit import RateLimiter
 from tests.app.conftest import AUTH, OPERATOR, READ, READER, make_settings
 from tests.app.test_api import SINGLE
 
@@ -70,8 +71,24 @@ def test_cors_is_closed_unless_configured(tmp_path: Path) -> None:
         assert "access-control-allow-origin" not in no.headers
 
 
+def test_rate_limiter_on_a_fake_clock() -> None:
+    """A burst of ``per_s`` passes and the next is refused; a fifth of a second
+    later one more passes; each key has its own bucket."""
+    now = [100.0]
+    limiter = RateLimiter(5.0, clock=lambda: now[0])
+    assert [limiter.take("a") for _ in range(6)] == [True] * 5 + [False]
+    assert limiter.take("b")
+    now[0] += 0.2
+    assert limiter.take("a") and not limiter.take("a")
+    now[0] += 10.0  # a long pause refills only up to the burst
+    assert sum(limiter.take("a") for _ in range(8)) == 5
+    assert RateLimiter(0.0).take("a")
+
+
 def test_body_page_and_rate_limits(tmp_path: Path) -> None:
     with _client(tmp_path, rate_limit_per_s=5.0, max_page_size=10) as c:
+        # the clock stands still: however slow the machine, no token comes back
+        c.app.state.rates.clock = lambda: 0.0  # type: ignore[attr-defined]
         big = {**SINGLE, "labels": {f"k{i}": "x" * 250 for i in range(30)}}
         body = b'{"pickup": {"x": 1, "y": 1}, "pad": "' + b"x" * 70_000 + b'"}'
         r = c.post(
@@ -82,7 +99,7 @@ def test_body_page_and_rate_limits(tmp_path: Path) -> None:
         assert r.status_code == 413 and r.json()["detail"][0]["loc"] == ["body"]
         assert c.get("/v1/tasks?limit=11", headers=READ).status_code == 422
         codes = [c.get("/v1/fleet", headers=READ).status_code for _ in range(12)]
-        assert codes[:4] == [200] * 4 and 429 in codes
+        assert codes == [200] * 4 + [429] * 8  # the 422 above took one token
         limited = c.get("/v1/fleet", headers=READ)
         assert limited.status_code == 429 and limited.headers["Retry-After"] == "1"
         # the bucket is per key: the operator's is untouched

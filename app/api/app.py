@@ -9,13 +9,19 @@ from __future__ import annotations
 
 import logging
 import sys
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
+from collections.abc import AsyncIterator, Callable
+from contextlib import (
+    AbstractAsyncContextManager,
+    AbstractContextManager,
+    asynccontextmanager,
+)
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
+from sqlalchemy.engine import Engine
 
 import scenarios
 from allocation import DispatcherParams
@@ -46,21 +52,92 @@ def load_service_scenario(name_or_path: str) -> Scenario:
     return load_scenario(p)
 
 
+@dataclass
+class _Service:
+    """The parts ``create_app`` wires, in the order it builds them."""
+
+    settings: Settings
+    engine: Engine
+    lock: AbstractContextManager[Any]
+    scenario: Scenario
+    metrics: ServiceMetrics
+    subscriptions: Subscriptions
+    runtime: Runtime
+    service: TaskService
+    worker: DeliveryWorker | None
+
+
 def create_app(
     settings: Settings | None = None,
     threaded: bool = True,
     scenario: Scenario | None = None,
 ) -> FastAPI:
     """The service: migrations applied, runtime built (started with the app unless
-    ``threaded`` is False: then tests drive it with ``app.state.runtime.advance``)."""
+    ``threaded`` is False: then tests drive it with ``app.state.runtime.advance``).
+
+    The wiring order: settings, database, runtime, services, the app with its
+    state, middleware and routers; the dashboard starts with the app."""
     settings = settings or Settings()
-    upgrade(settings.database_url)
-    engine = create_engine_for(settings.database_url)
-    lock = write_lock(engine)
+    engine, lock = _database(settings)
     subscriptions = Subscriptions()
     subscriptions.load(engine)
     scenario = scenario or load_service_scenario(settings.scenario)
     metrics = ServiceMetrics()
+    runtime = _runtime(
+        settings, engine, lock, scenario, metrics, subscriptions, threaded
+    )
+    parts = _Service(
+        settings,
+        engine,
+        lock,
+        scenario,
+        metrics,
+        subscriptions,
+        runtime,
+        TaskService(
+            runtime,
+            lock,
+            metrics,
+            subscriptions,
+            Admission(settings.max_open_tasks, settings.max_batch),
+        ),
+        _webhook_worker(settings, engine, lock, metrics),
+    )
+    app = FastAPI(
+        title="Warehouse dispatcher",
+        version="0.1.0",
+        description=(
+            "Pick-and-drop tasks for a robot fleet: allocation by Contract-Net and "
+            "Tabu search, team carries in rigid formation. Every /v1 route needs "
+            "`Authorization: Bearer <key>`."
+        ),
+        lifespan=_lifespan(parts, threaded),
+        responses=error_docs(401, 403, 413, 429),
+    )
+    _state(app, parts)
+    _middleware(app, settings, metrics)
+    _routers(app)
+    return app
+
+
+def _database(settings: Settings) -> tuple[Engine, AbstractContextManager[Any]]:
+    """The database at its newest schema, and the lock its writers share."""
+    upgrade(settings.database_url)
+    engine = create_engine_for(settings.database_url)
+    return engine, write_lock(engine)
+
+
+def _runtime(
+    settings: Settings,
+    engine: Engine,
+    lock: AbstractContextManager[Any],
+    scenario: Scenario,
+    metrics: ServiceMetrics,
+    subscriptions: Subscriptions,
+    threaded: bool,
+) -> Runtime:
+    """The simulation and its dispatcher as the settings ask, and the metrics that
+    read from it."""
     runtime = Runtime(
         scenario,
         engine,
@@ -92,83 +169,97 @@ def create_app(
             if r.battery is not None
         },
     )
-    service = TaskService(
-        runtime,
+    return runtime
+
+
+def _webhook_worker(
+    settings: Settings,
+    engine: Engine,
+    lock: AbstractContextManager[Any],
+    metrics: ServiceMetrics,
+) -> DeliveryWorker | None:
+    """What delivers webhooks, None when they are turned off."""
+    if not settings.webhooks:
+        return None
+    return DeliveryWorker(
+        engine,
         lock,
-        metrics,
-        subscriptions,
-        Admission(settings.max_open_tasks, settings.max_batch),
+        DeliveryPolicy(
+            timeout_s=settings.webhook_timeout_s,
+            max_attempts=settings.webhook_max_attempts,
+            base_s=settings.webhook_retry_base_s,
+            max_s=settings.webhook_retry_max_s,
+            allowed=settings.webhook_destinations(),
+        ),
+        on_result=metrics.webhook_result,
     )
-    worker = (
-        DeliveryWorker(
-            engine,
-            lock,
-            DeliveryPolicy(
-                timeout_s=settings.webhook_timeout_s,
-                max_attempts=settings.webhook_max_attempts,
-                base_s=settings.webhook_retry_base_s,
-                max_s=settings.webhook_retry_max_s,
-                allowed=settings.webhook_destinations(),
-            ),
-            on_result=metrics.webhook_result,
-        )
-        if settings.webhooks
-        else None
-    )
+
+
+def _lifespan(
+    parts: _Service, threaded: bool
+) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:
+    """Start the runtime, the webhook worker and the dashboard with the app; stop
+    them, newest first, when it ends."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        runtime.start()
-        if worker is not None and threaded:
-            worker.start()
-        dashboard = None
-        if settings.dashboard:
-            from app.dashboard import Dashboard
-
-            dashboard = Dashboard(
-                runtime,
-                service,
-                scenario,
-                settings.dashboard_host,
-                settings.dashboard_port,
-                settings.dashboard_rate_hz,
-            )
-            dashboard.start()
-            app.state.dashboard = dashboard
-            print(f"Dashboard: {dashboard.url}  (local only, no authentication)")
-            sys.stdout.flush()
+        parts.runtime.start()
+        if parts.worker is not None and threaded:
+            parts.worker.start()
+        dashboard = _dashboard(parts)
+        app.state.dashboard = dashboard
         try:
             yield
         finally:
             if dashboard is not None:
                 dashboard.stop()
-            if worker is not None:
-                worker.stop()
-            runtime.stop()
-            engine.dispose()
+            if parts.worker is not None:
+                parts.worker.stop()
+            parts.runtime.stop()
+            parts.engine.dispose()
 
-    app = FastAPI(
-        title="Warehouse dispatcher",
-        version="0.1.0",
-        description=(
-            "Pick-and-drop tasks for a robot fleet: allocation by Contract-Net and "
-            "Tabu search, team carries in rigid formation. Every /v1 route needs "
-            "`Authorization: Bearer <key>`."
-        ),
-        lifespan=lifespan,
-        responses=error_docs(401, 403, 413, 429),
+    return lifespan
+
+
+def _dashboard(parts: _Service) -> Any:
+    """The operators' page, started, when the settings ask for it."""
+    settings = parts.settings
+    if not settings.dashboard:
+        return None
+    from app.dashboard import Dashboard  # viser loads only when it is used
+
+    dashboard = Dashboard(
+        parts.runtime,
+        parts.service,
+        parts.scenario,
+        settings.dashboard_host,
+        settings.dashboard_port,
+        settings.dashboard_rate_hz,
     )
-    app.state.runtime = runtime
-    app.state.settings = settings
-    app.state.engine = engine
-    app.state.sessions = session_factory(engine)
-    app.state.metrics = metrics
-    app.state.keys = settings.keys()
-    app.state.rates = RateLimiter(settings.rate_limit_per_s)
-    app.state.service = service
-    app.state.subscriptions = subscriptions
-    app.state.write_lock = lock
-    app.state.webhook_worker = worker
+    dashboard.start()
+    print(f"Dashboard: {dashboard.url}  (local only, no authentication)")
+    sys.stdout.flush()
+    return dashboard
+
+
+def _state(app: FastAPI, parts: _Service) -> None:
+    """What the routes' dependencies take from the app (``app.api.deps``)."""
+    app.state.runtime = parts.runtime
+    app.state.settings = parts.settings
+    app.state.engine = parts.engine
+    app.state.sessions = session_factory(parts.engine)
+    app.state.metrics = parts.metrics
+    app.state.keys = parts.settings.keys()
+    app.state.rates = RateLimiter(parts.settings.rate_limit_per_s)
+    app.state.service = parts.service
+    app.state.subscriptions = parts.subscriptions
+    app.state.write_lock = parts.lock
+    app.state.webhook_worker = parts.worker
+    app.state.dashboard = None
+
+
+def _middleware(app: FastAPI, settings: Settings, metrics: ServiceMetrics) -> None:
+    """CORS where origins are set, the body limit, the request timer outermost."""
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,
@@ -179,6 +270,10 @@ def create_app(
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.add_middleware(RequestTimer, metrics=metrics)  # outermost: all of it
     install_handlers(app)
+
+
+def _routers(app: FastAPI) -> None:
+    """Every route, and the OpenAPI schema with the event stream described."""
     for module in (tasks, robots, fleet, layout, webhooks, events, ops):
         app.include_router(module.router)
 
@@ -192,7 +287,6 @@ def create_app(
         return app.openapi_schema  # type: ignore[return-value]
 
     app.openapi = openapi  # type: ignore[method-assign]
-    return app
 
 
 def _link_tasks(schema: dict[str, Any]) -> None:

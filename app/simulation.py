@@ -10,17 +10,18 @@ from __future__ import annotations
 
 import csv
 import time
-from collections import Counter, deque
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
-from enum import StrEnum
+from dataclasses import dataclass, replace
 from typing import IO, Any
 
 import numpy as np
 
 from allocation import Decision, Dispatcher, DispatcherParams, InvalidInput, Task
 from allocation.energy import EnergyModel
+from app import run_metrics
 from app.charging import ChargePolicy, Charging
+from app.records import FINAL, OPEN, Pace, TaskRecord, TaskStatus
 from app.world import World as Fleet
 from app.world import build_world, task_of
 from sim import Noise, Scenario, TaskSpec
@@ -28,81 +29,6 @@ from sim.executor import ExecEvent, Executor, ExecutorParams, Job
 from sim.world import World
 
 __all__ = ["FINAL", "Simulation", "SimulationResult", "TaskRecord", "TaskStatus"]
-
-
-class TaskStatus(StrEnum):
-    """Where a task stands: ``pending`` until its release time (scenario runs only),
-    then queued, assigned, in progress, and one of the final three (or, in a scenario
-    run that hit its time limit, ``unfinished``)."""
-
-    PENDING = "pending"
-    QUEUED = "queued"
-    ASSIGNED = "assigned"
-    IN_PROGRESS = "in_progress"
-    COMPLETED = "completed"
-    FAILED = "failed"
-    CANCELED = "canceled"
-    UNFINISHED = "unfinished"  # a scenario run's time limit passed first
-
-
-FINAL = (TaskStatus.COMPLETED, TaskStatus.FAILED, TaskStatus.CANCELED)
-"""Statuses a task never leaves."""
-
-
-_OPEN = (TaskStatus.QUEUED, TaskStatus.ASSIGNED)  # released, waiting to start
-
-
-@dataclass
-class TaskRecord:
-    """One task's life in a run."""
-
-    id: str
-    status: TaskStatus = TaskStatus.PENDING
-    robots: tuple[str, ...] = ()
-    started_at: float | None = None
-    ended_at: float | None = None
-    estimated_s: float | None = None
-    free_flow_s: float | None = None
-    reason: str = ""
-    attempts: int = 0
-    phase: str | None = None
-    phases: list[tuple[float, str]] = field(default_factory=list)
-    deadline: float | None = None
-    at_risk_since: float | None = None  # when task.at_risk last fired, if it holds
-    at_risk_first: float | None = None  # when it first fired
-
-    @property
-    def lateness_s(self) -> float | None:
-        """How far past its deadline it ended (0 on time; None: no deadline or
-        not ended)."""
-        if self.deadline is None or self.ended_at is None:
-            return None
-        return max(0.0, self.ended_at - self.deadline)
-
-    @property
-    def actual_s(self) -> float | None:
-        """Seconds from the start of its last attempt to its end."""
-        if self.started_at is None or self.ended_at is None:
-            return None
-        return self.ended_at - self.started_at
-
-
-@dataclass
-class Pace:
-    """How much longer tasks take than the free-flow oracle says, learned from the
-    tasks completed lately (an exponential average of actual / free-flow time): the
-    congestion the estimates then allow for. ``weight`` is a new task's share."""
-
-    factor: float = 1.0
-    weight: float = 0.1
-    low: float = 0.5
-    high: float = 4.0
-
-    def learn(self, actual_s: float, free_flow_s: float) -> None:
-        """One completed task's actual and free-flow seconds."""
-        if free_flow_s > 0 and actual_s > 0:
-            ratio = min(self.high, max(self.low, actual_s / free_flow_s))
-            self.factor += self.weight * (ratio - self.factor)
 
 
 @dataclass
@@ -316,7 +242,7 @@ class Simulation:
             self.executor.forget(task_id)
 
     def _set(self, rec: TaskRecord, status: TaskStatus, detail: str) -> None:
-        self._open += (status in _OPEN) - (rec.status in _OPEN)
+        self._open += (status in OPEN) - (rec.status in OPEN)
         rec.status = status
         if self.listener is not None:
             self.listener(rec, status, detail)
@@ -608,59 +534,15 @@ class Simulation:
                 ]
             )
 
-    def _deadline_metrics(self) -> dict[str, Any]:
-        """scenario-format.md's ``deadlines`` key, when some task has one; ``warned``
-        counts the late tasks that raised ``at_risk`` first, ``warning_lead_s`` how
-        long before their deadline it came (the smallest, the median)."""
-        due = [r for r in self.records.values() if r.deadline is not None]
-        if not due:
-            return {}
-        ended = [r for r in due if r.status is TaskStatus.COMPLETED]
-        late = [r for r in ended if (r.lateness_s or 0.0) > 0]
-        leads = [
-            r.deadline - r.at_risk_first
-            for r in late
-            if r.at_risk_first is not None and r.deadline is not None
-        ]
-        return {
-            "deadlines": {
-                "tasks": len(due),
-                "on_time": len(ended) - len(late),
-                "late": len(late),
-                "max_lateness_s": round(max((r.lateness_s or 0.0) for r in late), 1)
-                if late
-                else 0.0,
-                "warned": len(leads),
-                "warning_lead_s": {
-                    "min": round(min(leads), 1),
-                    "median": round(float(np.median(leads)), 1),
-                }
-                if leads
-                else None,
-            }
-        }
-
     def metrics(self, wall_s: float) -> dict[str, Any]:
-        """The keys of scenario-format.md, and more."""
-        recs = self.records.values()
+        """The keys of scenario-format.md, and more (:mod:`app.run_metrics`)."""
+        recs = list(self.records.values())
         completed = [r for r in recs if r.status is TaskStatus.COMPLETED]
         failed = [r for r in recs if r.status is TaskStatus.FAILED]
         ends = [r.ended_at for r in completed if r.ended_at is not None]
         travel = sum(
             (r.actual_s or 0.0) * len(r.robots) for r in completed if r.actual_s
         )
-        planned = sum(
-            (r.estimated_s or 0.0) * len(r.robots) for r in completed if r.actual_s
-        )
-        methods = Counter(d.method for d in self.decisions)
-        level2 = [d.method for d in self.decisions if d.level == 2]
-        compute = sum(d.compute_s for d in self.decisions)
-        ticks = np.array(self.executor.tick_s) * 1e3
-        errors = [
-            (r.actual_s - r.estimated_s) / r.estimated_s
-            for r in completed
-            if r.actual_s is not None and r.estimated_s
-        ]
         ex = self.executor
         spent = {
             "control": ex.timers["control"],
@@ -677,63 +559,20 @@ class Simulation:
             "tasks_unfinished": len(self.records) - len(completed) - len(failed),
             "makespan_s": round(max(ends), 2) if ends else None,
             "sum_travel_s": round(travel, 2),
-            "allocation": {
-                "method": (Counter(level2) or methods).most_common(1)[0][0]
-                if self.decisions
-                else None,
-                "compute_s": round(compute, 4),
-                "decisions": len(self.decisions),
-                "methods": dict(methods),
-            },
+            "allocation": run_metrics.allocation(self.decisions),
             "collisions": self.world.collisions.as_dict(),
             "formation": [r.as_dict() for r in ex.records],
-            "controller": {
-                "ticks": len(ticks),
-                "tick_median_ms": round(float(np.median(ticks)), 3)
-                if len(ticks)
-                else None,
-                "tick_p99_ms": round(float(np.percentile(ticks, 99)), 3)
-                if len(ticks)
-                else None,
-            },
+            "controller": run_metrics.controller(ex.tick_s),
             **(
                 {"battery": ex.batteries.report.as_dict()}
                 if ex.batteries is not None
                 else {}
             ),
-            **self._deadline_metrics(),
-            "traffic": {
-                "mode": ex.params.traffic,
-                "waiting_s": round(ex.waiting_s, 1),
-                "planned_travel_s": round(planned, 1),
-                "replans": ex.replans,
-                "pibt_step_ms": None
-                if ex.pibt_step_ms is None
-                else round(ex.pibt_step_ms, 3),
-                # where robot-seconds went that the free-flow plan does not spend
-                "lost_robot_s": {
-                    "travel_slower_than_planned": round(
-                        max(0.0, ex.driving_s - planned), 1
-                    ),
-                    "waiting_in_traffic": round(ex.waiting_s, 1),
-                    "team_members_waiting": round(ex.team_wait_s, 1),
-                    "idle_while_work_waits": round(self.idle_with_work_s, 1),
-                },
-            },
+            **run_metrics.deadlines(recs),
+            "traffic": run_metrics.traffic(ex, completed, self.idle_with_work_s),
             "deadlocks": {"detected": ex.deadlocks, "resolved": ex.deadlocks_resolved},
             "replans": ex.replans,
-            "estimates": {
-                "tasks": len(errors),
-                "mean_relative_error": round(float(np.mean(errors)), 4)
-                if errors
-                else None,
-                "mean_abs_relative_error": round(float(np.mean(np.abs(errors))), 4)
-                if errors
-                else None,
-                "worst_relative_error": round(float(max(errors, key=abs)), 4)
-                if errors
-                else None,
-            },
+            "estimates": run_metrics.estimates(completed),
             "failures": {r.id: r.reason for r in failed},
             "time_share": {k: round(v / total, 3) for k, v in spent.items()},
             "sim_time_s": round(self.time, 2),

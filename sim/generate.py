@@ -51,28 +51,81 @@ def generate_scenario(
     rng = np.random.default_rng(seed)
     if rows is None:
         rows = max(3, min(12, math.ceil(math.sqrt(robots) * 1.5)))
-    rack_len, rack_depth, aisle = 20.0, 1.2, 3.8
-    gap = 6.0  # between blocks
-    width = blocks * rack_len + (blocks - 1) * gap + 10.0
-    dock_band = 10.0
-    height = dock_band + rows * (rack_depth + aisle) + 6.0
+    spec = _layout(rows, blocks, cross_aisle_m)
+    faces, docks, floor = _spots(spec, team_spacing_m)
+    n_teams = round(tasks * team_share)
+    team_ids = (
+        set(rng.choice(tasks, size=n_teams, replace=False).tolist()) if tasks else set()
+    )
+    releases = (
+        np.sort(rng.uniform(0.0, release_span_s, tasks)) if release_span_s > 0 else None
+    )
+    task_list = _tasks(
+        rng, tasks, team_ids, robots, max_team, faces, docks, floor, team_spacing_m
+    )
+    if releases is not None:
+        for j, t in enumerate(task_list):
+            t["release_time"] = round(float(releases[j]), 2)
+    starts = rng.choice(len(faces), size=min(robots, len(faces)), replace=False)
+    robot_list = [
+        {"id": f"r{i}", "pose": [*faces[int(s)], 0.0]} for i, s in enumerate(starts)
+    ]
+    if len(robot_list) < robots:
+        raise ValueError(
+            "the generated warehouse has too few parking spots for the fleet"
+        )
+    doc = {
+        "name": name or f"generated-{robots}x{tasks}-s{seed}",
+        "map": spec,
+        "robots": robot_list,
+        "tasks": task_list,
+    }
+    return parse_scenario(doc, str(doc["name"]))
+
+
+_RACK_LEN, _RACK_DEPTH, _AISLE = 20.0, 1.2, 3.8
+_BLOCK_GAP = 6.0  # between blocks
+_DOCK_BAND = 10.0  # open floor along the bottom wall: docks, team spots
+_RADIUS = 0.5
+
+
+def _layout(rows: int, blocks: int, cross_aisle_m: float) -> dict[str, object]:
+    """The map: ``rows`` rows of racks in ``blocks`` blocks above the dock band,
+    each rack split by a cross aisle when ``cross_aisle_m`` > 0."""
+    width = blocks * _RACK_LEN + (blocks - 1) * _BLOCK_GAP + 10.0
+    height = _DOCK_BAND + rows * (_RACK_DEPTH + _AISLE) + 6.0
     racks = []
     for k in range(rows):
-        y0 = dock_band + aisle / 2 + k * (rack_depth + aisle)
-        for x0 in (5.0 + b * (rack_len + gap) for b in range(blocks)):
+        y0 = _DOCK_BAND + _AISLE / 2 + k * (_RACK_DEPTH + _AISLE)
+        for x0 in (5.0 + b * (_RACK_LEN + _BLOCK_GAP) for b in range(blocks)):
             if cross_aisle_m > 0:
-                half = (rack_len - cross_aisle_m) / 2
-                racks.append([x0, y0, x0 + half, y0 + rack_depth])
-                racks.append([x0 + rack_len - half, y0, x0 + rack_len, y0 + rack_depth])
+                half = (_RACK_LEN - cross_aisle_m) / 2
+                racks.append([x0, y0, x0 + half, y0 + _RACK_DEPTH])
+                racks.append(
+                    [x0 + _RACK_LEN - half, y0, x0 + _RACK_LEN, y0 + _RACK_DEPTH]
+                )
             else:
-                racks.append([x0, y0, x0 + rack_len, y0 + rack_depth])
-    spec = {"width": width, "height": height, "resolution": 0.5, "racks": racks}
-    radius = 0.5
+                racks.append([x0, y0, x0 + _RACK_LEN, y0 + _RACK_DEPTH])
+    return {"width": width, "height": height, "resolution": 0.5, "racks": racks}
+
+
+Spot = list[float]
+
+
+def _spots(
+    spec: dict[str, object], team_spacing_m: float
+) -> tuple[list[Spot], list[Spot], list[Spot]]:
+    """Free places on the map: rack faces (work and robots' starts), docks along
+    the bottom wall, and team loads' floor spots (one row ``team_spacing_m``
+    apart, or two rows 3 m by 2 m apart)."""
+    racks: list[list[float]] = spec["racks"]  # type: ignore[assignment]
+    width = float(spec["width"])  # type: ignore[arg-type]
+    height = float(spec["height"])  # type: ignore[arg-type]
     wh = Warehouse(
-        width, height, 0.5, tuple((r[0], r[1], r[2], r[3]) for r in racks), radius
+        width, height, 0.5, tuple((r[0], r[1], r[2], r[3]) for r in racks), _RADIUS
     )
 
-    def free_spot(x: float, y: float) -> list[float] | None:
+    def free_spot(x: float, y: float) -> Spot | None:
         try:
             wh.cell_of((x, y))
         except ValueError:
@@ -104,14 +157,23 @@ def generate_scenario(
             for y in (5.5, 7.5)
             if (p := free_spot(float(x), y)) is not None
         ]
-    n_teams = round(tasks * team_share)
-    team_ids = (
-        set(rng.choice(tasks, size=n_teams, replace=False).tolist()) if tasks else set()
-    )
-    task_list: list[dict[str, object]] = []
-    releases = (
-        np.sort(rng.uniform(0.0, release_span_s, tasks)) if release_span_s > 0 else None
-    )
+    return faces, docks, floor
+
+
+def _tasks(
+    rng: np.random.Generator,
+    tasks: int,
+    team_ids: set[int],
+    robots: int,
+    max_team: int,
+    faces: list[Spot],
+    docks: list[Spot],
+    floor: list[Spot],
+    team_spacing_m: float,
+) -> list[dict[str, object]]:
+    """``tasks`` tasks: those in ``team_ids`` team carries between floor spots,
+    the rest single carries between a dock and a rack face, either way."""
+    out: list[dict[str, object]] = []
     for j in range(tasks):
         if j in team_ids and robots >= 2:
             if team_spacing_m > 0:
@@ -122,7 +184,7 @@ def generate_scenario(
             else:
                 a, b = rng.choice(len(floor), size=2, replace=False)
             size = int(rng.integers(2, min(max_team, robots) + 1))
-            task_list.append(
+            out.append(
                 {
                     "id": f"t{j}",
                     "pickup": floor[a],
@@ -135,7 +197,7 @@ def generate_scenario(
         dock = docks[int(rng.integers(len(docks)))]
         face = faces[int(rng.integers(len(faces)))]
         pick, drop = (dock, face) if rng.random() < 0.5 else (face, dock)
-        task_list.append(
+        out.append(
             {
                 "id": f"t{j}",
                 "pickup": pick,
@@ -143,21 +205,4 @@ def generate_scenario(
                 "priority": int(rng.choice([20, 50, 50, 50, 90])),
             }
         )
-    if releases is not None:
-        for j, t in enumerate(task_list):
-            t["release_time"] = round(float(releases[j]), 2)
-    starts = rng.choice(len(faces), size=min(robots, len(faces)), replace=False)
-    robot_list = [
-        {"id": f"r{i}", "pose": [*faces[int(s)], 0.0]} for i, s in enumerate(starts)
-    ]
-    if len(robot_list) < robots:
-        raise ValueError(
-            "the generated warehouse has too few parking spots for the fleet"
-        )
-    doc = {
-        "name": name or f"generated-{robots}x{tasks}-s{seed}",
-        "map": spec,
-        "robots": robot_list,
-        "tasks": task_list,
-    }
-    return parse_scenario(doc, str(doc["name"]))
+    return out

@@ -20,19 +20,40 @@ READER = "reader-key-0123456789ab"
 AUTH = {"Authorization": f"Bearer {OPERATOR}"}
 READ = {"Authorization": f"Bearer {READER}"}
 
-POSTGRES_URL = os.environ.get(
+SHARED_POSTGRES_URL = os.environ.get(
     "DISPATCHER_TEST_POSTGRES_URL",
     "postgresql://postgres:postgres@127.0.0.1:5432/dispatcher_test",
 )
+# each pytest-xdist worker resets a database of its own: dispatcher_test_gw0, ...
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")
+POSTGRES_URL = (
+    f"{SHARED_POSTGRES_URL}_{_WORKER}" if _WORKER.isalnum() else SHARED_POSTGRES_URL
+)
+
+
+def _engine(url: str, **kw: Any) -> Any:
+    return create_engine(url.replace("postgresql://", "postgresql+psycopg://", 1), **kw)
 
 
 def _postgres_reason() -> str | None:
-    """None if the test server answers, else why not."""
+    """None if the test server answers (the worker's database created if need
+    be), else why not."""
     try:
-        engine = create_engine(
-            POSTGRES_URL.replace("postgresql://", "postgresql+psycopg://", 1),
-            connect_args={"connect_timeout": 3},
-        )
+        if POSTGRES_URL != SHARED_POSTGRES_URL:
+            shared = _engine(
+                SHARED_POSTGRES_URL,
+                connect_args={"connect_timeout": 3},
+                isolation_level="AUTOCOMMIT",
+            )
+            name = POSTGRES_URL.rsplit("/", 1)[1]
+            with shared.connect() as conn:
+                known = conn.execute(
+                    text("select 1 from pg_database where datname = :n"), {"n": name}
+                ).first()
+                if known is None:
+                    conn.execute(text(f'CREATE DATABASE "{name}"'))
+            shared.dispose()
+        engine = _engine(POSTGRES_URL, connect_args={"connect_timeout": 3})
         with engine.connect() as conn:
             conn.execute(text("select 1"))
         engine.dispose()
@@ -45,9 +66,7 @@ _PG_REASON = _postgres_reason()
 
 
 def _reset_postgres() -> None:
-    engine = create_engine(
-        POSTGRES_URL.replace("postgresql://", "postgresql+psycopg://", 1)
-    )
+    engine = _engine(POSTGRES_URL)
     with engine.begin() as conn:
         conn.execute(text("DROP SCHEMA public CASCADE"))
         conn.execute(text("CREATE SCHEMA public"))

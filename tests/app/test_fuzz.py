@@ -4,6 +4,7 @@ matches the schema."""
 
 from __future__ import annotations
 
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -19,7 +20,8 @@ from schemathesis.specs.openapi.checks import (
 from app.api import create_app
 from tests.app.conftest import AUTH, make_settings
 
-_DB = Path(__file__).parent / ".fuzz.db"
+# a file of this process alone: each pytest-xdist worker collects this module
+_DB = Path(tempfile.mkdtemp(prefix="dispatcher-fuzz-")) / "fuzz.db"
 SENT = {"requests": 0}
 
 

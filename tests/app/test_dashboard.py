@@ -3,9 +3,12 @@ buttons going through the service like the API."""
 
 from __future__ import annotations
 
+import contextlib
 import socket
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -22,7 +25,9 @@ from app.dashboard import (
     robot_mesh,
     yaw_wxyz,
 )
-from app.runtime import RobotView
+from app.dashboard.plots import TeamPlot
+from app.dashboard.tables import AllocationPanel, FleetPanel
+from app.runtime import RobotView, Snapshot, TeamView
 from app.settings import Settings
 from tests.app.conftest import AUTH, advance, make_settings
 from tests.app.test_api import TEAM
@@ -110,9 +115,11 @@ def test_form_posts_through_the_service_and_shows_errors(
     served: tuple[TestClient, Dashboard],
 ) -> None:
     client, dash = served
-    msg = dash.post({"pickup": {"x": 10.0, "y": 14.5}, "dropoff": {"x": 5, "y": 5}})
+    msg = dash.form.post(
+        {"pickup": {"x": 10.0, "y": 14.5}, "dropoff": {"x": 5, "y": 5}}
+    )
     assert msg.startswith("**Rejected**") and "pickup" in msg and "rack" in msg
-    msg = dash.post(
+    msg = dash.form.post(
         {
             "pickup": {"x": 46, "y": 2},
             "dropoff": {"x": 22.43, "y": 13.1},
@@ -122,13 +129,13 @@ def test_form_posts_through_the_service_and_shows_errors(
     assert "dropoff_heading" in msg
     assert client.get("/v1/tasks", headers=AUTH).json()["items"] == []
     # the form's own widgets, as an operator fills them in
-    dash.in_pickup.value = (46.0, 2.0)
-    dash.in_dropoff.value = (22.43, 13.1)
-    dash.in_priority.value = 85
-    dash.post_form()
-    assert dash.md_post.content.startswith("**Posted**")
+    dash.form.in_pickup.value = (46.0, 2.0)
+    dash.form.in_dropoff.value = (22.43, 13.1)
+    dash.form.in_priority.value = 85
+    dash.form.post_form()
+    assert dash.form.md_post.content.startswith("**Posted**")
     (task,) = client.get("/v1/tasks", headers=AUTH).json()["items"]
-    assert task["id"] in dash.md_post.content and task["priority"] == 85
+    assert task["id"] in dash.form.md_post.content and task["priority"] == 85
     with pytest.raises(ValidationError):
         Settings(dashboard_host="0.0.0.0")
 
@@ -137,15 +144,20 @@ def test_form_takes_places_by_name(served: tuple[TestClient, Dashboard]) -> None
     """The place dropdowns list the layout's places; a chosen place is posted by
     name, an unknown one is refused naming the field."""
     client, dash = served
-    assert "dock-3" in dash.dd_pickup.options and "park-1" in dash.dd_dropoff.options
-    dash.dd_pickup.value = "dock-3"
-    dash.in_dropoff.value = (22.43, 13.1)
-    dash.post_form()
-    assert dash.md_post.content.startswith("**Posted**"), dash.md_post.content
+    assert (
+        "dock-3" in dash.form.dd_pickup.options
+        and "park-1" in dash.form.dd_dropoff.options
+    )
+    dash.form.dd_pickup.value = "dock-3"
+    dash.form.in_dropoff.value = (22.43, 13.1)
+    dash.form.post_form()
+    assert dash.form.md_post.content.startswith("**Posted**"), dash.form.md_post.content
     (task,) = client.get("/v1/tasks", headers=AUTH).json()["items"]
     assert task["pickup"]["location"] == "dock-3"
     assert task["dropoff"]["location"] is None
-    msg = dash.post({"pickup": {"location": "dock-77"}, "dropoff": {"x": 5, "y": 5}})
+    msg = dash.form.post(
+        {"pickup": {"location": "dock-77"}, "dropoff": {"x": 5, "y": 5}}
+    )
     assert msg.startswith("**Rejected**") and "pickup.location" in msg
     assert "dock-77" in msg
 
@@ -161,7 +173,7 @@ def test_speed_slider_reaches_the_service_speed(tmp_path: Path) -> None:
         )
         dash.start()
         try:
-            assert dash.in_speed.max >= 25.0 and dash.in_speed.value == 25.0
+            assert dash.speed.in_speed.max >= 25.0 and dash.speed.in_speed.value == 25.0
         finally:
             dash.stop()
 
@@ -170,12 +182,12 @@ def test_robot_buttons_take_robots_out_and_back(
     served: tuple[TestClient, Dashboard],
 ) -> None:
     client, dash = served
-    dash.dd_robot.value = "r3"
-    assert "offline" in dash.maintenance(False)
+    dash.robot.dd_robot.value = "r3"
+    assert "offline" in dash.robot.maintenance(False)
     assert client.get("/v1/robots/r3", headers=AUTH).json()["online"] is False
-    assert "idle" in dash.maintenance(True)
+    assert "idle" in dash.robot.maintenance(True)
     assert client.get("/v1/robots/r3", headers=AUTH).json()["online"] is True
-    assert "Refused" in dash.maintenance(False, robot_id="nobody")
+    assert "Refused" in dash.robot.maintenance(False, robot_id="nobody")
 
 
 def test_a_carrying_team_is_drawn_and_plotted(
@@ -187,19 +199,22 @@ def test_a_carrying_team_is_drawn_and_plotted(
     for _ in range(300):
         advance(client, 0.5)
         dash.frame()
-        drawn_load = drawn_load or task["id"] in dash._loads
-        hist = dash.histories.get(task["id"])
+        drawn_load = drawn_load or task["id"] in dash.teams.loads
+        hist = dash.plot.histories.get(task["id"])
         if drawn_load and hist is not None and hist.last_stage == "S2":
             break
     assert drawn_load, "no load drawn while the team carried"
-    hist = dash.histories[task["id"]]
+    hist = dash.plot.histories[task["id"]]
     data = hist.arrays()
     assert len(data) == 1 + len(hist.edges) + 2 and len(data[0]) >= 2
     assert set(np.unique(data[-1])) <= {1.0, 2.0} and data[-1][-1] == 2.0
     # the live plot follows the selected team (panels redraw every fifth frame)
     for _ in range(5):
         dash.frame()
-    assert dash._plot is not None and dash._plot_key == (task["id"], len(hist.edges))
+    assert dash.plot.uplot is not None and dash.plot.shown == (
+        task["id"],
+        len(hist.edges),
+    )
     assert dash.server is not None
     assert dash.server.request_share_url() is None  # never a public tunnel
 
@@ -228,3 +243,81 @@ def test_robots_coloured_by_charge() -> None:
     assert tuple(colors[2]) == CHARGING_COLOR
     plain = robot_colors([robot(0.0)], False)
     assert tuple(plain[0]) != tuple(colors[0])
+
+
+class _Gui:
+    """Just enough of viser's GUI for a panel built without a server: folders are
+    plain contexts, widgets plain objects holding their value."""
+
+    def add_folder(self, *_: object, **__: object) -> contextlib.nullcontext[None]:
+        return contextlib.nullcontext()
+
+    def add_markdown(self, content: str) -> SimpleNamespace:
+        return SimpleNamespace(content=content)
+
+    def add_dropdown(self, _: str, options: list[str], **__: object) -> SimpleNamespace:
+        return SimpleNamespace(options=options, value=options[0])
+
+    def add_checkbox(self, _: str, value: bool) -> SimpleNamespace:
+        return SimpleNamespace(value=value)
+
+
+def _snap(t: float, teams: tuple[TeamView, ...] = (), **kw: Any) -> Snapshot:
+    return Snapshot(t, int(t * 20), (), teams, {}, 0, **kw)
+
+
+def test_team_plot_keeps_the_newest_teams_and_whole_samples() -> None:
+    """The plot keeps the last 20 teams; a sample missing an edge's error, or no
+    later than the last one, is not recorded."""
+    plot = TeamPlot(_Gui())  # type: ignore[arg-type]
+    edges = ((0, 1), (1, 2))
+    for k in range(25):
+        plot.record(
+            _snap(
+                float(k),
+                (TeamView(f"t{k}", ("a", "b", "c"), edges, "S1", (0.01, 0.02)),),
+            )
+        )
+    assert list(plot.histories) == [f"t{k}" for k in range(5, 25)]
+    hist = plot.histories["t24"]
+    plot.record(_snap(30.0, (TeamView("t24", ("a", "b", "c"), edges, "S2", (0.01,)),)))
+    plot.record(
+        _snap(24.0, (TeamView("t24", ("a", "b", "c"), edges, "S2", (0.0, 0.0)),))
+    )
+    assert len(hist.time) == 1 and hist.last_stage == "S1"
+    plot.record(
+        _snap(31.0, (TeamView("t24", ("a", "b", "c"), edges, "S2", (0.0, 0.0)),))
+    )
+    t, _, e12, _, stage = hist.arrays()
+    assert list(t) == [24.0, 31.0] and list(e12) == [20.0, 0.0]
+    assert list(stage) == [1.0, 2.0]
+
+
+def test_allocation_panel_counts_each_decision_once() -> None:
+    """The panel redraws every fifth frame from the same snapshot: a decision is
+    counted once, and the text names the objective used and why."""
+    panel = AllocationPanel(_Gui())  # type: ignore[arg-type]
+    alloc = {
+        "method": "tabu",
+        "level": 2,
+        "compute_s": 0.012,
+        "objective": "lateness",
+        "objective_s": 3.5,
+        "reason": "deadlines in the batch: lateness objective; auto: ...",
+    }
+    for _ in range(3):
+        panel.draw(_snap(1.0, allocation=alloc))
+    panel.draw(_snap(2.0, allocation={**alloc, "method": "cnp", "compute_s": 0.001}))
+    assert dict(panel.by_method) == {"tabu": 1, "cnp": 1}
+    text = panel.md_alloc.content
+    assert "lateness 3.5 s" in text and "deadlines in the batch" in text
+
+
+def test_fleet_panel_shows_labels_for_small_fleets_only() -> None:
+    """Labels cost a message per move: on by default up to 20 robots."""
+    few = Snapshot(0.0, 0, tuple(_robot(f"r{k}", "idle") for k in range(20)), (), {}, 0)
+    many = Snapshot(
+        0.0, 0, tuple(_robot(f"r{k}", "idle") for k in range(21)), (), {}, 0
+    )
+    assert FleetPanel(_Gui(), few).labels  # type: ignore[arg-type]
+    assert not FleetPanel(_Gui(), many).labels  # type: ignore[arg-type]

@@ -310,6 +310,7 @@ class Dispatcher:
         self._next_batch = -math.inf
         self._next_slack = -math.inf  # pooled tasks' slack is checked once a second
         self._starved: set[str] = set()
+        self._pinned: set[str] = set()  # booked on robots the client named
 
     # -- views -------------------------------------------------------------------
 
@@ -516,6 +517,7 @@ class Dispatcher:
             else:
                 q.append(task.id)
         self._holders[task.id] = ids
+        self._pinned.add(task.id)
         return Decision(
             0,
             now,
@@ -554,6 +556,7 @@ class Dispatcher:
         """Drop an ended task (no robot holds it) from memory."""
         if task_id not in self._holders and task_id not in self._pool:
             self._tasks.pop(task_id, None)
+            self._pinned.discard(task_id)
 
     def tick(self, now: float) -> Decision | None:
         """Run the level-2 batch if its period has passed and the pool holds work."""
@@ -579,7 +582,10 @@ class Dispatcher:
         """Allocate the pool now, from the ends of the online robots' queues."""
         ids = self.online()
         todo = [t for t in self._pool if self._tasks[t].robots_required <= len(ids)]
-        if not todo or not ids:
+        idle = self.params.replan_queued is not False and self._idle_beside_work(
+            ids, now
+        )
+        if not ids or not (todo or idle):
             return None
         if len(todo) > self.params.max_batch:
             # the most urgent, then the oldest; the rest wait for the next batch
@@ -587,17 +593,18 @@ class Dispatcher:
             todo = sorted(todo, key=lambda t: (-self._tasks[t].priority, order[t]))
             todo = todo[: self.params.max_batch]
         before: dict[str, tuple[str, ...]] = {}
-        queued = list(dict.fromkeys(t for rid in ids for t in self._robots[rid].queue))
+        queued = self._movable(ids)
         held = [self._tasks[t] for t in todo + queued]
         objective = self.params.objective_for(held)
         replan = self.params.replan_queued
         if replan == "auto":
-            replan = any(t.deadline is not None for t in held)
+            replan = idle or any(t.deadline is not None for t in held)
         if replan and queued and len(queued) + len(todo) <= self.params.max_batch:
             for tid in queued:
                 before[tid] = tuple(self._holders.get(tid, ()))
-            for rid in ids:
-                self._robots[rid].queue.clear()
+            for rid in ids:  # what the client booked on named robots stays
+                q = self._robots[rid].queue
+                q[:] = [t for t in q if t in self._pinned]
             todo = queued + todo
         ends = self._queue_ends(ids, now)
         robots = [Robot(rid, ends[rid][0], ends[rid][1]) for rid in ids]
@@ -637,7 +644,8 @@ class Dispatcher:
         if self.params.objective == "auto" and objective is Objective.LATENESS:
             reason = f"deadlines in the batch: lateness objective; {reason}"
         if self.params.replan_queued == "auto" and before:
-            reason = f"{reason}; queued work planned again with the pool"
+            why = "a robot stands idle" if idle else "deadlines"
+            reason = f"{reason}; queued work planned again with the pool ({why})"
         return Decision(
             2,
             now,
@@ -649,6 +657,26 @@ class Dispatcher:
             res.awards,
             reason,
             objective,
+        )
+
+    def _movable(self, ids: list[str]) -> list[str]:
+        """Queued, unstarted work of robots ``ids`` that a batch may move: all but
+        what the client booked on robots it named."""
+        return [
+            t
+            for t in dict.fromkeys(t for rid in ids for t in self._robots[rid].queue)
+            if t not in self._pinned
+        ]
+
+    def _idle_beside_work(self, ids: list[str], now: float) -> bool:
+        """Whether a robot stands free with nothing queued while another robot
+        has work queued it has not started: that work may be better given away."""
+        if not self._movable(ids):
+            return False
+        states = [self._robots[r] for r in ids]
+        return any(
+            st.active is None and not st.queue and st.available_at <= now
+            for st in states
         )
 
     def _queued(
@@ -755,6 +783,7 @@ class Dispatcher:
             max(now, self._robots[r].available_at) + float(a)
             for r, a in zip(holders, arrive, strict=True)
         )
+        self._pinned.discard(task_id)  # started: no batch would move it now
         for rid in holders:
             st = self._robots[rid]
             st.queue.pop(0)
@@ -778,6 +807,7 @@ class Dispatcher:
         self, task_id: str, now: float, positions: Mapping[str, Point] | None = None
     ) -> None:
         """Drop a task wherever it stands (canceled or failed); it is not requeued."""
+        self._pinned.discard(task_id)
         if task_id in self._pool:
             self._pool.remove(task_id)
         for rid in self._holders.pop(task_id, []):

@@ -9,7 +9,11 @@ deadlock episodes, the share of wall time spent planning, and tasks per robot-ho
 against the free-flow bound.
 
     python bench/traffic.py [--quick] [--cases NAME ...] [--max-time S]
-                            [--traffic reactive|planned|both]
+                            [--traffic reactive|planned|pibt|all]
+                            [--replan-queued off|on|auto ...]
+
+``--replan-queued`` runs each case with the dispatcher's setting (default ``auto``,
+as ``simulate`` runs; ``off auto`` prints the old behaviour beside it).
 
 The issue's targets: every task done, 0 collisions, 0 traffic failures, makespan at
 most 1.3x the plan, robot-seconds at most 1.25x planned travel, mean |estimate
@@ -23,12 +27,12 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent]
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from allocation import allocate  # noqa: E402
+from allocation import DispatcherParams, allocate  # noqa: E402
 from app.simulation import Simulation  # noqa: E402
 from app.world import build_world  # noqa: E402
 from sim import Scenario, generate_scenario  # noqa: E402
@@ -76,13 +80,23 @@ CASES = {
 QUICK = {"quick-20": Case("quick-20", 20, 80, rows=5, blocks=2)}
 
 
-def measure(case: Case, max_time: float, traffic: str) -> dict[str, Any]:
+REPLAN: dict[str, bool | Literal["auto"]] = {"off": False, "on": True, "auto": "auto"}
+
+
+def measure(
+    case: Case, max_time: float, traffic: str, replan: str = "auto"
+) -> dict[str, Any]:
     """Run ``case`` with ``traffic`` and its free-flow plan; the figures as a dict."""
     sc = case.scenario()
     plan = allocate(build_world(sc).problem(), "auto", "completion", 1.0, 0)
     t0 = time.perf_counter()
     params = ExecutorParams(traffic=traffic)
-    sim = Simulation(sc, seed=0, executor=params)
+    sim = Simulation(
+        sc,
+        seed=0,
+        executor=params,
+        dispatcher=DispatcherParams(replan_queued=REPLAN[replan]),
+    )
     m = sim.run(max_time).metrics
     wall = time.perf_counter() - t0
     spent = sum(sim.executor.timers.values()) + sim.timers["allocation"]
@@ -91,7 +105,7 @@ def measure(case: Case, max_time: float, traffic: str) -> dict[str, Any]:
     free = plan.objectives.makespan_s
     hours = case.robots * (m["sim_time_s"] / 3600.0)
     return {
-        "case": f"{case.name} [{traffic}]",
+        "case": f"{case.name} [{traffic}, replan queued {replan}]",
         "done": f"{m['tasks_completed']}/{m['tasks_total']}",
         "collisions": sum(m["collisions"].values()),
         "traffic_failures": sum(
@@ -140,6 +154,13 @@ def main() -> int:
         default="all",
         help="which traffic layer to run (default all three, side by side)",
     )
+    ap.add_argument(
+        "--replan-queued",
+        nargs="+",
+        choices=sorted(REPLAN),
+        default=["auto"],
+        help="the dispatcher's replan_queued, one run each (default auto)",
+    )
     args = ap.parse_args()
     cases = (
         list(QUICK.values())
@@ -148,8 +169,9 @@ def main() -> int:
     )
     every = ("reactive", "planned", "pibt")
     modes = every if args.traffic == "all" else (args.traffic,)
-    for case, mode in ((c, m) for c in cases for m in modes):
-        r = measure(case, args.max_time, mode)
+    runs = ((c, m, q) for c in cases for m in modes for q in args.replan_queued)
+    for case, mode, replan in runs:
+        r = measure(case, args.max_time, mode, replan)
         print(
             f"{r['case']}: {r['done']} done, {r['collisions']} collisions, "
             f"{r['traffic_failures']} traffic failures, {r['deadlocks']} deadlock "

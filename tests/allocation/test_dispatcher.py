@@ -197,3 +197,45 @@ def test_without_deadlines_auto_minimises_completion() -> None:
     )
     with pytest.raises(InvalidInput, match="objective"):
         DispatcherParams(objective="fastest")
+
+
+def _idle_beside_queued(**params: object) -> tuple[Dispatcher, object]:
+    """r0 carries a long load with b queued behind it, because r1 was busy for
+    longer still; r1's task is canceled, so r1 stands idle while b waits."""
+    d = Dispatcher(
+        [Robot("r0", (0.0, 0.0)), Robot("r1", (30.0, 0.0))],
+        EuclideanOracle(1.0),
+        DispatcherParams(**params),
+    )
+    d.submit(Task("a", (1.0, 0.0), (1.0, 100.0)), 0.0)
+    d.submit(Task("c", (31.0, 0.0), (31.0, 200.0)), 0.0)
+    d.batch(0.0)
+    d.start("a", 0.0)
+    d.start("c", 0.0)
+    d.submit(Task("b", (3.0, 0.0), (4.0, 0.0)), 1.0)
+    d.batch(1.0)
+    assert d.queue("r0") == ("b",)
+    d.abort("c", 5.0, {"r1": (31.0, 5.0)})
+    return d, d.batch(6.0)
+
+
+def test_an_idle_robot_takes_work_queued_behind_a_busy_one() -> None:
+    """By default a batch plans queued work again when a robot stands idle beside
+    it, even with nothing new in the pool; ``replan_queued`` off does not."""
+    d, decision = _idle_beside_queued()
+    assert decision is not None and decision.assignments == {"b": ("r1",)}
+    assert "a robot stands idle" in decision.reason
+    assert d.queue("r1") == ("b",) and d.queue("r0") == ()
+    d, decision = _idle_beside_queued(replan_queued=False)
+    assert decision is None and d.queue("r0") == ("b",)
+
+
+def test_work_booked_on_named_robots_is_never_moved() -> None:
+    """``assign_to`` books the robots the client named: replanning queued work
+    leaves it with them, however idle another robot is."""
+    d = _dispatcher([Robot("r0", (0.0, 0.0)), Robot("r1", (30.0, 0.0))])
+    d.assign(Task("a", (1.0, 0.0), (1.0, 100.0)), 0.0, ["r0"])
+    d.start("a", 0.0)
+    d.assign(Task("b", (29.0, 0.0), (28.0, 0.0)), 0.0, ["r0"])  # r1 is nearer
+    assert d.batch(1.0) is None
+    assert d.queue("r0") == ("b",) and d.queue("r1") == ()

@@ -109,7 +109,12 @@ def test_whole_run_reassigns_and_reports_the_battery() -> None:
         {"id": "t1", "pickup": [25.0, 5.0], "dropoff": [5.0, 8.0], "priority": 90}
     ]
     doc["robots"][1]["pose"] = [2.0, 8.5, 0.0]  # farther: the low one bids first
-    m = Simulation(parse_scenario(doc)).run(600).metrics
+    # the urgent auction at t=0 comes before the first charge report; with queued
+    # work kept where it is, the low robot sets off and runs flat on the way
+    from allocation import DispatcherParams
+
+    params = DispatcherParams(replan_queued=False)
+    m = Simulation(parse_scenario(doc), dispatcher=params).run(600).metrics
     assert m["tasks_completed"] == 1
     assert m["battery"]["ran_flat"] == 1 and m["battery"]["min_soc"] == 0.0
     plain = copy.deepcopy(doc)

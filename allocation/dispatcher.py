@@ -582,8 +582,10 @@ class Dispatcher:
         """Allocate the pool now, from the ends of the online robots' queues."""
         ids = self.online()
         todo = [t for t in self._pool if self._tasks[t].robots_required <= len(ids)]
-        idle = self.params.replan_queued is not False and self._idle_beside_work(
-            ids, now
+        idle = (
+            self._idle_beside_work(ids, now)
+            if self.params.replan_queued is not False
+            else set()
         )
         if not ids or not (todo or idle):
             return None
@@ -598,7 +600,8 @@ class Dispatcher:
         objective = self.params.objective_for(held)
         replan = self.params.replan_queued
         if replan == "auto":
-            replan = idle or any(t.deadline is not None for t in held)
+            replan = bool(idle) or any(t.deadline is not None for t in held)
+        saved = {rid: list(self._robots[rid].queue) for rid in ids}
         if replan and queued and len(queued) + len(todo) <= self.params.max_batch:
             for tid in queued:
                 before[tid] = tuple(self._holders.get(tid, ()))
@@ -635,6 +638,16 @@ class Dispatcher:
             for t, r in assignments.items()
             if t not in before or set(before[t]) != set(r)
         }
+        if len(before) == len(todo) and not any(
+            idle & set(r) for r in changed.values()
+        ):
+            # a batch only for the idle robots that gives them nothing: keep the
+            # queues as they were, so ties do not move work between busy robots
+            for rid, q in saved.items():
+                self._robots[rid].queue[:] = q
+            for tid, holders in before.items():
+                self._holders[tid] = list(holders)
+            return None
         taken = set(assignments)
         self._pool = [t for t in self._pool if t not in taken]
         self._starved = {t for t in todo if t not in taken}
@@ -668,16 +681,19 @@ class Dispatcher:
             if t not in self._pinned
         ]
 
-    def _idle_beside_work(self, ids: list[str], now: float) -> bool:
-        """Whether a robot stands free with nothing queued while another robot
-        has work queued it has not started: that work may be better given away."""
+    def _idle_beside_work(self, ids: list[str], now: float) -> set[str]:
+        """The robots that stand free with nothing queued while another robot
+        has work queued it has not started (that work may be better given
+        away); empty when there is no such work."""
         if not self._movable(ids):
-            return False
-        states = [self._robots[r] for r in ids]
-        return any(
-            st.active is None and not st.queue and st.available_at <= now
-            for st in states
-        )
+            return set()
+        return {
+            rid
+            for rid in ids
+            if (st := self._robots[rid]).active is None
+            and not st.queue
+            and st.available_at <= now
+        }
 
     def _queued(
         self, ids: list[str], robots: list[Robot]

@@ -10,10 +10,12 @@ against the free-flow bound.
 
     python bench/traffic.py [--quick] [--cases NAME ...] [--max-time S]
                             [--traffic reactive|planned|pibt|all]
-                            [--replan-queued off|on|auto ...]
+                            [--replan-queued off|on|auto ...] [--time-budget S]
 
 ``--replan-queued`` runs each case with the dispatcher's setting (default ``auto``,
 as ``simulate`` runs; ``off auto`` prints the old behaviour beside it).
+``--time-budget 0`` gives the batch allocator no search time, which makes runs
+repeatable on a loaded machine (the default, 0.2 s, is wall-clock time).
 
 The issue's targets: every task done, 0 collisions, 0 traffic failures, makespan at
 most 1.3x the plan, robot-seconds at most 1.25x planned travel, mean |estimate
@@ -84,7 +86,11 @@ REPLAN: dict[str, bool | Literal["auto"]] = {"off": False, "on": True, "auto": "
 
 
 def measure(
-    case: Case, max_time: float, traffic: str, replan: str = "auto"
+    case: Case,
+    max_time: float,
+    traffic: str,
+    replan: str = "auto",
+    budget_s: float = 0.2,
 ) -> dict[str, Any]:
     """Run ``case`` with ``traffic`` and its free-flow plan; the figures as a dict."""
     sc = case.scenario()
@@ -95,7 +101,9 @@ def measure(
         sc,
         seed=0,
         executor=params,
-        dispatcher=DispatcherParams(replan_queued=REPLAN[replan]),
+        dispatcher=DispatcherParams(
+            replan_queued=REPLAN[replan], time_budget_s=budget_s
+        ),
     )
     m = sim.run(max_time).metrics
     wall = time.perf_counter() - t0
@@ -161,6 +169,13 @@ def main() -> int:
         default=["auto"],
         help="the dispatcher's replan_queued, one run each (default auto)",
     )
+    ap.add_argument(
+        "--time-budget",
+        type=float,
+        default=0.2,
+        metavar="S",
+        help="the batch allocator's search budget (default 0.2; 0: repeatable runs)",
+    )
     args = ap.parse_args()
     cases = (
         list(QUICK.values())
@@ -171,7 +186,7 @@ def main() -> int:
     modes = every if args.traffic == "all" else (args.traffic,)
     runs = ((c, m, q) for c in cases for m in modes for q in args.replan_queued)
     for case, mode, replan in runs:
-        r = measure(case, args.max_time, mode, replan)
+        r = measure(case, args.max_time, mode, replan, args.time_budget)
         print(
             f"{r['case']}: {r['done']} done, {r['collisions']} collisions, "
             f"{r['traffic_failures']} traffic failures, {r['deadlocks']} deadlock "

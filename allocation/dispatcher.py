@@ -311,6 +311,7 @@ class Dispatcher:
         self._next_slack = -math.inf  # pooled tasks' slack is checked once a second
         self._starved: set[str] = set()
         self._pinned: set[str] = set()  # booked on robots the client named
+        self._retry_at: dict[str, float] = {}  # an auction nobody could afford
 
     # -- views -------------------------------------------------------------------
 
@@ -557,6 +558,7 @@ class Dispatcher:
         if task_id not in self._holders and task_id not in self._pool:
             self._tasks.pop(task_id, None)
             self._pinned.discard(task_id)
+            self._retry_at.pop(task_id, None)
 
     def tick(self, now: float) -> Decision | None:
         """Run the level-2 batch if its period has passed and the pool holds work."""
@@ -565,13 +567,18 @@ class Dispatcher:
             task = self._tasks[tid]
             if (
                 task.deadline is not None
+                and self._retry_at.get(tid, -math.inf) <= now
                 and self.slack(task, now) < self.params.urgent_slack_s
                 and task.robots_required <= len(self.online())
             ):
                 self._pool.remove(tid)
                 decision = self._auction(task, now)
                 if decision is not None:
+                    self._retry_at.pop(tid, None)
                     return decision
+                # nobody has the charge: not again before robots have charged a
+                # while (each auction prices the whole fleet's queues)
+                self._retry_at[tid] = now + self.params.batch_period_s
                 self._pool.append(tid)
         if now < self._next_batch:
             return None

@@ -223,3 +223,32 @@ def test_bad_energy_input_is_refused() -> None:
         d.set_charge("r", 1.2)
     with pytest.raises(InvalidInput, match="deadline"):
         Task("t", (0.0, 0.0), (1.0, 0.0), deadline=float("nan"))
+
+
+def test_an_unaffordable_urgent_task_is_not_auctioned_every_second() -> None:
+    """A task due soon that no robot has the charge for stays pooled; its urgent
+    auction (which prices every robot's queue) is tried again once robots have
+    charged a batch period, not every second: an 8-hour shift with a starved pool
+    spent most of its time in these auctions."""
+    robots = [Robot("r", (0.0, 0.0))]
+    d = Dispatcher(
+        robots, ORACLE, DispatcherParams(batch_period_s=5.0), MODEL, [(0.0, 0.0)]
+    )
+    d.set_charge("r", 0.101)
+    tried: list[float] = []
+    auction = d._auction
+
+    def counting(task: Task, now: float):  # type: ignore[no-untyped-def]
+        tried.append(now)
+        return auction(task, now)
+
+    d._auction = counting  # type: ignore[method-assign]
+    d.submit(Task("t", (1.0, 0.0), (60.0, 0.0), deadline=100.0), 0.0)
+    for k in range(1, 21):
+        d.tick(float(k))
+    assert d.pool == ("t",)
+    assert 3 <= len(tried) <= 6, tried  # once on submit, then every 5 s
+    d.set_charge("r", 1.0)
+    for k in range(21, 27):
+        d.tick(float(k))
+    assert d.pool == () and d.queue("r") == ("t",)

@@ -120,6 +120,7 @@ class Simulation:
         self.log: deque[ExecEvent] = deque(maxlen=10_000)
         self._pickup_heading: dict[str, float | None] = {}
         self._next_watch = 0.0  # when charges and deadlines are looked at next
+        self._carry: dict[tuple[float, ...], float] = {}
 
     # -- the loop ----------------------------------------------------------------
 
@@ -317,8 +318,7 @@ class Simulation:
             assert rec.deadline is not None
             end = finish.get(rec.id)
             if end is None:
-                task = self._tasks[rec.id]
-                end = now + self.fleet.oracle.time(task.pickup, task.dropoff)
+                end = now + self._carry_s(self._tasks[rec.id])
             eta = now + max(0.0, end - now) * pace
             if rec.status is TaskStatus.IN_PROGRESS and rec.started_at is not None:
                 eta = max(eta, rec.started_at + (rec.estimated_s or 0.0))
@@ -335,6 +335,17 @@ class Simulation:
                     )
             elif eta <= rec.deadline and rec.at_risk_since is not None:
                 rec.at_risk_since = None
+
+    def _carry_s(self, task: Task) -> float:
+        """Free-flow seconds from the task's pickup to its dropoff, kept per pair:
+        the deadline watch asks for every pooled task once a second."""
+        key = (*task.pickup, *task.dropoff)
+        t = self._carry.get(key)
+        if t is None:
+            if len(self._carry) > 100_000:  # loads set down on the way add pairs
+                self._carry.clear()
+            t = self._carry[key] = self.fleet.oracle.time(task.pickup, task.dropoff)
+        return t
 
     def _submit(self, task: Task, now: float) -> None:
         rec = self.records[task.id]

@@ -12,7 +12,8 @@ A task with a deadline is urgent by its slack as well as its priority: once less
 than ``urgent_slack_s`` would be left after its carry, it is auctioned at once. By
 default (``objective`` and ``replan_queued`` ``"auto"``) deadlines also count without
 being asked: a batch or auction that holds a task with a deadline minimises lateness,
-and the batch allocates queued work again with the pool. With
+and the batch allocates queued work again with the pool, as it does when a robot
+stands idle while others have work queued. With
 an energy model, robots report their state of charge (``set_charge``) and are given
 only work they can finish and still reach a charger with the reserve; work nobody
 can afford waits in the pool.
@@ -196,7 +197,10 @@ class DispatcherParams:
     ``replan_queued``: each batch allocates the robots' queued, unstarted work
     again together with the pool (a task due soon can then go ahead of work queued
     before it), as long as both fit in ``max_batch``; ``"auto"`` does so when the
-    pool or the queues hold a task with a deadline.
+    pool or the queues hold a task with a deadline, or when a robot stands idle
+    beside queued work (a batch then runs with an empty pool too, and changes
+    nothing unless an idle robot is given work). Work booked with :meth:`assign`
+    is never moved.
     """
 
     urgent_threshold: int = 80

@@ -30,6 +30,9 @@ from sim.world import World
 
 __all__ = ["FINAL", "Simulation", "SimulationResult", "TaskRecord", "TaskStatus"]
 
+WATCH_PERIOD_S = 1.0  # deadline watch and charge reports, in simulated seconds
+AT_RISK_SHARE = 0.1  # of the time still to go: how far short an estimate may be
+
 
 @dataclass
 class SimulationResult:
@@ -261,7 +264,7 @@ class Simulation:
                 self._fault(fault.robot, fault.type, now)
         watch = now >= self._next_watch
         if watch:
-            self._next_watch = now + 1.0
+            self._next_watch = now + WATCH_PERIOD_S
             self._report_charge()
         t0 = time.perf_counter()
         decision = self.dispatcher.tick(now)
@@ -299,10 +302,13 @@ class Simulation:
             self.dispatcher.set_charge(rid, float(soc[k]))
 
     def _watch_deadlines(self, now: float) -> None:
-        """``at_risk`` when an open task's estimated end passes its deadline, once
-        until the estimate is back within it. The estimate: the dispatcher's
-        free-flow finish, scaled by the learned pace; for a pooled task, now plus
-        its carry at that pace."""
+        """``at_risk`` when an open task's estimated end comes within a margin of its
+        deadline, once until the estimate is back clear of it. The estimate: the
+        dispatcher's free-flow finish, scaled by the learned pace; for a pooled
+        task, now plus its carry at that pace. The margin (the watch period plus
+        ``AT_RISK_SHARE`` of the time still to go) makes the warning come before
+        the deadline even when the estimate is a little short or the task slips
+        between two watches."""
         due = [
             r
             for r in self.records.values()
@@ -322,7 +328,8 @@ class Simulation:
             eta = now + max(0.0, end - now) * pace
             if rec.status is TaskStatus.IN_PROGRESS and rec.started_at is not None:
                 eta = max(eta, rec.started_at + (rec.estimated_s or 0.0))
-            if eta > rec.deadline and rec.at_risk_since is None:
+            margin = WATCH_PERIOD_S + AT_RISK_SHARE * max(0.0, eta - now)
+            if eta > rec.deadline - margin and rec.at_risk_since is None:
                 rec.at_risk_since = now
                 if rec.at_risk_first is None:
                     rec.at_risk_first = now
@@ -333,7 +340,7 @@ class Simulation:
                         f"estimated to end at {eta:.0f} s, after its deadline "
                         f"{rec.deadline:.0f} s",
                     )
-            elif eta <= rec.deadline and rec.at_risk_since is not None:
+            elif eta <= rec.deadline - 2.0 * margin and rec.at_risk_since is not None:
                 rec.at_risk_since = None
 
     def _carry_s(self, task: Task) -> float:

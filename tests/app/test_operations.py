@@ -149,6 +149,29 @@ def test_at_risk_fires_once_before_the_deadline_then_late() -> None:
     assert d["max_lateness_s"] > 0 and d["warned"] == 1
 
 
+def test_a_task_that_slips_past_a_tight_deadline_is_warned_before_it() -> None:
+    """A deadline just after the free-flow estimate but before the real finish (a
+    box nobody mapped makes the robot go round): the warning comes before the
+    deadline, not once the deadline has passed."""
+    doc = _doc(
+        robots=[{"id": "r1", "pose": [4.0, 4.0, 0.0]}],
+        tasks=[{"id": "t", "pickup": [6.0, 4.0], "dropoff": [36.0, 4.0]}],
+        obstacles=[{"type": "circle", "center": [20.0, 4.0], "radius": 0.6}],
+    )
+    del doc["robot_model"]
+    free = Simulation(parse_scenario(doc)).run(max_time=200.0).tasks["t"]
+    assert free.started_at is not None and free.ended_at is not None
+    estimated_end = free.started_at + (free.estimated_s or 0.0)
+    assert free.ended_at > estimated_end  # the estimate is a little short
+    doc["tasks"][0]["deadline"] = round((free.ended_at + estimated_end) / 2, 2)
+    sim = Simulation(parse_scenario(doc))
+    seen = _watch(sim)
+    res = sim.run(max_time=200.0)
+    risk = [t for _, kind, t in seen if kind == "at_risk"]
+    assert res.metrics["deadlines"]["late"] == 1
+    assert len(risk) == 1 and risk[0] < doc["tasks"][0]["deadline"]
+
+
 def test_a_task_on_time_raises_nothing() -> None:
     doc = _doc(
         robots=[{"id": "r1", "pose": [4.0, 4.0, 0.0]}],

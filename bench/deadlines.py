@@ -44,6 +44,7 @@ def run(name: str, args: argparse.Namespace) -> dict[str, Any]:
         due_share=0.5,
         due_in_s=(150.0, 400.0),
         open_floor=False,
+        chargers=max(1, args.robots // 10),  # as the shift had them
     )
     sim = Simulation(scenario, seed=args.seed, dispatcher=RUNS[name])
     return sim.run(max_time=args.minutes * 60.0 + 1800.0).metrics

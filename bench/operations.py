@@ -1,9 +1,10 @@
 """Operations benchmark: a shift with batteries, chargers and deadlines.
 
-A generated layout (40 robots by default, cross aisles), chargers for a tenth of the
-fleet and parking places along the top wall, robots starting at a random charge
-between 35% and 100%, tasks posted at random over the whole shift, 30% of them with a
-deadline. The same shift runs three ways, each as ``dispatcher simulate`` runs it:
+A generated layout (40 robots by default, cross aisles), chargers for a quarter of
+the fleet (``--chargers``) and parking places along the top wall, robots starting at
+a random charge between 35% and 100%, tasks posted at random over the whole shift,
+30% of them with a deadline. The same shift runs three ways, each as ``dispatcher
+simulate`` runs it:
 
 - ``operations``: batteries, battery-feasible allocation, the ``lateness`` objective;
 - ``infinite``: the same tasks with no battery model (the thesis' case);
@@ -11,8 +12,15 @@ deadline. The same shift runs three ways, each as ``dispatcher simulate`` runs i
   urgency by slack.
 
     python bench/operations.py [--hours H] [--robots N] [--tasks-per-hour K]
-                               [--variant operations infinite blind] [--jobs J]
-                               [--results DIR] [--fresh]
+                               [--chargers C] [--variant operations infinite blind]
+                               [--jobs J] [--results DIR] [--fresh]
+
+Chargers must keep up with what the fleet draws, or the shift is bound by energy
+whatever the dispatcher does: with a charger for a tenth of the fleet (4 x 600 W for
+40 robots) a busy 8-hour shift drew about 2.6 kW against 2.4 kW of chargers that
+also lose time to travel and short top-ups, and ran out after six hours. The bench
+prints the balance: the chargers' power beside the fleet's mean draw (estimated
+from the ``infinite`` run's travel once it is there).
 
 Variants run one after another (``--jobs`` side by side) and each prints as it ends;
 its metrics are saved under ``--results`` (``bench/results/operations/``), and a run
@@ -69,10 +77,12 @@ def shift(
     due_share: float = 0.3,
     due_in_s: tuple[float, float] = (120.0, 300.0),
     open_floor: bool = True,
+    chargers: int | None = None,
 ) -> Scenario:
     """The shift's scenario (see the module docstring): ``due_share`` of the tasks
     due ``due_in_s`` after posting; ``open_floor`` False keeps the generator's
-    default layout (no cross aisles, team spots close together)."""
+    default layout (no cross aisles, team spots close together); ``chargers``
+    defaults to a quarter of the fleet."""
     tasks = round(per_hour * hours)
     layout = {"cross_aisle_m": 4.0, "team_spacing_m": 5.0} if open_floor else {}
     base = generate_scenario(
@@ -99,7 +109,8 @@ def shift(
         return out
 
     top = m.height
-    doc["locations"] = row(top - 1.5, max(1, robots // 10), "charger") + row(
+    n_chargers = max(1, robots // 4) if chargers is None else chargers
+    doc["locations"] = row(top - 1.5, n_chargers, "charger") + row(
         top - 4.0, max(1, robots // 4), "parking"
     )
     for t in doc["tasks"]:
@@ -116,9 +127,13 @@ def shift(
     return parse_scenario(doc, doc["name"])
 
 
-def run(name: str, robots: int, hours: float, per_hour: float) -> dict[str, Any]:
+def run(
+    name: str, robots: int, hours: float, per_hour: float, chargers: int
+) -> dict[str, Any]:
     """One of the three runs; its simulate metrics."""
-    scenario = shift(robots, hours, per_hour, battery=name != "infinite")
+    scenario = shift(
+        robots, hours, per_hour, battery=name != "infinite", chargers=chargers
+    )
     # deadline-blind: the completion objective, and no urgency by slack either
     params = (
         DispatcherParams(
@@ -189,10 +204,33 @@ def commit() -> str:
 
 
 def saved_path(
-    folder: Path, name: str, robots: int, hours: float, per_hour: float
+    folder: Path, name: str, robots: int, hours: float, per_hour: float, chargers: int
 ) -> Path:
     """Where one variant's metrics for these shift parameters are kept."""
-    return folder / f"shift-{robots}r-{hours:g}h-{per_hour:g}ph-{name}.json"
+    return folder / f"shift-{robots}r-{hours:g}h-{per_hour:g}ph-{chargers}c-{name}.json"
+
+
+def energy_balance(
+    robots: int, chargers: int, infinite: dict[str, Any] | None
+) -> str:
+    """The chargers' power beside what the fleet draws: its mean over the
+    ``infinite`` run's travel when there is one (half of it carrying), else the
+    range from all idle to all carrying."""
+    b = BATTERY
+    supply = chargers * b["charge_w"] / 1000.0
+    head = f"energy: {chargers} chargers x {b['charge_w']:g} W = {supply:.1f} kW"
+    if infinite is None or not infinite.get("makespan_s"):
+        lo, hi = robots * b["idle_w"] / 1000.0, robots * b["carrying_w"] / 1000.0
+        return f"{head}; the fleet draws {lo:.1f} kW idle to {hi:.1f} kW all carrying"
+    span = infinite["makespan_s"]
+    moving = infinite["sum_travel_s"] / span  # robots on the move, on average
+    move_w = (b["moving_w"] + b["carrying_w"]) / 2.0
+    draw = (moving * move_w + (robots - moving) * b["idle_w"]) / 1000.0
+    return (
+        f"{head}; the fleet drew about {draw:.1f} kW in the infinite run "
+        f"({moving:.1f} of {robots} robots moving on average): "
+        f"{supply / draw:.2f}x"
+    )
 
 
 def load_saved(path: Path) -> dict[str, Any] | None:
@@ -239,6 +277,9 @@ def main() -> None:
     ap.add_argument("--robots", type=int, default=40)
     ap.add_argument("--tasks-per-hour", type=float, default=850.0)
     ap.add_argument(
+        "--chargers", type=int, help="how many chargers (default: robots // 4)"
+    )
+    ap.add_argument(
         "--variant",
         "--runs",
         dest="variants",
@@ -263,7 +304,11 @@ def main() -> None:
         f"{args.tasks_per_hour:g} tasks/h posted, 30% with deadlines",
         flush=True,
     )
-    shape = (args.robots, args.hours, args.tasks_per_hour)
+    chargers = max(1, args.robots // 4) if args.chargers is None else args.chargers
+    if chargers < 1:
+        ap.error("--chargers: needs at least one charger")
+    shape = (args.robots, args.hours, args.tasks_per_hour, chargers)
+    print(energy_balance(args.robots, chargers, None), flush=True)
     results: dict[str, dict[str, Any]] = {}
     for name in VARIANTS:
         saved = (
@@ -281,6 +326,8 @@ def main() -> None:
             results[name] = f.result() | {"commit": commit()}
             save(saved_path(args.results, name, *shape), results[name])
             print(line(name, results[name], args.hours), flush=True)
+    if "infinite" in results:
+        print(energy_balance(args.robots, chargers, results["infinite"]))
     for text in compare(results):
         print(text)
     if args.json:

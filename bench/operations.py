@@ -210,9 +210,7 @@ def saved_path(
     return folder / f"shift-{robots}r-{hours:g}h-{per_hour:g}ph-{chargers}c-{name}.json"
 
 
-def energy_balance(
-    robots: int, chargers: int, infinite: dict[str, Any] | None
-) -> str:
+def energy_balance(robots: int, chargers: int, infinite: dict[str, Any] | None) -> str:
     """The chargers' power beside what the fleet draws: its mean over the
     ``infinite`` run's travel when there is one (half of it carrying), else the
     range from all idle to all carrying."""

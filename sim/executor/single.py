@@ -33,7 +33,9 @@ def target(
         look = params.drive.lookahead_m
         goal, r.seg = lookahead_point(path, p, r.seg, look)
         end = path[-1]
-        if math.hypot(p[0] - end[0], p[1] - end[1]) < look + 1e-9:
+        # near the end only on the last segment: a plan may come back past its end
+        on_last = r.seg >= len(path) - 2
+        if on_last and math.hypot(p[0] - end[0], p[1] - end[1]) < look + 1e-9:
             return end, True, which
         return goal, False, which
     return None, False, which

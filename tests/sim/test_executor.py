@@ -262,3 +262,24 @@ def test_pentagon_on_a_minimal_graph_holds_a_millimetre() -> None:
     events = _run(ex, 400, until="completed")
     assert events[-1].kind == "completed"
     assert ex.records[0].carry_max_interdistance_error_m < 0.001
+
+
+def test_a_plan_that_comes_back_past_its_start_is_driven_not_held() -> None:
+    """A planned path that leaves and returns (PIBT pushing a robot round its goal
+    cell) ends where the robot stands: it still heads along the first segment.
+    Taking the path's end for its goal held it still for good (quick-20, PIBT)."""
+    from sim.executor.single import target
+
+    world = World(_scenario([("a", [2.0, 2.0, 0.0])]))
+    ex = Executor(world)
+    r = ex.fleet.by_id["a"]
+    p = ex.fleet.points_of([r.index])[0]
+    up, right = np.array([0.0, 1.25]), np.array([1.25, 0.0])
+    loop = [p, p + up, p + up + right, p + right, p]
+    r.path, r.seg, r.plan_limit = np.array(loop), 0, 4
+    goal, final, _ = target(ex._ctx, r, p)
+    assert not final and goal is not None
+    assert goal[1] > p[1] + 0.5  # up the first segment, not the end under its feet
+    r.seg = 3  # on the last segment, the end is the goal again
+    _, final, _ = target(ex._ctx, r, p + right / 3)
+    assert final

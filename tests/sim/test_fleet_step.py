@@ -162,8 +162,8 @@ def _per_robot(ctx, rows: list[int], seen: list[np.ndarray]) -> np.ndarray:
         elif r.path is not None and r.plan_limit != 0:
             path = r.path if r.plan_limit is None else r.path[: r.plan_limit + 1]
             look = params.drive.lookahead_m
-            target, _ = lookahead_point(path, p, r.seg, look)
-            final = bool(np.hypot(*(p - path[-1])) < look + 1e-9)
+            target, seg = lookahead_point(path, p, r.seg, look)
+            final = seg >= len(path) - 2 and bool(np.hypot(*(p - path[-1])) < look)
             if final:
                 target = path[-1]
         drive = params.drive if r.plan_limit is None else ctx.planned_drive

@@ -192,9 +192,15 @@ def _team_pass(
     for _, a, _ in robots:
         with contextlib.suppress(ReservationConflict):
             table.reserve(a.id, [a.start, a.start], 0, 0, park=False)
+    # a team's body is where it is: floor held for a gathering team under a
+    # carrying one stays open to it, or the carrier could never move off
+    under = frozenset().union(
+        *(footprints(g, [a.start], a.radius, a.hold)[0] for _, a, _ in teams)
+    )
     for zid, cell, cells in sv.zones:
+        held = cells - under
         with contextlib.suppress(ReservationConflict):
-            table.reserve(zid, [cell], 0, 0, hold=Hold(cells, cells, cell))
+            table.reserve(zid, [cell], 0, 0, hold=Hold(held, held, cell))
     window = steps + 1
     for _, a, _ in teams:
         stand = [a.start] * (window if a.id in firm else 2)

@@ -293,3 +293,31 @@ def test_a_team_carrying_past_robots_never_waits_on_them_in_a_circle() -> None:
     assert ex.team_wait_s > 0  # the first member at its slot waited for the other
     assert ex.driving_s > 0
     assert world.collisions.robot_robot == 0
+
+
+def test_a_team_on_floor_another_team_gathers_on_can_still_leave() -> None:
+    """A team carrying off its pickup while a second team starts gathering beside
+    it: the carrier's body lies on floor the gathering team holds. It moves off
+    and delivers, rather than standing until the other team has gone (in quick-20
+    it stood for good: a member of the other team was on its far side)."""
+    world = _team_world(
+        [
+            ("a1", [12.0, 6.0, np.pi]),
+            ("a2", [14.5, 6.0, np.pi]),
+            ("b1", [2.0, 6.0, 0.0]),
+            ("b2", [27.0, 9.0, np.pi]),
+        ]
+    )
+    ex = Executor(world, PIBT)
+    ex.assign(Job("a", ("a1", "a2"), (13.25, 6.0), (3.0, 9.5), spacing=2.5))
+    run = ex.fleet.tasks["a"]
+    while ex.time < 120 and not run.lifted:
+        ex.step()
+    assert run.lifted, "team a should lift its load first"
+    ex.assign(Job("b", ("b1", "b2"), (16.0, 6.0), (26.0, 3.0), spacing=2.0))
+    done: dict[str, float] = {}
+    while ex.time < 400 and len(done) < 2:
+        done |= {e.task: ex.time for e in ex.step() if e.kind == "completed"}
+    assert set(done) == {"a", "b"}
+    assert done["a"] < done["b"], "team a waited for team b to leave"
+    assert world.collisions.robot_robot == 0

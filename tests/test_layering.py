@@ -180,3 +180,13 @@ def test_the_service_layer_speaks_no_http() -> None:
             for a in n.names
         }
         assert not mods & {"fastapi", "starlette"}, name
+
+
+def test_traffic_algorithms_import_nothing_of_the_executor() -> None:
+    """``sim/traffic/`` (PIBT, the space-time planner, the dependency graph) is pure
+    of the executor; only ``sim/executor/traffic.py`` binds it to the run state."""
+    bad = {
+        f.name: sorted(_package_imports(f, "sim.executor"))
+        for f in sorted((ROOT / "sim" / "traffic").glob("*.py"))
+    }
+    assert {k: v for k, v in bad.items() if v} == {}

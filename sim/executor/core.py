@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import time as _time
 from collections import deque
 from typing import NamedTuple
@@ -11,12 +10,12 @@ import numpy as np
 
 from control import Formation, TickReport, integrate, offset_points
 from sim.energy import Batteries
-from sim.executor import aside, pibt, planned, single, team, traffic
+from sim.executor import aside, single, team, traffic
 from sim.executor.context import Context
 from sim.executor.endings import finish, release
 from sim.executor.events import EventLog, ExecEvent
 from sim.executor.params import ExecutorParams, noise_aware
-from sim.executor.parking import Parking, park_idle
+from sim.executor.parking import Parking
 from sim.executor.recovery import watch_progress
 from sim.executor.routing import arrived, route
 from sim.executor.sensed import SensedMap
@@ -76,15 +75,13 @@ class Executor:
         self.log = EventLog(self.fleet)
         self._ctx = Context(self.fleet, params, self.maps, self.log)
         self.parking = Parking.of(world.scenario)
-        tr = planned.build(self._ctx) if params.traffic != "reactive" else None
-        if tr is not None and params.traffic == "pibt":
-            tr.planner, tr.running_low = pibt.plan, pibt.running_low
+        self.traffic = traffic.build(self._ctx, self.parking)
         self._ctx = Context(
             self.fleet,
             params,
             self.maps,
             self.log,
-            tr,
+            self.traffic.state,
             self.parking,
         )
         self.batteries = Batteries.of(world.scenario)
@@ -94,8 +91,6 @@ class Executor:
         )
         self._near: Surroundings | None = None
         self._filtered = localisation_sigma_m > 0
-        self._last_aside = -math.inf
-        self._zone_key: tuple[str, ...] = ()
         # tick times for the metrics: the newest 200,000 (10,000 s at 20 Hz)
         self.tick_s: deque[float] = deque(maxlen=200_000)
         self.timers = {"control": 0.0, "planning": 0.0, "world": 0.0}
@@ -366,8 +361,8 @@ class Executor:
         what the move achieved. The tick, in order:
 
         1. localise, sense (drawing what is new into the planners);
-        2. traffic: go round floor teams hold, replan paths sensed obstacles block,
-           right of way between carrying teams, idle robots aside (once a second);
+        2. traffic: the policy ``params.traffic`` names (:mod:`sim.executor.traffic`)
+           decides who may drive where;
         3. commands: formed teams through their HQP, every other robot on its own;
         4. the world step;
         5. progress: arrivals, stuck robots and their recovery, teams set down,
@@ -379,16 +374,7 @@ class Executor:
         self._localise()
         seen = self.maps.sense(self.fleet, p.sensing_range_m)
         tp = _time.perf_counter()
-        if ctx.traffic is not None:
-            planned.update(ctx, ctx.traffic)
-        else:
-            self._zone_key = traffic.replan_into_zones(ctx, self._zone_key)
-            traffic.replan_blocked(ctx)
-            traffic.right_of_way(ctx)
-            if self.time - self._last_aside >= p.aside_check_s:
-                self._last_aside = self.time
-                aside.move_aside(ctx)
-                park_idle(ctx, self.parking, self.time)
+        self.traffic.update(ctx)
         tc = _time.perf_counter()
         self.timers["planning"] += tc - tp
         commands = self._commands(seen)

@@ -1,120 +1,104 @@
-"""Traffic rules between paths: carrying teams that meet give way in turn, paths that
-cross floor a team holds go round it, and paths that cross what was sensed are
-replanned."""
+"""Traffic: how the fleet shares the floor, one interface with an implementation
+per ``ExecutorParams.traffic``. :meth:`Executor.step` calls ``update(ctx)`` once a
+tick, before the commands; nothing else in the tick knows which one runs.
+
+- ``reactive`` (:class:`Reactive`): no plan between robots; each drives its own
+  path keeping clear of the others, with the rules of :mod:`sim.executor.reactive`
+  (give way, go round held floor, aside and parking once a second);
+- ``planned`` (:class:`WindowedAStar`): windowed prioritized space-time A* for the
+  whole fleet on a clock (RHCR), executed through the dependency graph
+  (:mod:`sim.executor.planned`);
+- ``pibt`` (:class:`GuidedPibt`): guided lifelong PIBT rolled a few steps ahead on
+  events, teams planned first by space-time A*, executed through the same
+  dependency graph (:mod:`sim.executor.pibt`).
+"""
 
 from __future__ import annotations
 
-import numpy as np
+import math
+from typing import Protocol
 
+from sim.executor import aside, pibt, planned, reactive
 from sim.executor.context import Context
-from sim.executor.routing import plan_team, route, zones
-from sim.executor.state import Phase
-from sim.geometry import polyline_distance
+from sim.executor.params import TRAFFIC_MODES
+from sim.executor.parking import Parking, park_idle
+from sim.executor.traffic_state import TrafficState
 
-__all__ = ["replan_blocked", "replan_into_zones", "right_of_way"]
-
-
-def right_of_way(ctx: Context) -> None:
-    """Two carrying teams closing on each other: the one that started later holds
-    still for ``give_way_s``, reserving its floor, and the other plans round it;
-    if they meet again within ``turn_again_s`` the other gives way. Rigid shapes
-    cannot squeeze past each other the way single robots do."""
-    fleet, p = ctx.fleet, ctx.params
-    teams = [t for t in fleet.tasks.values() if t.lifted]
-    for i, a in enumerate(teams):
-        for b in teams[i + 1 :]:
-            assert a.team is not None and b.team is not None
-            ca = fleet.estimate[a.members, :2].mean(axis=0)
-            cb = fleet.estimate[b.members, :2].mean(axis=0)
-            if float(np.hypot(*(ca - cb))) > a.team.reach + b.team.reach + p.meet_gap_m:
-                continue
-            later, first = (
-                (a, b) if (a.started, a.job.task) > (b.started, b.job.task) else (b, a)
-            )
-            assert later.team is not None and first.team is not None
-            if (
-                later.team.yield_until > fleet.time
-                or first.team.yield_until > fleet.time
-            ):
-                continue
-            if fleet.time - later.team.yield_until < p.turn_again_s:
-                later, first = first, later
-            assert later.team is not None
-            later.team.yield_until = fleet.time + p.give_way_s
-            fleet.counts.replans += 1
-            plan_team(ctx, first)
+__all__ = ["GuidedPibt", "Reactive", "Traffic", "WindowedAStar", "build"]
 
 
-def replan_into_zones(ctx: Context, last_key: tuple[str, ...]) -> tuple[str, ...]:
-    """When the set of held floor changes (``last_key`` is the last one seen, the new
-    one is returned), robots and carrying teams whose path crosses it go round."""
-    fleet = ctx.fleet
-    held = zones(ctx)
-    key = tuple(sorted(fleet.robots[min(w)].id for _, _, w in held))
-    if key == last_key:
-        return key
-    if not held:
-        return key
-    pts = fleet.points()
-    centres = np.array([c for c, _, _ in held]).reshape(-1, 2)
-    radii = np.array([rad for _, rad, _ in held])
-    for r in fleet.robots:
-        if not (r.online and r.path is not None and r.goal is not None):
-            continue
-        path = np.vstack([pts[r.index], r.path[r.seg + 1 :]])
-        # every zone at once: its own team's, the one its goal is in, go through
-        crosses = polyline_distance(centres, path) < radii
-        crosses &= np.hypot(*(r.goal - centres).T) >= radii
-        crosses &= np.array([r.index not in who for _, _, who in held])
-        if crosses.any():
-            fleet.counts.replans += 1
-            route(ctx, r, (float(r.goal[0]), float(r.goal[1])))
-    for t in fleet.tasks.values():
-        team = t.team
-        if t.phase is not Phase.CARRYING or team is None or team.path is None:
-            continue
-        reach = team.reach
-        here = pts[t.members].mean(axis=0)
-        ahead = np.vstack([here, team.path[team.seg + 1 :]])
-        for centre, radius, who in held:
-            near = polyline_distance(centre[None, :], ahead)[0] < radius + reach
-            if near and not team.final and not who & set(t.members):
-                fleet.counts.replans += 1
-                plan_team(ctx, t)
-                break
-    return key
+class Traffic(Protocol):
+    """One traffic policy: ``state`` is the planned layer's (None: no plan)."""
+
+    name: str
+    state: TrafficState | None
+
+    def update(self, ctx: Context) -> None:
+        """This tick's traffic decisions, before the robots' commands."""
+        ...
 
 
-def replan_blocked(ctx: Context) -> None:
-    """Paths the planners' grids now block (something was sensed on them) are
-    planned again, each robot's and each carrying team's."""
-    fleet, planner = ctx.fleet, ctx.maps.planner
-    for r in fleet.robots:
-        if (
-            r.online
-            and r.path is not None
-            and r.goal is not None
-            and r.path_version != planner.version
-        ):
-            r.path_version = planner.version
-            here = fleet.points_of(slice(r.index, r.index + 1))[0]
-            if planner.blocked(r.path, r.seg, (here[0], here[1])):
-                fleet.counts.replans += 1
-                route(ctx, r, (float(r.goal[0]), float(r.goal[1])))
-                ctx.log.robot("replanned", r, "sensed obstacle on the path")
-    for t in fleet.tasks.values():
-        team = t.team
-        if (
-            t.phase is Phase.CARRYING
-            and team is not None
-            and team.planner is not None
-            and team.path is not None
-        ):
-            if team.planner.version == team.path_version:
-                continue
-            team.path_version = team.planner.version
-            c = fleet.points_of(t.members).mean(axis=0)
-            if team.planner.blocked(team.path, team.seg, (c[0], c[1])):
-                fleet.counts.replans += 1
-                plan_team(ctx, t)
-                ctx.log.task("replanned", t, "sensed obstacle on the team's path")
+class Reactive:
+    """The reactive rules alone (round one's traffic): paths go round held floor
+    and what was sensed, carrying teams give way in turn, idle robots move aside
+    and park once every ``aside_check_s``."""
+
+    name = "reactive"
+    state: TrafficState | None = None
+
+    def __init__(self, parking: Parking) -> None:
+        self._parking = parking
+        self._zone_key: tuple[str, ...] = ()
+        self._last_aside = -math.inf
+
+    def update(self, ctx: Context) -> None:
+        """Replan into held floor and round sensed obstacles, right of way, and
+        (once a second) idle robots aside and parked."""
+        self._zone_key = reactive.replan_into_zones(ctx, self._zone_key)
+        reactive.replan_blocked(ctx)
+        reactive.right_of_way(ctx)
+        now = ctx.fleet.time
+        if now - self._last_aside >= ctx.params.aside_check_s:
+            self._last_aside = now
+            aside.move_aside(ctx)
+            park_idle(ctx, self._parking, now)
+
+
+class WindowedAStar:
+    """Windowed prioritized space-time A* for the whole fleet every
+    ``traffic_replan_s`` (sooner when a goal changes), executed through the
+    dependency graph."""
+
+    name = "planned"
+
+    def __init__(self, ctx: Context) -> None:
+        self.state: TrafficState | None = planned.build(ctx)
+
+    def update(self, ctx: Context) -> None:
+        """Moves done, a new plan when due, what each robot may drive to."""
+        assert self.state is not None
+        planned.update(ctx, self.state)
+
+
+class GuidedPibt(WindowedAStar):
+    """Guided lifelong PIBT on the planned layer's survey and execution: a plan
+    when a goal changes or an agent runs low on moves (``traffic_low_moves``)."""
+
+    name = "pibt"
+
+    def __init__(self, ctx: Context) -> None:
+        super().__init__(ctx)
+        assert self.state is not None
+        self.state.planner, self.state.running_low = pibt.plan, pibt.running_low
+
+
+def build(ctx: Context, parking: Parking) -> Traffic:
+    """The policy ``ctx.params.traffic`` names."""
+    mode = ctx.params.traffic
+    if mode == "reactive":
+        return Reactive(parking)
+    if mode == "planned":
+        return WindowedAStar(ctx)
+    if mode == "pibt":
+        return GuidedPibt(ctx)
+    raise ValueError(f"traffic: {mode!r} is not one of {', '.join(TRAFFIC_MODES)}")

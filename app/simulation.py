@@ -24,6 +24,7 @@ from app.charging import ChargePolicy, Charging
 from app.records import FINAL, OPEN, Pace, TaskRecord, TaskStatus
 from app.world import World as Fleet
 from app.world import build_world, task_of
+from control import nominal_carry_s
 from sim import Noise, Scenario, TaskSpec
 from sim.executor import ExecEvent, Executor, ExecutorParams, Job
 from sim.world import World
@@ -118,7 +119,9 @@ class Simulation:
         self._open = 0  # tasks released and waiting to start (queued or assigned)
         self.idle_with_work_s = 0.0  # robot-seconds idle while some task waits
         self._done: set[str] = set()
-        self.pace = Pace()
+        # learned apart: a team's carry is slower than a robot's, whatever traffic
+        self.pace = Pace()  # single-robot tasks (the dispatcher plans with it)
+        self.team_pace = Pace()
         # the newest executor events (a service runs for weeks: keep a window)
         self.log: deque[ExecEvent] = deque(maxlen=10_000)
         self._pickup_heading: dict[str, float | None] = {}
@@ -345,13 +348,17 @@ class Simulation:
 
     def _carry_s(self, task: Task) -> float:
         """Free-flow seconds from the task's pickup to its dropoff, kept per pair:
-        the deadline watch asks for every pooled task once a second."""
+        the deadline watch asks for every pooled task once a second. A team's is
+        at its speed, and at its own pace over the robots' (the watch scales it
+        by theirs)."""
         key = (*task.pickup, *task.dropoff)
         t = self._carry.get(key)
         if t is None:
             if len(self._carry) > 100_000:  # loads set down on the way add pairs
                 self._carry.clear()
             t = self._carry[key] = self.fleet.oracle.time(task.pickup, task.dropoff)
+        if task.robots_required > 1:
+            return self._team_carry_s(task) * self.team_pace.factor / self.pace.factor
         return t
 
     def _submit(self, task: Task, now: float) -> None:
@@ -414,7 +421,7 @@ class Simulation:
             rec.started_at = now
             rec.attempts += 1
             rec.free_flow_s = self._estimate(task, positions)
-            rec.estimated_s = rec.free_flow_s * self.pace.factor
+            rec.estimated_s = rec.free_flow_s * self._pace_of(rec).factor
             self._set(rec, TaskStatus.IN_PROGRESS, "")
             events = self.executor.assign(job)
             for ev in events:
@@ -441,10 +448,26 @@ class Simulation:
 
     def _estimate(self, task: Task, positions: dict[str, tuple[float, float]]) -> float:
         """What the oracle says the task takes from here: the last member's arrival
-        at the pickup, then the carry."""
+        at the pickup, then the carry (a team's at its formation's pace)."""
         oracle = self.fleet.oracle
         reach = oracle.times(list(positions.values()), [task.pickup])[:, 0]
-        return float(reach.max() + oracle.time(task.pickup, task.dropoff))
+        if task.robots_required > 1:
+            carry = self._team_carry_s(task)
+        else:
+            carry = oracle.time(task.pickup, task.dropoff)
+        return float(reach.max() + carry)
+
+    def _team_carry_s(self, task: Task) -> float:
+        """A team's free-flow carry: the oracle's distance at the formation's own
+        speed and final approach (:func:`control.nominal_carry_s`)."""
+        oracle = self.fleet.oracle
+        metres = oracle.time(task.pickup, task.dropoff) * oracle.speed
+        p = self.executor.params
+        return nominal_carry_s(metres, p.controller, p.drop_m)
+
+    def _pace_of(self, rec: TaskRecord) -> Pace:
+        """The learned pace for the record's kind of task."""
+        return self.team_pace if len(rec.robots) > 1 else self.pace
 
     def _report(self, ev: ExecEvent) -> None:
         self.log.append(ev)
@@ -461,7 +484,7 @@ class Simulation:
             rec.ended_at = now
             rec.phase = None
             if rec.actual_s is not None and rec.free_flow_s:
-                self.pace.learn(rec.actual_s, rec.free_flow_s)
+                self._pace_of(rec).learn(rec.actual_s, rec.free_flow_s)
                 self.dispatcher.set_pace(self.pace.factor)
             self._done.add(ev.task)
             self.dispatcher.finish(ev.task, now)

@@ -6,7 +6,13 @@ A pure library on numpy, scipy.sparse and osqp.
 
 from control.consensus import ConsensusController, ConsensusParams
 from control.errors import ControlError, InvalidShape, SolverFailure
-from control.formation import ControllerParams, FormationController, Stage, TickReport
+from control.formation import (
+    ControllerParams,
+    FormationController,
+    Stage,
+    TickReport,
+    nominal_carry_s,
+)
 from control.graphs import (
     Formation,
     complete_graph,
@@ -70,6 +76,7 @@ __all__ = [
     "integrate",
     "jx",
     "minimally_rigid_graph",
+    "nominal_carry_s",
     "offset_points",
     "regular_polygon",
     "rigidity_matrix",

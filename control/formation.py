@@ -36,7 +36,13 @@ from control.limits import (
 from control.progress import ProgressWindow
 from control.tasks import FormationTask, NavigationTask, TeamState
 
-__all__ = ["ControllerParams", "FormationController", "Stage", "TickReport"]
+__all__ = [
+    "ControllerParams",
+    "FormationController",
+    "Stage",
+    "TickReport",
+    "nominal_carry_s",
+]
 
 
 class Stage(StrEnum):
@@ -100,6 +106,23 @@ class TickReport:
     def max_error(self) -> float:
         """Largest inter-distance error (m)."""
         return float(self.errors.max()) if len(self.errors) else 0.0
+
+
+def nominal_carry_s(
+    distance_m: float, params: ControllerParams, tolerance_m: float
+) -> float:
+    """Seconds a formed team takes to carry its load ``distance_m`` and settle
+    within ``tolerance_m`` of the spot with nothing in the way: the navigation law
+    (Eq. 2.47) at its cap ``max_nav_speed`` until the goal is nearer than
+    ``max_nav_speed / position_gain``, then its exponential approach at
+    ``position_gain``; and half the S2 ramp (``ramp_s``) to set off."""
+    v, k = params.max_nav_speed, params.position_gain
+    near = v / k
+    tol = max(tolerance_m, 1e-6)
+    cruise = max(0.0, distance_m - near) / v
+    end = min(max(distance_m, 0.0), near)
+    approach = math.log(end / tol) / k if end > tol else 0.0
+    return cruise + approach + 0.5 * params.ramp_s
 
 
 class FormationController:

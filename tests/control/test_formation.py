@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -185,3 +187,17 @@ def test_s2_starts_after_patience_when_near_enough(husky: DiffDrive) -> None:
     assert switched is not None
     t, err = switched
     assert t > 2.0 and 1e-6 < err < 0.01
+
+
+def test_nominal_carry_time_cruises_at_the_cap_then_closes_in() -> None:
+    """Far out, each extra metre costs 1 / max_nav_speed; the last v / k metres
+    close in exponentially at the position gain, down to the tolerance."""
+    from control import nominal_carry_s
+
+    p = ControllerParams()
+    v, k = p.max_nav_speed, p.position_gain
+    far, farther = nominal_carry_s(10.0, p, 0.01), nominal_carry_s(16.0, p, 0.01)
+    assert farther - far == pytest.approx(6.0 / v)
+    near = v / k
+    assert far == pytest.approx((10.0 - near) / v + math.log(near / 0.01) / k + 1.5)
+    assert nominal_carry_s(0.005, p, 0.01) == pytest.approx(0.5 * p.ramp_s)

@@ -88,6 +88,7 @@ def traffic(
         "waiting_s": round(ex.waiting_s, 1),
         "planned_travel_s": round(planned, 1),
         "replans": ex.replans,
+        "rescues": ex.fleet.counts.rescues,  # stalled robots the watchdog sent alone
         "pibt_step_ms": None if ex.pibt_step_ms is None else round(ex.pibt_step_ms, 3),
         # where robot-seconds went that the free-flow plan does not spend
         "lost_robot_s": {

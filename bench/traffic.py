@@ -129,6 +129,7 @@ def measure(
         else None,
         "mean_abs_estimate_error": m["estimates"]["mean_abs_relative_error"],
         "deadlocks": m["deadlocks"]["detected"],
+        "rescues": m["traffic"]["rescues"],
         "planning_share": m["time_share"]["planning"],
         "tasks_per_robot_hour": round(m["tasks_completed"] / hours, 1)
         if hours
@@ -190,7 +191,8 @@ def main() -> int:
         print(
             f"{r['case']}: {r['done']} done, {r['collisions']} collisions, "
             f"{r['traffic_failures']} traffic failures, {r['deadlocks']} deadlock "
-            f"episodes, {r['waiting_s']} robot-s waiting on the way"
+            f"episodes, {r['rescues']} watchdog rescues, {r['waiting_s']} robot-s "
+            "waiting on the way"
         )
         print(
             f"  makespan {r['makespan_s']} s vs free-flow plan "

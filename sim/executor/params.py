@@ -86,6 +86,12 @@ class ExecutorParams:
     traffic_lane_cost: float = 3.0  # a move against its soft one-way lane (1: none)
     traffic_turn_cost: float = 0.25  # a quarter turn, in steps (under 0.45)
     traffic_low_moves: int = 2  # an agent with fewer moves left asks for a plan
+    # watchdog (planned and pibt): a robot with work that may move but has not
+    # moved traffic_progress_m in traffic_watchdog_s (held by the plan: four times
+    # that) drives on its own, the plan steering round it, for traffic_rescue_s
+    traffic_watchdog_s: float = 30.0
+    traffic_progress_m: float = 0.5
+    traffic_rescue_s: float = 15.0
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -103,6 +103,42 @@ def update(ctx: Context, st: TrafficState) -> None:
         _replan(ctx, st, pts)
         _complete_moves(ctx, st, pts)
     _apply(ctx, st, pts)
+    _watchdog(ctx, st, pts)
+
+
+def _watchdog(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
+    """A robot with work that may move but has not made ``traffic_progress_m`` in
+    ``traffic_watchdog_s`` (one the plan holds: in four times that) is stalled by
+    something the plan does not see: it drives on its own under the reactive rules
+    for ``traffic_rescue_s``, the plan steering round it, instead of waiting."""
+    fleet, p = ctx.fleet, ctx.params
+    now = fleet.time
+    n = len(fleet.robots)
+    if len(st.progress_at) != n:
+        st.progress_at = np.full((n, 3), np.nan)
+    for k, until in list(st.rescue.items()):
+        if now >= until or fleet.robots[k].goal is None:
+            del st.rescue[k]
+            st.dirty = True
+    ref = st.progress_at
+    busy = np.array([r.goal is not None and r.online for r in fleet.robots])
+    moved = np.hypot(*(pts - ref[:, :2]).T) >= p.traffic_progress_m
+    fresh = busy & (np.isnan(ref[:, 2]) | moved)
+    ref[fresh, :2] = pts[fresh]
+    ref[fresh, 2] = now
+    ref[~busy, 2] = np.nan
+    late = np.flatnonzero(busy & (now - ref[:, 2] > p.traffic_watchdog_s))
+    for k in late.tolist():
+        r = fleet.robots[k]
+        if k in st.rescue or k in st.fallback:
+            continue
+        if r.held and now - ref[k, 2] <= 4.0 * p.traffic_watchdog_s:
+            continue
+        st.rescue[k] = now + p.traffic_rescue_s
+        ref[k, :2], ref[k, 2] = pts[k], now
+        fleet.counts.rescues += 1
+        st.dirty = True
+        ctx.log.robot("stalled", r, "no progress on its plan: driving on its own")
 
 
 def _key(ctx: Context) -> tuple[object, ...]:
@@ -401,7 +437,7 @@ def survey(ctx: Context, st: TrafficState, pts: np.ndarray) -> Survey:
             # slot may lie within a hold's reach of it
             statics.append((r.id, start, frozenset({start})))
             continue
-        if not r.online or start is None:
+        if not r.online or start is None or r.index in st.rescue:
             if mine:
                 statics.append((r.id, start if start is not None else min(mine), mine))
             if r.online:

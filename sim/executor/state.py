@@ -237,6 +237,7 @@ class Counters:
     deadlocks: int = 0
     deadlocks_resolved: int = 0
     replans: int = 0
+    rescues: int = 0  # the traffic watchdog sent a stalled robot on its own
 
 
 class Fleet:

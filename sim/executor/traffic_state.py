@@ -63,6 +63,10 @@ class TrafficState:
     guidance: Guidance | None = None  # PIBT's move costs on ``graph``
     since: dict[str, tuple[object, float]] = field(default_factory=dict)  # goal set
     clear_of: dict[str, frozenset[int]] = field(default_factory=dict)  # a team's way
+    # the watchdog: where each robot last made progress, and when (NaN: no work);
+    # robots it drives on their own, until when
+    progress_at: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    rescue: dict[int, float] = field(default_factory=dict)
     # a policy that plans from the windowed planner's survey (PIBT), and its test
     # for a plan running out; None: windowed space-time A* on the clock
     planner: Callable[..., dict[str, list[int]]] | None = None

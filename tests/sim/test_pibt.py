@@ -321,3 +321,36 @@ def test_a_team_on_floor_another_team_gathers_on_can_still_leave() -> None:
     assert set(done) == {"a", "b"}
     assert done["a"] < done["b"], "team a waited for team b to leave"
     assert world.collisions.robot_robot == 0
+
+
+@pytest.mark.parametrize("mode", ["pibt", "planned"])
+def test_the_watchdog_sends_a_robot_stalled_on_its_plan_off_on_its_own(
+    mode: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A robot whose planned drive never moves it (something the plan cannot see
+    holds it) is found by the watchdog and driven on its own, and its task ends;
+    before, it waited for good."""
+    import sim.executor.single as single
+
+    drive = single.target
+
+    def stuck_on_plans(ctx, r, p):  # type: ignore[no-untyped-def]
+        if r.id == "a" and r.plan_limit is not None:
+            return None, False, 1
+        return drive(ctx, r, p)
+
+    monkeypatch.setattr(single, "target", stuck_on_plans)
+    world = _team_world([("a", [3.0, 3.0, 0.0]), ("b", [3.0, 9.0, 0.0])])
+    params = ExecutorParams(traffic=mode, traffic_watchdog_s=10.0)
+    ex = Executor(world, params)
+    ex.assign(Job("t", ("a",), (8.0, 3.0), (20.0, 6.0)))
+    ex.assign(Job("u", ("b",), (8.0, 9.0), (20.0, 9.0)))
+    events: list[str] = []
+    done: set[str] = set()
+    while ex.time < 200 and len(done) < 2:
+        for e in ex.step():
+            events.append(e.kind)
+            if e.kind == "completed":
+                done.add(e.task or "")
+    assert done == {"t", "u"}
+    assert ex.fleet.counts.rescues >= 1 and "stalled" in events

@@ -89,7 +89,8 @@ def plan(ctx: Context, st: TrafficState, sv: Survey) -> dict[str, list[int]]:
     standing: frozenset[int] = frozenset(c for _, _, cells in sv.statics for c in cells)
     zone_of = {zid: cells for zid, _, cells in sv.zones}
     all_zones = frozenset(c for cells in zone_of.values() for c in cells)
-    team_paths = _plan_teams(ctx, st, sv, robots, teams, steps)
+    team_steps = max(steps, p.traffic_team_horizon)
+    team_paths = _plan_teams(ctx, st, sv, robots, teams, team_steps)
     kept: set[str] = set()
     for _ in range(3):
         covers = {

@@ -242,13 +242,15 @@ def _cover(g: FloorGraph, pts: np.ndarray, reach_m: float) -> frozenset[int]:
     res = g.resolution
     lo = np.maximum(((pts.min(axis=0) - reach_m) / res).astype(int), 0)
     hi = ((pts.max(axis=0) + reach_m) / res).astype(int)
-    out = []
-    for jy in range(lo[1], min(g.ny, hi[1] + 1)):
-        for jx in range(lo[0], min(g.nx, hi[0] + 1)):
-            cx, cy = (jx + 0.5) * res, (jy + 0.5) * res
-            if float(np.hypot(pts[:, 0] - cx, pts[:, 1] - cy).min()) <= reach_m:
-                out.append(jy * g.nx + jx)
-    return frozenset(out)
+    jx = np.arange(lo[0], min(g.nx, hi[0] + 1))
+    jy = np.arange(lo[1], min(g.ny, hi[1] + 1))
+    if not len(jx) or not len(jy):
+        return frozenset()
+    gx, gy = np.meshgrid(jx, jy)
+    cx, cy = (gx.ravel() + 0.5) * res, (gy.ravel() + 0.5) * res
+    d = np.hypot(pts[:, 0, None] - cx[None], pts[:, 1, None] - cy[None]).min(axis=0)
+    near = d <= reach_m
+    return frozenset((gy.ravel()[near] * g.nx + gx.ravel()[near]).tolist())
 
 
 def _shape(rel: np.ndarray, cell: float, reach_m: float) -> tuple[tuple[int, int], ...]:

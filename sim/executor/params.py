@@ -86,7 +86,7 @@ class ExecutorParams:
     traffic_lane_cost: float = 3.0  # a move against its soft one-way lane (1: none)
     traffic_turn_cost: float = 0.25  # a quarter turn, in steps (under 0.45)
     traffic_low_moves: int = 2  # an agent with fewer moves left asks for a plan
-    traffic_team_horizon: int = 16  # steps of a carrying team's window under PIBT
+    traffic_team_horizon: int = 12  # steps of a carrying team's window under PIBT
     # watchdog (planned and pibt): a robot with work that may move but has not
     # moved traffic_progress_m in traffic_watchdog_s (held by the plan: four times
     # that) drives on its own, the plan steering round it, for traffic_rescue_s

@@ -93,6 +93,9 @@ def _wheel_rows(theta: float, model: DiffDrive) -> tuple[np.ndarray, np.ndarray]
     return np.array(rows), np.full(4, -limit)
 
 
+BEHIND = 0.8 * math.pi  # a target this far off the heading is turned to as before
+
+
 def lookahead_point(
     path: np.ndarray, point: np.ndarray, segment: int, lookahead: float
 ) -> tuple[np.ndarray, int]:
@@ -155,13 +158,16 @@ def drive_command(
     obstacles: np.ndarray,
     racks: np.ndarray,
     robots: np.ndarray,
+    turning: float = 0.0,
 ) -> np.ndarray:
     """``[v, omega]`` for one robot heading for ``target`` (None: hold still).
 
     ``final``: the target is the goal, so slow down onto it. ``obstacles`` and
     ``racks`` are surface points ``(k, 2)`` near the robot, ``robots`` the centres of
     robots near it. Constraints it is already inside of ask it only not to go deeper,
-    so a command always exists (at worst standing still).
+    so a command always exists (at worst standing still). ``turning``: the last
+    command's turn rate; a target nearly behind is turned to the same way (else the
+    turn flips each tick as the bearing crosses the back, and the robot stands).
     """
     x, y, theta = float(pose[0]), float(pose[1]), float(pose[2])
     c, s = math.cos(theta), math.sin(theta)
@@ -173,6 +179,8 @@ def drive_command(
         if dist > 1e-6:
             alpha = math.atan2(d[1], d[0]) - theta
             alpha = math.atan2(math.sin(alpha), math.cos(alpha))
+            if abs(alpha) > BEHIND and turning * alpha < 0:
+                alpha = math.copysign(abs(alpha), turning)
             speed = params.cruise_speed
             if final:
                 speed = min(speed, params.stop_gain * dist)
@@ -329,9 +337,10 @@ def drive_commands(
     owner: np.ndarray,
     points: np.ndarray,
     kind: np.ndarray,
+    turning: np.ndarray | None = None,
 ) -> np.ndarray:
     """:func:`drive_command` for every robot in one vectorised pass: ``[v, omega]``
-    ``(n, 2)``.
+    ``(n, 2)`` (``turning``: each robot's last turn rate, ``(n,)``).
 
     ``targets`` ``(n, 2)`` (NaN: hold still), ``final`` ``(n,)``; robot ``i`` drives
     with ``params[which[i]]``. The points to keep clear of are one flat list:
@@ -355,6 +364,9 @@ def drive_commands(
     dist = np.hypot(d[:, 0], d[:, 1])
     alpha = np.arctan2(d[:, 1], d[:, 0]) - theta
     alpha = np.arctan2(np.sin(alpha), np.cos(alpha))
+    if turning is not None:
+        turn_back = (np.abs(alpha) > BEHIND) & (turning * alpha < 0)
+        alpha = np.where(turn_back, np.copysign(np.abs(alpha), turning), alpha)
     speed = np.where(final, np.minimum(cruise, stop * dist), cruise)
     v = speed * np.maximum(0.0, np.cos(alpha))
     omega = turn * alpha

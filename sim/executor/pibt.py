@@ -1,5 +1,5 @@
 """Guided lifelong PIBT traffic: each plan moves the fleet a few PIBT steps ahead
-(:func:`sim.traffic.rollout`) on the 4-connected cell graph under the guidance
+(:func:`sim.traffic.rollout`) on the 8-connected cell graph under the guidance
 costs (:class:`sim.traffic.Guidance`), and the dependency graph executes it, as
 LSMART executes PIBT on differential-drive robots.
 
@@ -245,7 +245,7 @@ def _agents(
     floor."""
     fleet = ctx.fleet
     step_s = st.cell_m / max(fleet.model.max_speed, 1e-6)
-    quarter = math.pi / 2
+    eighth = math.pi / 4
     holds = _goal_holds(ctx, st, guide, robots, shares)
     closed_of: dict[tuple[str | None, str | None], frozenset[int]] = {}
     out = []
@@ -282,7 +282,7 @@ def _agents(
             goals = [c for h, cells in holds.items() if h != a.id for c in cells]
             closed = closed_of[(zid, mine)] = zones.union(goals)
         theta = float(fleet.estimate[r.index, 2])
-        heading = round(theta / quarter) % 4
+        heading = round(theta / eighth) % 8
         if avoid:
             closed = closed | avoid
         ag = PibtAgent(a.start, dist, prio, base, heading, goal, closed)

@@ -54,7 +54,7 @@ def build(ctx: Context) -> TrafficState:
     cell = p.traffic_cell_m if p.traffic_cell_m > 0 else 2 * radius + 0.25
     wh = ctx.maps.warehouse
     free = _free_cells(ctx.maps.planner, wh.width, wh.height, cell)
-    st = TrafficState(_graph(ctx, free, cell, p.traffic != "pibt"), cell)
+    st = TrafficState(_graph(ctx, free, cell), cell)
     st.map_version = ctx.maps.planner.version
     st.home = ctx.fleet.points().copy()
     return st
@@ -63,8 +63,7 @@ def build(ctx: Context) -> TrafficState:
 def _graph(
     ctx: Context, free: np.ndarray, cell: float, diagonal: bool = True
 ) -> FloorGraph:
-    """The robots' cells, 8-connected (PIBT's: 4-), with the scenario's one-way
-    lanes."""
+    """The robots' cells, 8-connected, with the scenario's one-way lanes."""
     g = FloorGraph(free, cell, diagonal=diagonal)
     for lane in ctx.fleet.world.scenario.map.one_way:
         g = g.one_way(lane.rect, lane.step)

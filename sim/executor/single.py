@@ -89,6 +89,7 @@ def commands(
         np.concatenate(owners),
         np.vstack(pts),
         np.concatenate(kinds),
+        fleet.last_command[rows, 1],
     )
 
 

@@ -58,26 +58,34 @@ class PibtAgent:
     exit: Sequence[float] | None = None
 
 
+_DIRECTIONS = {(1, 0): 0, (1, 1): 1, (0, 1): 2, (-1, 1): 3, (-1, 0): 4, (-1, -1): 5}
+_DIRECTIONS |= {(0, -1): 6, (1, -1): 7}
+
+
 def _direction(u: int, v: int, nx: int) -> int:
-    """0 +x, 1 +y, 2 -x, 3 -y; -1 for no move."""
-    d = v - u
-    if d == 1:
-        return 0
-    if d == -1:
-        return 2
-    if d == nx:
-        return 1
-    if d == -nx:
-        return 3
-    return -1
+    """The move's direction in eighths of a turn from +x (0 +x, 2 +y, 4 -x, 6 -y,
+    odd ones the diagonals); -1 for no move."""
+    uy, ux = divmod(u, nx)
+    vy, vx = divmod(v, nx)
+    return _DIRECTIONS.get((vx - ux, vy - uy), -1)
 
 
 def _turn(heading: int, direction: int) -> int:
-    """Quarter turns between two direction indices (0, 1 or 2)."""
+    """Eighths of a turn between two direction indices (0 to 4)."""
     if heading < 0 or direction < 0:
         return 0
-    k = (direction - heading) % 4
-    return 2 if k == 2 else (k & 1)
+    k = (direction - heading) % 8
+    return min(k, 8 - k)
+
+
+def _corners(u: int, v: int, nx: int) -> tuple[int, ...]:
+    """The two cells beside a diagonal move (none for a straight one): a robot
+    crossing passes closer to them than a cell apart."""
+    uy, ux = divmod(u, nx)
+    vy, vx = divmod(v, nx)
+    if ux == vx or uy == vy:
+        return ()
+    return (uy * nx + vx, vy * nx + ux)
 
 
 def pibt_step(
@@ -100,6 +108,7 @@ def pibt_step(
     here = [a.cell for a in agents]
     occupied: dict[int, int] = {c: i for i, c in enumerate(here)}
     taken: dict[int, int] = {}
+    brushed: dict[int, int] = {}  # corners of this step's diagonal moves
     out = [-1] * n
 
     def candidates(i: int) -> list[int]:
@@ -119,7 +128,7 @@ def pibt_step(
             cost = move_cost[u][k] + base
             t = _turn(hd, _direction(u, v, nx))
             if t:
-                cost += min(turn_penalty * t, 0.9)
+                cost += min(turn_penalty * t / 2.0, 0.9)
             scored.append((cost + ((salt ^ (v * 40503)) & 0xFF) * 1e-6, v))
         if u not in closed_next and a.exit is None:
             stay = (dist[u] if dist is not None else 0.0) + 1.0
@@ -143,11 +152,25 @@ def pibt_step(
                 return True
         return False
 
+    def blocks_corner(i: int, c: int) -> bool:
+        """Whether cell ``c`` beside a diagonal move of ``i`` is not clear: someone
+        stands on it, enters it or passes it this step, or it is closed to ``i``."""
+        return (
+            c in occupied
+            or c in taken
+            or c in brushed
+            or c in closed_next
+            or c in agents[i].closed
+        )
+
     def choose(i: int, parent: int) -> bool:
         u = here[i]
         for v in candidates(i):
-            if v in taken:
+            if v in taken or v in brushed:
                 continue
+            side = _corners(u, v, nx)
+            if side and (v in occupied or any(blocks_corner(i, c) for c in side)):
+                continue  # a diagonal only past clear corners, into a free cell
             j = occupied.get(v, -1)
             if j >= 0 and j != i and out[j] == u:
                 continue  # no swap
@@ -157,6 +180,8 @@ def pibt_step(
                 continue  # robots cannot rotate: try the next cell instead
             out[i] = v
             taken[v] = i
+            for c in side:
+                brushed[c] = i
             if j >= 0 and j != i and out[j] < 0 and not choose(j, i):
                 out[i] = -1  # j stays on v (it took it back)
                 continue

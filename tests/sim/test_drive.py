@@ -105,3 +105,24 @@ def test_robots_meeting_head_on_each_swerve_right() -> None:
         np.zeros((0, 2)),
     )
     assert calm[1] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_target_behind_is_turned_to_the_way_the_robot_already_turns() -> None:
+    """A target just past the back, on the right: alone the robot turns right; if
+    it was turning left it keeps turning left (it flipped each tick as the bearing
+    crossed the back, and a PIBT robot circling its goal stood for good)."""
+    pose = np.array([0.0, 0.0, 0.0])
+    behind = np.array([-2.0, -0.05])
+    none = np.zeros((0, 2))
+
+    def omega(turning: float) -> float:
+        u = drive_command(
+            pose, behind, False, HUSKY, DriveParams(), none, none, none, turning
+        )
+        return float(u[1])
+
+    assert omega(0.0) < 0.0 and omega(-1.0) < 0.0
+    assert omega(1.0) > 0.0
+    side = np.array([0.0, -2.0])  # well off the back: the shorter way, as before
+    u = drive_command(pose, side, False, HUSKY, DriveParams(), none, none, none, 1.0)
+    assert u[1] < 0.0

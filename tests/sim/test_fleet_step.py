@@ -169,7 +169,15 @@ def _per_robot(ctx, rows: list[int], seen: list[np.ndarray]) -> np.ndarray:
         drive = params.drive if r.plan_limit is None else ctx.planned_drive
         out.append(
             drive_command(
-                est[k], target, final, fleet.model, drive, seen[k], racks, robots
+                est[k],
+                target,
+                final,
+                fleet.model,
+                drive,
+                seen[k],
+                racks,
+                robots,
+                float(fleet.last_command[k, 1]),
             )
         )
     return np.array(out).reshape(-1, 2)

@@ -167,7 +167,7 @@ def test_turns_cost_less_than_a_wait() -> None:
     (a turn costs under a step) rather than waiting."""
     g = _grid(3, 1)
     guide = Guidance.lanes(g, against=1.0)
-    a = PibtAgent(1, guide.table(2), 1.0, 0.0, 2, 2)  # faces -x, goal at +x
+    a = PibtAgent(1, guide.table(2), 1.0, 0.0, 4, 2)  # faces -x, goal at +x
     assert pibt_step(g.adjacency, guide.costs, g.nx, [a], turn_penalty=0.45) == [2]
 
 
@@ -354,3 +354,35 @@ def test_the_watchdog_sends_a_robot_stalled_on_its_plan_off_on_its_own(
                 done.add(e.task or "")
     assert done == {"t", "u"}
     assert ex.fleet.counts.rescues >= 1 and "stalled" in events
+
+
+def test_diagonals_are_taken_only_past_clear_corners() -> None:
+    """On 8-connected cells an agent crosses open floor diagonally, but not past a
+    corner cell someone stands on (it would pass closer than a cell apart)."""
+    free = np.ones((3, 3), dtype=bool)
+    g = FloorGraph(free, 1.0, diagonal=True)
+    guide = Guidance.lanes(g, against=1.0)
+    alone = PibtAgent(0, guide.table(4), 1.0, 0.0, -1, 4)
+    assert pibt_step(g.adjacency, guide.costs, g.nx, [alone]) == [4]
+    mover = PibtAgent(0, guide.table(4), 1.0, 0.0, -1, 4)
+    corner = PibtAgent(1, None, 0.0)  # idle, standing beside the diagonal
+    out = pibt_step(g.adjacency, guide.costs, g.nx, [mover, corner])
+    assert out[0] != 4  # round by a straight move instead
+
+
+def test_pibt_crowd_on_diagonal_cells_keeps_corners_clear() -> None:
+    """A crowd on an open 8-connected floor: no diagonal move passes a corner cell
+    another agent is on before or after the step, and every goal is reached."""
+    free = np.ones((6, 6), dtype=bool)
+    g = FloorGraph(free, 1.0, diagonal=True)
+    guide = Guidance.lanes(g, against=1.0)
+    pairs = [(0, 35), (35, 0), (5, 30), (30, 5), (14, 21), (21, 14)]
+    agents = _agents(guide, pairs)
+    paths = rollout(g.adjacency, guide.costs, g.nx, agents, 16)
+    for k in range(1, 17):
+        cells_before = {p[k - 1] for p in paths}
+        cells_after = {p[k] for p in paths}
+        for p in paths:
+            for c in g.corners(p[k - 1], p[k]):
+                assert c not in cells_before and c not in cells_after
+    assert [p[-1] for p in paths] == [goal for _, goal in pairs]

@@ -6,7 +6,9 @@ tasks (``dispatcher allocate``, no traffic): tasks done, collisions, failures ca
 traffic (blocked, stalled, could not form), the makespan and its ratio to the plan's,
 robot-seconds on tasks against the planned travel, the mean absolute estimate error,
 deadlock episodes, the share of wall time spent planning, and tasks per robot-hour
-against the free-flow bound.
+against the free-flow bound. First, for each traffic mode, one robot of quick-20
+alone on the floor for six trips: its mean |estimate error| (the issue's goal: within
+5% under PIBT, as the reactive rules keep it).
 
     python bench/traffic.py [--quick] [--cases NAME ...] [--max-time S]
                             [--traffic reactive|planned|pibt|all]
@@ -31,13 +33,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent]
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from allocation import DispatcherParams, allocate  # noqa: E402
 from app.simulation import Simulation  # noqa: E402
 from app.world import build_world  # noqa: E402
-from sim import Scenario, generate_scenario  # noqa: E402
+from sim import Scenario, generate_scenario, parse_scenario  # noqa: E402
 from sim.executor import ExecutorParams  # noqa: E402
 
 TRAFFIC_FAILURES = ("blocked", "stalled", "could not form")
@@ -152,6 +156,26 @@ def measure(
     }
 
 
+def alone(mode: str, trips: int = 6) -> tuple[float, float]:
+    """One robot of quick-20 on its first ``trips`` tasks, nobody else on the floor:
+    the mean |estimate error| of its trips and the makespan (the traffic layer's
+    cost to a robot driving alone)."""
+    doc = QUICK["quick-20"].scenario().model_dump(mode="json", exclude_none=True)
+    doc["robots"] = doc["robots"][:1]
+    doc["tasks"] = [t for t in doc["tasks"] if t.get("robots_required", 1) == 1]
+    doc["tasks"] = doc["tasks"][:trips]
+    sim = Simulation(
+        parse_scenario(doc, "alone"), seed=0, executor=ExecutorParams(traffic=mode)
+    )
+    res = sim.run(max_time=4000.0)
+    errors = [
+        abs(r.actual_s - r.estimated_s) / r.estimated_s
+        for r in res.tasks.values()
+        if r.actual_s and r.estimated_s
+    ]
+    return float(np.mean(errors)), float(res.metrics["makespan_s"] or 0.0)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one 20-robot case only")
@@ -184,6 +208,12 @@ def main() -> int:
         else [CASES[n] for n in (args.cases or CASES)]
     )
     every = ("reactive", "planned", "pibt")
+    for mode in every if args.traffic == "all" else (args.traffic,):
+        err, span = alone(mode)
+        print(
+            f"alone [{mode}]: one robot, six trips: mean |estimate error| {err:.1%} "
+            f"(<= 5%), makespan {span} s"
+        )
     modes = every if args.traffic == "all" else (args.traffic,)
     runs = ((c, m, q) for c in cases for m in modes for q in args.replan_queued)
     for case, mode, replan in runs:

@@ -308,10 +308,11 @@ class Simulation:
         """``at_risk`` when an open task's estimated end comes within a margin of its
         deadline, once until the estimate is back clear of it. The estimate: the
         dispatcher's free-flow finish, scaled by the learned pace; for a pooled
-        task, now plus its carry at that pace. The margin (the watch period plus
+        task, now plus its carry at that pace. The margin (two watch periods plus
         ``AT_RISK_SHARE`` of the time still to go) makes the warning come before
         the deadline even when the estimate is a little short or the task slips
-        between two watches."""
+        between two watches (with one period, a warning could land on the
+        deadline itself)."""
         due = [
             r
             for r in self.records.values()
@@ -331,7 +332,7 @@ class Simulation:
             eta = now + max(0.0, end - now) * pace
             if rec.status is TaskStatus.IN_PROGRESS and rec.started_at is not None:
                 eta = max(eta, rec.started_at + (rec.estimated_s or 0.0))
-            margin = WATCH_PERIOD_S + AT_RISK_SHARE * max(0.0, eta - now)
+            margin = 2.0 * WATCH_PERIOD_S + AT_RISK_SHARE * max(0.0, eta - now)
             if eta > rec.deadline - margin and rec.at_risk_since is None:
                 rec.at_risk_since = now
                 if rec.at_risk_first is None:

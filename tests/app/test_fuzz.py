@@ -23,6 +23,7 @@ from tests.app.conftest import AUTH, make_settings
 # a file of this process alone: each pytest-xdist worker collects this module
 _DB = Path(tempfile.mkdtemp(prefix="dispatcher-fuzz-")) / "fuzz.db"
 SENT = {"requests": 0}
+OPERATIONS: dict[tuple[str, str], int] = {}  # generated cases per operation, here
 
 
 def _app():  # type: ignore[no-untyped-def]
@@ -51,6 +52,8 @@ def _lifespan() -> Iterator[None]:
 )
 def test_api_conforms(case: schemathesis.Case) -> None:
     SENT["requests"] += 1
+    key = (case.operation.method.upper(), case.operation.path)
+    OPERATIONS[key] = OPERATIONS.get(key, 0) + 1
     if case.path == "/v1/events":  # a followed stream never ends by itself
         case.query = {**(case.query or {}), "follow": "false"}
     # positive_data_acceptance expects every schema-valid body to be accepted; ours
@@ -92,6 +95,15 @@ def test_api_conforms_along_links() -> None:
 
 
 def test_fuzzing_sent_enough_requests() -> None:
-    """The fuzz run above is worth its name: at least 1,000 generated requests."""
-    print(f"fuzzing sent {SENT['requests']} requests")
-    assert SENT["requests"] >= 1000
+    """The fuzz run above is worth its name: at least 1,000 generated requests
+    over the API's operations. Under pytest-xdist the operations are shared out
+    among workers, and this process counts only its own: so the check is the
+    mean per operation run here, against 1,000 over all of them."""
+    total = sum(len(methods) for methods in schema.raw_schema["paths"].values())
+    ran = sum(OPERATIONS.values())
+    print(
+        f"fuzzing sent {SENT['requests']} requests, {ran} over {len(OPERATIONS)} "
+        f"of {total} operations in this process"
+    )
+    assert OPERATIONS, "no operation was fuzzed in this process"
+    assert ran / len(OPERATIONS) >= 1000 / total

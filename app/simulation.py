@@ -359,7 +359,7 @@ class Simulation:
                 self._carry.clear()
             t = self._carry[key] = self.fleet.oracle.time(task.pickup, task.dropoff)
         if task.robots_required > 1:
-            return self._team_carry_s(task) * self.team_pace.factor / self.pace.factor
+            return self._team_carry_s(t) * self.team_pace.factor / self.pace.factor
         return t
 
     def _submit(self, task: Task, now: float) -> None:
@@ -452,18 +452,17 @@ class Simulation:
         at the pickup, then the carry (a team's at its formation's pace)."""
         oracle = self.fleet.oracle
         reach = oracle.times(list(positions.values()), [task.pickup])[:, 0]
+        carry = oracle.time(task.pickup, task.dropoff)
         if task.robots_required > 1:
-            carry = self._team_carry_s(task)
-        else:
-            carry = oracle.time(task.pickup, task.dropoff)
+            carry = self._team_carry_s(carry)
         return float(reach.max() + carry)
 
-    def _team_carry_s(self, task: Task) -> float:
-        """A team's free-flow carry: the oracle's distance at the formation's own
-        speed and final approach (:func:`control.nominal_carry_s`)."""
-        oracle = self.fleet.oracle
-        metres = oracle.time(task.pickup, task.dropoff) * oracle.speed
+    def _team_carry_s(self, robot_carry_s: float) -> float:
+        """A team's free-flow carry, from a robot's (the oracle's seconds): the same
+        distance at the formation's own speed and final approach
+        (:func:`control.nominal_carry_s`)."""
         p = self.executor.params
+        metres = robot_carry_s * self.fleet.oracle.speed
         return nominal_carry_s(metres, p.controller, p.drop_m)
 
     def _pace_of(self, rec: TaskRecord) -> Pace:

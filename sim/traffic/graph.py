@@ -17,7 +17,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from sim.warehouse import Warehouse
 
-__all__ = ["FloorGraph", "Footprint"]
+__all__ = ["FloorGraph", "Footprint", "corner_cells"]
 
 Rect = tuple[float, float, float, float]
 Footprint = float | tuple[tuple[int, int], ...]
@@ -116,16 +116,8 @@ class FloorGraph:
         return self._flat[cell]
 
     def corners(self, u: int, v: int) -> tuple[int, ...]:
-        """The two cells beside a diagonal move ``u -> v`` (none for a straight
-        one): a robot crossing passes closer to them than a cell apart."""
-        d = v - u
-        if d in (1, -1, self.nx, -self.nx, 0):
-            return ()
-        uy, ux = divmod(u, self.nx)
-        vy, vx = divmod(v, self.nx)
-        if ux == vx or uy == vy:
-            return ()
-        return (uy * self.nx + vx, vy * self.nx + ux)
+        """The two cells beside a diagonal move ``u -> v`` (:func:`corner_cells`)."""
+        return corner_cells(u, v, self.nx)
 
     @property
     def adjacency(self) -> tuple[tuple[int, ...], ...]:
@@ -206,6 +198,17 @@ _STEPS8 = (*_STEPS4, (1, 1), (1, -1), (-1, 1), (-1, -1))
 
 
 @lru_cache(maxsize=4096)
+def corner_cells(u: int, v: int, nx: int) -> tuple[int, ...]:
+    """The two cells beside a diagonal move ``u -> v`` on a grid ``nx`` cells wide
+    (none for a straight one): a robot crossing passes closer to them than a cell
+    apart."""
+    uy, ux = divmod(u, nx)
+    vy, vx = divmod(v, nx)
+    if ux == vx or uy == vy:
+        return ()
+    return (uy * nx + vx, vy * nx + ux)
+
+
 def _disc(nx: int, ny: int, cell: int, radius: float) -> tuple[int, ...]:
     iy, ix = divmod(cell, nx)
     r = int(radius)

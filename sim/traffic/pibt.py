@@ -28,6 +28,8 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+from sim.traffic.graph import corner_cells
+
 __all__ = ["TURN_PENALTY", "PibtAgent", "pibt_step", "rollout"]
 
 TURN_PENALTY = 0.25
@@ -58,8 +60,16 @@ class PibtAgent:
     exit: Sequence[float] | None = None
 
 
-_DIRECTIONS = {(1, 0): 0, (1, 1): 1, (0, 1): 2, (-1, 1): 3, (-1, 0): 4, (-1, -1): 5}
-_DIRECTIONS |= {(0, -1): 6, (1, -1): 7}
+_DIRECTIONS = {
+    (1, 0): 0,
+    (1, 1): 1,
+    (0, 1): 2,
+    (-1, 1): 3,
+    (-1, 0): 4,
+    (-1, -1): 5,
+    (0, -1): 6,
+    (1, -1): 7,
+}
 
 
 def _direction(u: int, v: int, nx: int) -> int:
@@ -76,16 +86,6 @@ def _turn(heading: int, direction: int) -> int:
         return 0
     k = (direction - heading) % 8
     return min(k, 8 - k)
-
-
-def _corners(u: int, v: int, nx: int) -> tuple[int, ...]:
-    """The two cells beside a diagonal move (none for a straight one): a robot
-    crossing passes closer to them than a cell apart."""
-    uy, ux = divmod(u, nx)
-    vy, vx = divmod(v, nx)
-    if ux == vx or uy == vy:
-        return ()
-    return (uy * nx + vx, vy * nx + ux)
 
 
 def pibt_step(
@@ -108,7 +108,7 @@ def pibt_step(
     here = [a.cell for a in agents]
     occupied: dict[int, int] = {c: i for i, c in enumerate(here)}
     taken: dict[int, int] = {}
-    brushed: dict[int, int] = {}  # corners of this step's diagonal moves
+    brushed: set[int] = set()  # corners of this step's diagonal moves
     out = [-1] * n
 
     def candidates(i: int) -> list[int]:
@@ -168,7 +168,7 @@ def pibt_step(
         for v in candidates(i):
             if v in taken or v in brushed:
                 continue
-            side = _corners(u, v, nx)
+            side = corner_cells(u, v, nx)
             if side and (v in occupied or any(blocks_corner(i, c) for c in side)):
                 continue  # a diagonal only past clear corners, into a free cell
             j = occupied.get(v, -1)
@@ -180,8 +180,7 @@ def pibt_step(
                 continue  # robots cannot rotate: try the next cell instead
             out[i] = v
             taken[v] = i
-            for c in side:
-                brushed[c] = i
+            brushed.update(side)
             if j >= 0 and j != i and out[j] < 0 and not choose(j, i):
                 out[i] = -1  # j stays on v (it took it back)
                 continue

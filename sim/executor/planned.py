@@ -60,11 +60,9 @@ def build(ctx: Context) -> TrafficState:
     return st
 
 
-def _graph(
-    ctx: Context, free: np.ndarray, cell: float, diagonal: bool = True
-) -> FloorGraph:
+def _graph(ctx: Context, free: np.ndarray, cell: float) -> FloorGraph:
     """The robots' cells, 8-connected, with the scenario's one-way lanes."""
-    g = FloorGraph(free, cell, diagonal=diagonal)
+    g = FloorGraph(free, cell, diagonal=True)
     for lane in ctx.fleet.world.scenario.map.one_way:
         g = g.one_way(lane.rect, lane.step)
     return g
@@ -160,7 +158,7 @@ def _sensed(ctx: Context, st: TrafficState) -> None:
     wh = ctx.maps.warehouse
     st.map_version = ctx.maps.planner.version
     free = _free_cells(ctx.maps.planner, wh.width, wh.height, st.cell_m)
-    st.graph = _graph(ctx, free, st.cell_m, ctx.params.traffic != "pibt")
+    st.graph = _graph(ctx, free, st.cell_m)
     st.snapped.clear()
     st.team_graphs.clear()
     st.dirty = True

@@ -693,18 +693,32 @@ class Dispatcher:
         ]
 
     def _idle_beside_work(self, ids: list[str], now: float) -> set[str]:
-        """The robots that stand free with nothing queued while another robot
-        has work queued it has not started (that work may be better given
-        away); empty when there is no such work."""
+        """The robots that stand free while another robot has work queued it has
+        not started (that work may be better given away): with nothing queued, or
+        with a team task next whose team-mate is still busy (the team's start
+        slips with the slowest member's work, and the waiting robot's time may be
+        better spent); empty when there is no such work."""
         if not self._movable(ids):
             return set()
         return {
             rid
             for rid in ids
             if (st := self._robots[rid]).active is None
-            and not st.queue
             and st.available_at <= now
+            and (not st.queue or self._waits_for_team(rid))
         }
+
+    def _waits_for_team(self, robot_id: str) -> bool:
+        """Whether the robot's next task is a team task, not booked on named robots,
+        that a team-mate cannot start yet (busy, or other work queued first)."""
+        tid = self._robots[robot_id].queue[0]
+        if tid in self._pinned or self._tasks[tid].robots_required < 2:
+            return False
+        return any(
+            (m := self._robots[h]).active is not None or m.queue[:1] != [tid]
+            for h in self._holders.get(tid, ())
+            if h != robot_id
+        )
 
     def _queued(
         self, ids: list[str], robots: list[Robot]

@@ -80,8 +80,10 @@ def traffic(
 ) -> dict[str, Any]:
     """The traffic mode's waits and replans, and the robot-seconds lost beside the
     free-flow plan, by cause."""
+    # the oracle's own seconds: estimates carry the learned pace, which already
+    # holds the slowness this figure is to show
     planned = sum(
-        (r.estimated_s or 0.0) * len(r.robots) for r in completed if r.actual_s
+        (r.free_flow_s or 0.0) * len(r.robots) for r in completed if r.actual_s
     )
     return {
         "mode": ex.params.traffic,

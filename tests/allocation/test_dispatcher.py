@@ -239,3 +239,26 @@ def test_work_booked_on_named_robots_is_never_moved() -> None:
     d.assign(Task("b", (29.0, 0.0), (28.0, 0.0)), 0.0, ["r0"])  # r1 is nearer
     assert d.batch(1.0) is None
     assert d.queue("r0") == ("b",) and d.queue("r1") == ()
+
+
+def test_robots_waiting_on_busy_team_mates_take_a_team_task_together() -> None:
+    """Two team tasks wait behind long loads, one on r0 and r1, one on r2 and r3.
+    r0's and r2's loads are canceled: each then stands free with a team task next
+    whose team-mate is busy for minutes. By default a batch plans the queues
+    again, and the two waiting robots take one task together now."""
+    d = _dispatcher([Robot(f"r{k}", (2.0 * k, 0.0)) for k in range(4)])
+    for k in range(4):
+        d.submit(Task(f"load{k}", (2.0 * k, 0.0), (2.0 * k, 500.0)), 0.0)
+    d.batch(0.0)
+    for k in range(4):
+        d.start(f"load{k}", 0.0)
+    d.submit(Task("x", (0.0, 500.0), (0.0, 520.0), robots_required=2), 1.0)
+    d.submit(Task("y", (6.0, 500.0), (6.0, 520.0), robots_required=2), 1.0)
+    d.batch(1.0)
+    assert set(d.robots_of("x")) == {"r0", "r1"}
+    assert set(d.robots_of("y")) == {"r2", "r3"}
+    d.abort("load0", 5.0, {"r0": (3.0, 250.0)})
+    d.abort("load2", 5.0, {"r2": (3.0, 250.0)})
+    decision = d.batch(6.0)
+    assert decision is not None and "a robot stands idle" in decision.reason
+    assert set(d.robots_of("x")) == {"r0", "r2"}

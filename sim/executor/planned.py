@@ -503,7 +503,10 @@ def install(
     for r in fleet.robots:
         r.progress.clear()
     for t in fleet.tasks.values():
-        if t.team is not None:
+        # a team's last approach measures what is left by the spot, not by the
+        # path: it keeps its window, or a team held short of the spot by what
+        # stands there would never settle under plans made every second (PIBT)
+        if t.team is not None and not t.team.final:
             t.team.progress.clear()
 
 

@@ -386,3 +386,39 @@ def test_pibt_crowd_on_diagonal_cells_keeps_corners_clear() -> None:
             for c in g.corners(p[k - 1], p[k]):
                 assert c not in cells_before and c not in cells_after
     assert [p[-1] for p in paths] == [goal for _, goal in pairs]
+
+
+def test_a_team_held_short_of_its_spot_sets_down_as_near_as_it_gets() -> None:
+    """Something on the spot keeps a carrying team 0.2 m short of it (here its
+    controller stops it there). It sets down as near as it gets once it has stood
+    a stall window, even under PIBT's plans a second apart: each plan used to
+    clear its progress window, so it stood there for good (dense-40)."""
+    from dataclasses import replace as with_
+
+    world = _team_world([("m1", [3.0, 5.0, 0.0]), ("m2", [3.0, 7.5, 0.0])])
+    ex = Executor(world, PIBT)
+    ex.assign(Job("team", ("m1", "m2"), (5.0, 6.0), (20.0, 6.0), spacing=2.0))
+    run = ex.fleet.tasks["team"]
+    assert run.team is not None
+    while ex.time < 300 and not run.team.final:
+        ex.step()
+    ctl = run.team.controller
+    assert run.team.final and ctl is not None
+    step = ctl.step
+
+    def held_short(*args: object, **kwargs: object) -> tuple:
+        u, rep = step(*args, **kwargs)
+        if rep.goal_distance < 0.2:  # the spot's obstacle: no closer than this
+            return u * 0.0, with_(rep, goal_distance=0.2)
+        return u, rep
+
+    ctl.step = held_short  # type: ignore[method-assign]
+    st = ex._ctx.traffic
+    assert st is not None
+    plans, done = st.replans, set()
+    while ex.time < 360 and "team" not in done:
+        done |= {e.task for e in ex.step() if e.kind == "completed"}
+    assert done == {"team"}
+    assert st.replans > plans  # plans went on while it stood
+    err = ex.records[0].final_position_error_m
+    assert err is not None and 0.15 < err < 0.3

@@ -179,7 +179,8 @@ class TeamRun:
     """A team task's run state from gathering to set-down.
 
     ``slots`` ``(n, 2)`` are where members gather about the load (rows in member
-    order), ``at_slot`` who is there. From forming on, the ``controller`` tracks
+    order), ``at_slot`` who is there, ``near_slot`` when each first stood
+    boxed in short of its slot. From forming on, the ``controller`` tracks
     ``path`` on the team's own ``planner`` grid; ``final`` is the last approach
     onto the dropoff pose. ``yield_until``: holding still to give way. ``still``
     and ``stall_since``: the carry has stopped gaining (since then).
@@ -189,6 +190,7 @@ class TeamRun:
     record: FormationRecord
     slots: np.ndarray | None = None
     at_slot: set[int] = field(default_factory=set)
+    near_slot: dict[int, float] = field(default_factory=dict)  # first boxed in
     controller: FormationController | None = None
     planner: Planner | None = None
     path: np.ndarray | None = None

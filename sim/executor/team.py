@@ -108,6 +108,7 @@ def _assign_slots(ctx: Context, t: TaskRun) -> None:
     team.slots = slots
     team.load_heading = yaw
     team.at_slot = set()
+    team.near_slot = {}
     for m, slot in zip(t.members, slots, strict=True):
         route(ctx, fleet.robots[m], (float(slot[0]), float(slot[1])))
 
@@ -124,7 +125,7 @@ def gather_progress(
         if r.goal is not None and arrived(ctx, r, p, ctx.params.slot_m):
             team.at_slot.add(r.index)
             r.clear_motion()
-        elif r.stuck and _boxed_in(ctx, t, r, p):
+        elif _boxed_in(ctx, t, r, p) and (r.stuck or _kept_off(ctx, t, r)):
             # the others wait at their slots round it: S1 sorts the shape out
             # from here, members kept apart
             team.at_slot.add(r.index)
@@ -133,6 +134,20 @@ def gather_progress(
             stuck_check(ctx, t, r, p, (float(slot[0]), float(slot[1])), near)
     if len(team.at_slot) == len(t.members) and t.phase is Phase.GATHERING:
         _start_forming(ctx, t)
+
+
+def _kept_off(ctx: Context, t: TaskRun, r: RobotRun) -> bool:
+    """Planned traffic: the member has stood boxed in short of its slot (a
+    team-mate or a stopped robot in its way) for ``traffic_watchdog_s``. Under
+    plans made every few seconds it is never seen stuck, and its team would
+    gather for good."""
+    team = t.team
+    assert team is not None
+    if ctx.traffic is None:
+        return False
+    now = ctx.fleet.time
+    since = team.near_slot.setdefault(r.index, now)
+    return now - since > ctx.params.traffic_watchdog_s
 
 
 def _boxed_in(ctx: Context, t: TaskRun, r: RobotRun, p: np.ndarray) -> bool:

@@ -9,7 +9,7 @@ import pytest
 from app.simulation import Simulation
 from sim import World, generate_scenario, parse_scenario
 from sim.errors import SimError
-from sim.executor import Executor, ExecutorParams, Job
+from sim.executor import Executor, ExecutorParams, Job, Phase
 from sim.executor.planned import survey
 from sim.traffic import (
     DependencyGraph,
@@ -422,3 +422,30 @@ def test_a_team_held_short_of_its_spot_sets_down_as_near_as_it_gets() -> None:
     assert st.replans > plans  # plans went on while it stood
     err = ex.records[0].final_position_error_m
     assert err is not None and 0.15 < err < 0.3
+
+
+def test_a_member_kept_off_its_slot_under_pibt_still_lets_its_team_form() -> None:
+    """A robot stopped just past a member's slot, on the member's way in, keeps it
+    short of the slot. Its team-mate waits at its own; after a watchdog period
+    boxed in the member counts as there and the team forms (S1 sorts the shape
+    out). Under plans made every few seconds it was never seen stuck, and the team
+    gathered for good (dense-80, a member standing in a team-mate's way)."""
+    world = _team_world(
+        [("m1", [5.0, 4.0, 0.0]), ("m2", [14.0, 9.0, 0.0]), ("x", [28.0, 1.0, 0.0])]
+    )
+    ex = Executor(world, PIBT)
+    ex.assign(Job("team", ("m1", "m2"), (8.0, 6.0), (24.0, 6.0), spacing=2.0))
+    run = ex.fleet.tasks["team"]
+    team = run.team
+    assert team is not None and team.slots is not None
+    k = run.members.index(ex.fleet.by_id["m2"].index)
+    slot = team.slots[k]
+    away = (slot - np.array([8.0, 6.0])) / np.hypot(*(slot - np.array([8.0, 6.0])))
+    x = ex.fleet.by_id["x"].index
+    world.poses[x, :2] = slot + 0.8 * away - world.model.offset * np.array([1.0, 0])
+    ex.fleet.estimate[x] = world.poses[x]
+    ex.set_offline("x")
+    while ex.time < 150 and run.phase is Phase.GATHERING:
+        ex.step()
+    assert run.phase is not Phase.GATHERING
+    assert len(team.at_slot) == 2

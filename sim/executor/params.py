@@ -83,7 +83,10 @@ class ExecutorParams:
     traffic_robot_safety: float = 1.05  # robot_safety when driving a planned path
     traffic_max_expansions: int = 1500  # per agent and window
     # guided PIBT ("pibt")
-    traffic_lane_cost: float = 3.0  # a move against its soft one-way lane (1: none)
+    # a move against its soft one-way lane (1: no lanes). 1 by default: lanes at 3
+    # made every bench case slower (quick-20 555 s against 457 s, dense-80 left
+    # tasks undone) and a robot alone 19% late on its estimate
+    traffic_lane_cost: float = 1.0
     traffic_turn_cost: float = 0.25  # a quarter turn, in steps (under 0.45)
     traffic_low_moves: int = 2  # an agent with fewer moves left asks for a plan
     traffic_team_horizon: int = 12  # steps of a carrying team's window under PIBT

@@ -159,12 +159,20 @@ def _plan_teams(
     before it, to the nearest floor nobody needs; one that cannot move at all sends
     the others round it in a second pass, so nobody plans through it."""
     g = st.graph
+    fleet = ctx.fleet
+    step_s = st.cell_m / max(fleet.model.max_speed, 1e-6)
 
     def left(m: tuple) -> float:
-        a = m[1]
-        return float(sv.graphs.get(a.id, g).distances_to(a.goal)[a.start])
+        """Steps to its drop less steps since it formed: nearest its drop first
+        (once it sets down, its members leave its floor), but a team that has
+        carried long goes ahead of newer ones, or one far from its drop gave way
+        to every team nearer theirs and wandered the dock band (dense-80: 500 s)."""
+        a, plan = m[1], m[2]
+        steps = float(sv.graphs.get(a.id, g).distances_to(a.goal)[a.start])
+        t = fleet.tasks.get(plan.group)
+        since = None if t is None or t.team is None else t.team.record.assembled_at
+        return steps - (0.0 if since is None else (fleet.time - since) / step_s)
 
-    # nearest its drop first: once it sets down, its members leave its floor
     order = sorted(teams, key=lambda m: (m[1].id not in st.promoted, left(m)))
     out, stuck = _team_pass(ctx, st, sv, robots, order, steps, set(st.promoted))
     if stuck and [m[1].id for m in order[: len(stuck)]] != stuck:

@@ -197,7 +197,6 @@ _STEPS4 = ((1, 0), (-1, 0), (0, 1), (0, -1))
 _STEPS8 = (*_STEPS4, (1, 1), (1, -1), (-1, 1), (-1, -1))
 
 
-@lru_cache(maxsize=4096)
 def corner_cells(u: int, v: int, nx: int) -> tuple[int, ...]:
     """The two cells beside a diagonal move ``u -> v`` on a grid ``nx`` cells wide
     (none for a straight one): a robot crossing passes closer to them than a cell
@@ -209,6 +208,7 @@ def corner_cells(u: int, v: int, nx: int) -> tuple[int, ...]:
     return (uy * nx + vx, vy * nx + ux)
 
 
+@lru_cache(maxsize=4096)
 def _disc(nx: int, ny: int, cell: int, radius: float) -> tuple[int, ...]:
     iy, ix = divmod(cell, nx)
     r = int(radius)

@@ -143,6 +143,11 @@ def plan(ctx: Context, st: TrafficState, sv: Survey) -> dict[str, list[int]]:
     return out
 
 
+def _step_s(ctx: Context, st: TrafficState) -> float:
+    """Seconds of one step (a cell at a robot's top speed): waiting time in steps."""
+    return st.cell_m / max(ctx.fleet.model.max_speed, 1e-6)
+
+
 def _plan_teams(
     ctx: Context,
     st: TrafficState,
@@ -160,7 +165,7 @@ def _plan_teams(
     the others round it in a second pass, so nobody plans through it."""
     g = st.graph
     fleet = ctx.fleet
-    step_s = st.cell_m / max(fleet.model.max_speed, 1e-6)
+    step_s = _step_s(ctx, st)
 
     def left(m: tuple) -> float:
         """Steps to its drop less steps since it formed: nearest its drop first
@@ -252,7 +257,7 @@ def _agents(
     goal was set, above idle robots for work, more for a load on), headings, closed
     floor."""
     fleet = ctx.fleet
-    step_s = st.cell_m / max(fleet.model.max_speed, 1e-6)
+    step_s = _step_s(ctx, st)
     eighth = math.pi / 4
     holds = _goal_holds(ctx, st, guide, robots, shares)
     closed_of: dict[tuple[str | None, str | None], frozenset[int]] = {}

@@ -3,7 +3,7 @@
 A pure library: it is handed a travel-time oracle and never sees a map or a clock.
 """
 
-from allocation.bound import assignment_bound
+from allocation.bound import assignment_bound, earliest_starts, lower_bound
 from allocation.contract_net import Award, CNPResult, announcement_order, contract_net
 from allocation.cost import CostMatrix, Problem
 from allocation.dispatcher import (
@@ -75,8 +75,10 @@ __all__ = [
     "assignment_bound",
     "contract_net",
     "default_stop",
+    "earliest_starts",
     "evaluate",
     "local_search",
+    "lower_bound",
     "priority_weight",
     "queues_of",
     "tabu_search",

@@ -28,6 +28,7 @@ from typing import Literal
 
 import numpy as np
 
+from allocation.bound import lower_bound
 from allocation.contract_net import Award, CNPResult, contract_net
 from allocation.cost import Problem, QueueCosts
 from allocation.energy import EnergyBudget, EnergyModel
@@ -39,6 +40,7 @@ from allocation.stop import FirstOf, MaxIterations, MaxRuntime, NetGain
 from allocation.tabu_search import SearchResult, default_stop, tabu_search
 
 _PROBE_ITERATIONS = 10  # the short search whose gain predicts the rest's (Eq. 3.8)
+_BOUND_MAX_TASKS = 400  # above this the lower bound costs more than a batch should
 
 __all__ = [
     "AllocationResult",
@@ -60,6 +62,9 @@ class AllocationResult:
     """A static allocation: the plan, its objectives, CNP's on the same input, and why.
 
     ``method`` is what produced the plan (``auto`` resolves to ``cnp`` or ``tabu``).
+    ``bound_s``: a lower bound on the objective over every plan (None where it is not
+    computed: an energy budget, or more than ``_BOUND_MAX_TASKS`` tasks), so the plan
+    is at most ``gap`` above optimal.
     """
 
     plan: Plan
@@ -71,6 +76,33 @@ class AllocationResult:
     iterations: int
     awards: tuple[Award, ...]
     reason: str
+    bound_s: float | None = None
+
+    @property
+    def gap(self) -> float | None:
+        """How far above the lower bound the plan is, as a fraction (None: no bound)."""
+        if self.bound_s is None:
+            return None
+        value = self.objectives.of(self.objective)
+        if self.bound_s <= 0:
+            return 0.0 if value <= 1e-9 else None
+        return max(0.0, value / self.bound_s - 1.0)
+
+
+def _with_bound(res: AllocationResult, problem: Problem) -> AllocationResult:
+    """``res`` with the lower bound on its objective, and the gap in its reason."""
+    if problem.energy is not None or not 0 < len(problem.tasks) <= _BOUND_MAX_TASKS:
+        return res
+    bound = lower_bound(problem, res.objective)
+    res = replace(res, bound_s=bound)
+    gap = res.gap
+    if gap is None:
+        return res
+    return replace(
+        res,
+        reason=f"{res.reason}; at most {100 * gap:.1f}% above optimal "
+        f"(lower bound {bound:.1f} s)",
+    )
 
 
 def _cnp_result(
@@ -124,9 +156,21 @@ def allocate(
     ``tabu`` searches from the CNP plan until its stopping rule or the time budget.
     ``auto`` first runs a short probe of the search: if what it saved does not exceed
     the compute it took (Eq. 3.8), CNP's plan is returned; otherwise Tabu runs on while
-    each window of search saves more seconds of objective than it spends.
+    each window of search saves more seconds of objective than it spends. The result
+    carries a lower bound on the objective and says how far above it the plan is.
     """
-    objective = Objective(objective)
+    res = _allocate(problem, method, Objective(objective), time_budget_s, seed)
+    return _with_bound(res, problem)
+
+
+def _allocate(
+    problem: Problem,
+    method: Method,
+    objective: Objective,
+    time_budget_s: float,
+    seed: int,
+) -> AllocationResult:
+    """:func:`allocate` without the bound."""
     if method not in ("cnp", "tabu", "auto"):
         raise InvalidInput(f"method: must be cnp, tabu or auto, not {method!r}")
     if not (time_budget_s >= 0 and math.isfinite(time_budget_s)):

@@ -62,6 +62,8 @@ def _cmd_allocate(args: argparse.Namespace) -> int:
         "cnp_objective_s": round(res.cnp_objectives.of(res.objective), 3),
         "objectives": {k: round(v, 3) for k, v in res.objectives.as_dict().items()},
         "compute_s": round(res.compute_s, 6),
+        "bound_s": None if res.bound_s is None else round(res.bound_s, 3),
+        "gap": None if res.gap is None else round(res.gap, 4),
         "reason": res.reason,
         "plan": res.plan.as_dict(),
     }

@@ -1,11 +1,22 @@
-"""Shared fixtures: small named problems and a seeded random generator."""
+"""Shared fixtures: small named problems, a seeded random generator, and the optimum
+of an instance small enough to enumerate."""
 
 from __future__ import annotations
+
+import itertools
 
 import numpy as np
 import pytest
 
-from allocation import EuclideanOracle, Problem, Robot, Task
+from allocation import (
+    EuclideanOracle,
+    InvalidPlan,
+    Objective,
+    Problem,
+    Robot,
+    Schedule,
+    Task,
+)
 
 
 @pytest.fixture
@@ -51,3 +62,25 @@ def two_robots_three_tasks() -> Problem:
         Task("far", (20.0, 0.0), (20.0, 3.0), priority=90),
     ]
     return Problem.build(robots, tasks, EuclideanOracle(1.0))
+
+
+def brute_force(problem: Problem, objective: Objective) -> float:
+    """The optimum by enumerating every assignment and every queue order."""
+    m, n = len(problem.tasks), len(problem.robots)
+    choices = [
+        list(itertools.combinations(range(n), t.robots_required)) for t in problem.tasks
+    ]
+    best = np.inf
+    for teams in itertools.product(*choices):
+        held: list[list[int]] = [[] for _ in range(n)]
+        for j, team in enumerate(teams):
+            for r in team:
+                held[r].append(j)
+        for orders in itertools.product(*(itertools.permutations(h) for h in held)):
+            try:
+                value = Schedule(problem, [list(o) for o in orders]).value(objective)
+            except InvalidPlan:
+                continue
+            best = min(best, value)
+    assert m == 0 or np.isfinite(best)
+    return float(best)

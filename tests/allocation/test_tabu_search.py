@@ -2,46 +2,20 @@
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import pytest
 
 from allocation import (
     InvalidInput,
-    InvalidPlan,
     MaxIterations,
     Objective,
-    Problem,
     Schedule,
     TabuParams,
     contract_net,
     local_search,
     tabu_search,
 )
-from tests.conftest import random_problem
-
-
-def brute_force(problem: Problem, objective: Objective) -> float:
-    """The optimum by enumerating every assignment and every queue order."""
-    m, n = len(problem.tasks), len(problem.robots)
-    choices = [
-        list(itertools.combinations(range(n), t.robots_required)) for t in problem.tasks
-    ]
-    best = np.inf
-    for teams in itertools.product(*choices):
-        held: list[list[int]] = [[] for _ in range(n)]
-        for j, team in enumerate(teams):
-            for r in team:
-                held[r].append(j)
-        for orders in itertools.product(*(itertools.permutations(h) for h in held)):
-            try:
-                value = Schedule(problem, [list(o) for o in orders]).value(objective)
-            except InvalidPlan:
-                continue
-            best = min(best, value)
-    assert m == 0 or np.isfinite(best)
-    return float(best)
+from tests.conftest import brute_force, random_problem
 
 
 @pytest.mark.parametrize("objective", list(Objective))

@@ -16,6 +16,13 @@ touched queues and their team-coupled ones), and the best exact one is taken, un
 is tabu (a task returning to a robot it left within ``tenure`` iterations) and does not
 beat the best plan so far (aspiration). On large instances, further improving moves on
 queues the iteration has not touched are applied in the same iteration.
+
+With team tasks, these moves alone get stuck: moving one member's share of a team
+shifts the whole team's start and every member's queue after it, so a cheap-looking
+move rarely is. Once an iteration has brought no new best, every other iteration is
+a ruin and recreate instead (:mod:`allocation.ruin`): up to ``ruin_size`` related
+tasks, a team first, leave the plan and go back where they price best, the whole
+team at once, and the result is kept if it beats the current plan.
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ from allocation.contract_net import contract_net
 from allocation.cost import Problem
 from allocation.errors import InvalidInput
 from allocation.problem import LATENESS_TIE, Objective, Objectives, Plan
+from allocation.ruin import Recreate, related_tasks
 from allocation.schedule import Schedule, queues_of
 from allocation.stop import (
     FirstOf,
@@ -47,6 +55,7 @@ __all__ = ["SearchResult", "TabuParams", "default_stop", "local_search", "tabu_s
 _EPS = 1e-9
 _TIE = 1e-3  # weight of travel per robot that breaks makespan ties between moves
 _DUE_SOON_S = 30.0  # a task this close to its deadline is priced as if late
+_RUIN_EVERY = 2  # once stuck, every other iteration is a ruin and recreate
 
 
 def _score(obj: Objectives, objective: Objective, n: int) -> float:
@@ -79,12 +88,15 @@ class TabuParams:
     main one per iteration (None: a quarter of the fleet). ``block``: at most this many
     queue entries are candidates to move per iteration, taken in turn from a seeded
     shuffle, so an iteration costs O(block x entries) however large the plan.
+    ``ruin_size``: with team tasks in the plan, at most this many tasks are taken out
+    and put back by a ruin-and-recreate step (0: never).
     """
 
     tenure: int = 10
     candidates: int = 8
     extra_moves: int | None = None
     block: int = 192
+    ruin_size: int = 6
 
     def __post_init__(self) -> None:
         if self.tenure < 0:
@@ -95,6 +107,8 @@ class TabuParams:
             raise InvalidInput("TabuParams.extra_moves: must be >= 0")
         if self.block < 1:
             raise InvalidInput("TabuParams.block: must be >= 1")
+        if self.ruin_size < 0:
+            raise InvalidInput("TabuParams.ruin_size: must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -172,6 +186,7 @@ def tabu_search(
     by_iteration: list[tuple[int, float]] = [(0, seed_obj.of(objective))]
     it = since = moves = 0
     nb = _Neighbourhood(problem, params.block, rng)
+    rec = Recreate(problem, objective) if nb.teams and params.ruin_size else None
     while m and not stop(
         SearchState(
             it,
@@ -184,28 +199,39 @@ def tabu_search(
         )
     ):
         it += 1
-        applied = nb.step(
-            sched,
-            objective,
-            tabu_until if use_tabu else None,
-            it,
-            best,
-            params.candidates,
-            extra,
-            improving_only=not use_tabu,
-        )
-        if not applied and use_tabu:  # every move is tabu: take the best one anyway
+        if rec is not None and since and it % _RUIN_EVERY == 0:
+            size = int(rng.integers(1, params.ruin_size + 1))
+            tasks = related_tasks(rec, sched, size, rng)
+            work = rec.ruin(sched, tasks)
+            if (
+                rec.insert(work, tasks)
+                and _score(work.objectives, objective, n) < current - _EPS
+            ):
+                sched = Schedule(problem, work.queues, partial)
+                moves += 1
+        else:
             applied = nb.step(
-                sched, objective, None, it, best, params.candidates, extra
+                sched,
+                objective,
+                tabu_until if use_tabu else None,
+                it,
+                best,
+                params.candidates,
+                extra,
+                improving_only=not use_tabu,
             )
-        if not applied:
-            break
-        for t, r_from, _ in applied:
-            if use_tabu:
-                tabu_until[t, r_from] = (
-                    it + tenure + int(rng.integers(0, tenure // 2 + 1))
+            if not applied and use_tabu:  # every move is tabu: take the best anyway
+                applied = nb.step(
+                    sched, objective, None, it, best, params.candidates, extra
                 )
-        moves += len(applied)
+            if not applied:
+                break
+            for t, r_from, _ in applied:
+                if use_tabu:
+                    tabu_until[t, r_from] = (
+                        it + tenure + int(rng.integers(0, tenure // 2 + 1))
+                    )
+            moves += len(applied)
         now = sched.objectives
         current = _score(now, objective, n)
         if _better(now, best_obj, objective):

@@ -1,0 +1,217 @@
+"""Ruin and recreate for plans with team tasks (the LNS step of ALNS and PyVRP solvers).
+
+A ruin takes a handful of related tasks out of every queue (a team task first, then
+the tasks nearest it, or a run of its members' queues); the recreate puts them back
+one at a time, team tasks first, then by regret (how much worse a task's second-best
+insertion is than its best), each into the robots and queue slots that price best.
+
+A team task's insertion is priced with the synchronised start (thesis Eq. 3.4 with its
+waiting term): for each candidate start time S (a robot's arrival at a slot), each
+robot takes its cheapest slot where it arrives by S, and the L_j cheapest robots form
+the team. A slot's price is how far it pushes the robot's later work (S, the carry and
+the leg on, less the leg it replaces), times what a second of that delay costs there
+(1 for ``travel``; the weight queued behind it for ``completion``). The best few of
+these are then evaluated exactly by :class:`~allocation.schedule.Schedule`.
+
+Re-inserting one team task alone moves the whole team to another member set, swaps a
+member for a robot that is free sooner, or shifts the team earlier or later in its
+members' queues, whichever prices best: the team moves of the Tabu search.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from allocation.cost import Problem
+from allocation.problem import Objective, Objectives
+from allocation.schedule import Schedule
+
+__all__ = ["Recreate", "related_tasks"]
+
+_EPS = 1e-9
+_EXACT = 3  # best-priced insertions of a task evaluated exactly
+
+
+class Recreate:
+    """Removes tasks from plans of one problem and inserts them again (module doc)."""
+
+    def __init__(self, problem: Problem, objective: Objective) -> None:
+        self.problem = problem
+        self.objective = objective
+        costs = problem.costs
+        self.fn = costs.from_node
+        self.carry = costs.carry
+        self.req = problem.required
+        self.w = problem.weights
+        self.avail = problem.available
+        self.m, self.n = len(problem.tasks), len(problem.robots)
+        # how alike two tasks are: the legs between them, both ways (smaller: nearer)
+        trans = costs.trans
+        self.apart = trans + trans.T if self.m else np.zeros((0, 0))
+        self.partial = problem.energy is not None
+
+    # -- ruin --------------------------------------------------------------------
+
+    def ruin(self, sched: Schedule, tasks: Sequence[int]) -> Schedule:
+        """A schedule of ``sched``'s plan with ``tasks`` taken out of every queue."""
+        gone = set(tasks)
+        queues = [[t for t in q if t not in gone] for q in sched.queues]
+        return Schedule(self.problem, queues, partial=True)
+
+    # -- recreate ----------------------------------------------------------------
+
+    def _slots(self, sched: Schedule) -> tuple[np.ndarray, ...]:
+        """Every insertion slot of ``sched``: robot, position, node before, task after
+        (m: none), when the node before ends, and the cost of a second's delay there."""
+        m = self.m
+        robot, pos, before, after, free, coef = [], [], [], [], [], []
+        completion = self.objective in (Objective.COMPLETION, Objective.LATENESS)
+        w = self.w
+        for r, q in enumerate(sched.queues):
+            nodes = [m + r, *q]
+            behind = float(sum(w[t] for t in q))
+            for k, u in enumerate(nodes):
+                robot.append(r)
+                pos.append(k)
+                before.append(u)
+                after.append(q[k] if k < len(q) else m)
+                free.append(sched.finish[u] if k else self.avail[r])
+                coef.append(behind if completion else 1.0)
+                if k < len(q):
+                    behind -= w[q[k]]
+        return (
+            np.array(robot, dtype=np.int64),
+            np.array(pos, dtype=np.int64),
+            np.array(before, dtype=np.int64),
+            np.array(after, dtype=np.int64),
+            np.array(free),
+            np.array(coef),
+        )
+
+    def _options(
+        self, sched: Schedule, slots: tuple[np.ndarray, ...], t: int
+    ) -> list[tuple[float, dict[int, int]]]:
+        """The best-priced insertions of task ``t``: (price, {robot: position}), best
+        first, at most one per candidate start time."""
+        robot, pos, before, after, free, coef = slots
+        fn, c, L = self.fn, float(self.carry[t]), int(self.req[t])
+        arrive = free + fn[before, t]
+        base = c + fn[t, after] - fn[before, after] - free
+        holders = set(sched.members[t])
+        if holders:  # only re-slotting a task still in the plan: not done here
+            return []
+        starts = np.unique(arrive)
+        cost = np.where(
+            arrive[None, :] <= starts[:, None] + _EPS,
+            (starts[:, None] + base[None, :]) * coef[None, :],
+            np.inf,
+        )
+        bounds = np.flatnonzero(np.r_[True, robot[1:] != robot[:-1]])
+        per_robot = np.minimum.reduceat(cost, bounds, axis=1)  # (K, n)
+        n = per_robot.shape[1]
+        if n < L:
+            return []
+        chosen = np.argpartition(per_robot, L - 1, axis=1)[:, :L] if n > L else None
+        if chosen is None:
+            total = per_robot.sum(axis=1)
+        else:
+            total = np.take_along_axis(per_robot, chosen, axis=1).sum(axis=1)
+        if self.objective in (Objective.COMPLETION, Objective.LATENESS):
+            total = total + self.w[t] * (starts + c)
+        order = np.argsort(total, kind="stable")
+        out: list[tuple[float, dict[int, int]]] = []
+        seen: set[tuple[tuple[int, int], ...]] = set()
+        for k in order:
+            if not np.isfinite(total[k]) or len(out) >= _EXACT:
+                break
+            team = (
+                range(n) if chosen is None else (int(g) for g in chosen[k])
+            )  # robots by their index among the slot groups
+            place: dict[int, int] = {}
+            for g in team:
+                lo = bounds[g]
+                hi = bounds[g + 1] if g + 1 < len(bounds) else len(robot)
+                s = lo + int(np.argmin(cost[k, lo:hi]))
+                place[int(robot[s])] = int(pos[s])
+            key = tuple(sorted(place.items()))
+            if key not in seen:
+                seen.add(key)
+                out.append((float(total[k]), place))
+        return out
+
+    def insert(self, sched: Schedule, tasks: Sequence[int]) -> bool:
+        """Insert ``tasks`` into ``sched`` (which lacks them), team tasks first, then
+        by regret; False (``sched`` part-filled) if one finds no feasible place."""
+        left = list(tasks)
+        while left:
+            slots = self._slots(sched)
+            teams = [t for t in left if self.req[t] > 1]
+            pool = teams or left
+            best_t, best_opts = -1, None
+            best_key: tuple[int, float] = (0, -np.inf)
+            for t in pool:
+                opts = self._options(sched, slots, t)
+                if not opts:
+                    return False
+                regret = opts[1][0] - opts[0][0] if len(opts) > 1 else np.inf
+                key = (int(self.req[t]), float(regret))
+                if best_opts is None or key > best_key:
+                    best_t, best_opts, best_key = t, opts, key
+            assert best_opts is not None
+            chosen = None
+            for _, place in best_opts:
+                changes = {}
+                for r, k in place.items():
+                    q = list(sched.queues[r])
+                    q.insert(k, best_t)
+                    changes[r] = q
+                obj = sched.evaluate(changes)
+                if obj is None:
+                    continue
+                v = _value(obj, self.objective, self.n)
+                if chosen is None or v < chosen[0] - _EPS:
+                    chosen = (v, changes)
+            if chosen is None:
+                return False
+            sched.apply(chosen[1])
+            left.remove(best_t)
+        return True
+
+
+def _value(obj: Objectives, objective: Objective, n: int) -> float:
+    """The objective, makespan with the search's travel tie-break."""
+    if objective is Objective.MAKESPAN:
+        return obj.makespan_s + 1e-3 * obj.travel_s / max(n, 1)
+    return obj.of(objective)
+
+
+def related_tasks(
+    rec: Recreate, sched: Schedule, size: int, rng: np.random.Generator
+) -> list[int]:
+    """``size`` related tasks to ruin: a seed (a team task half the time, if any), then
+    either the tasks nearest it or the run of queue entries around it."""
+    m = rec.m
+    size = max(1, min(size, m))
+    teams = np.flatnonzero(rec.req > 1)
+    if teams.size and rng.random() < 0.5:
+        seed = int(rng.choice(teams))
+    else:
+        seed = int(rng.integers(m))
+    if size == 1:
+        return [seed]
+    if rng.random() < 0.5:
+        near = np.argsort(rec.apart[seed], kind="stable")
+        return [seed, *(int(t) for t in near if t != seed)][:size]
+    out = [seed]
+    for r in sched.members[seed]:
+        q = sched.queues[r]
+        k = q.index(seed)
+        lo = max(0, k - size // 2)
+        for t in q[lo : lo + size]:
+            if t not in out:
+                out.append(t)
+        if len(out) >= size:
+            break
+    return out[:size]

@@ -1,0 +1,95 @@
+"""Ruin and recreate: every task goes back on distinct robots, a team goes to the
+cheapest team, and the search with it escapes where the plain moves get stuck."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from allocation import (
+    EuclideanOracle,
+    InvalidInput,
+    MaxIterations,
+    Objective,
+    Problem,
+    Robot,
+    Schedule,
+    TabuParams,
+    Task,
+    contract_net,
+    tabu_search,
+)
+from allocation.ruin import Recreate, related_tasks
+from tests.conftest import random_problem
+
+
+def test_every_ruined_task_goes_back_on_distinct_robots(
+    rng: np.random.Generator,
+) -> None:
+    """After each ruin and recreate the plan holds every task on L_j distinct robots,
+    and the incrementally kept objectives equal a fresh evaluation."""
+    p = random_problem(rng, 5, 30, team_share=0.3)
+    rec = Recreate(p, Objective.TRAVEL)
+    sched = Schedule(p, contract_net(p, "travel").schedule.queues)
+    for _ in range(40):
+        tasks = related_tasks(rec, sched, int(rng.integers(1, 8)), rng)
+        assert len(set(tasks)) == len(tasks)
+        work = rec.ruin(sched, tasks)
+        assert not any(set(tasks) & set(q) for q in work.queues)
+        assert rec.insert(work, tasks)
+        fresh = Schedule(p, work.queues)  # InvalidPlan if a task is held wrongly
+        assert work.objectives.as_dict() == pytest.approx(fresh.objectives.as_dict())
+        sched = fresh
+
+
+@pytest.mark.parametrize("objective", [Objective.TRAVEL, Objective.COMPLETION])
+def test_a_team_task_goes_to_the_cheapest_team(objective: Objective) -> None:
+    """Into a plan with one queued task per robot, a two-robot task goes to the pair
+    and slots that cost least, waiting for the later member included."""
+    robots = [
+        Robot("near-late", (0.0, 0.0), 80.0),
+        Robot("near", (2.0, 0.0), 0.0),
+        Robot("mid", (12.0, 0.0), 0.0),
+        Robot("far", (40.0, 0.0), 0.0),
+    ]
+    tasks = [Task(f"q{i}", (3.0 * i, 5.0), (3.0 * i, 8.0)) for i in range(4)]
+    tasks.append(Task("lift", (1.0, 2.0), (1.0, 30.0), robots_required=2))
+    p = Problem.build(robots, tasks, EuclideanOracle(1.0))
+    base = [[0], [1], [2], [3]]
+    best = np.inf
+    for pair in itertools.combinations(range(4), 2):
+        for slots in itertools.product(range(2), repeat=2):
+            queues = [list(q) for q in base]
+            for r, k in zip(pair, slots, strict=True):
+                queues[r].insert(k, 4)
+            try:
+                best = min(best, Schedule(p, queues).value(objective))
+            except Exception:
+                continue
+    rec = Recreate(p, objective)
+    sched = Schedule(p, base, partial=True)
+    assert rec.insert(sched, [4])
+    assert sched.value(objective) == pytest.approx(best)
+
+
+def test_ruin_and_recreate_gets_the_search_out_of_team_local_optima() -> None:
+    """On team-heavy instances the plain moves stall well above where the search with
+    ruin and recreate ends, for the same number of iterations."""
+    gains = []
+    for seed in range(3):
+        p = random_problem(np.random.default_rng(seed), 5, 40, team_share=0.25)
+        plain = tabu_search(
+            p, "travel", params=TabuParams(ruin_size=0), stop=MaxIterations(120)
+        )
+        ruined = tabu_search(p, "travel", stop=MaxIterations(120))
+        gains.append(1 - ruined.objectives.travel_s / plain.objectives.travel_s)
+    assert min(gains) >= 0.0
+    assert np.mean(gains) > 0.03
+
+
+def test_bad_ruin_size() -> None:
+    """TabuParams names a negative ruin size."""
+    with pytest.raises(InvalidInput, match="ruin_size"):
+        TabuParams(ruin_size=-1)

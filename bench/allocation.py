@@ -2,16 +2,21 @@
 
 Prints, for the thesis grid (robots {2, 5, 10} x tasks {5, 10, 20, 40}) and for 20 x 200
 and 50 x 1000: each method's objective and compute time, Tabu's gain over CNP, what
-``auto`` chooses beside the thesis' Fig. 3.16, the speed targets, and the quality of
-Tabu against the assignment lower bound on single-robot instances.
+``auto`` chooses beside the thesis' Fig. 3.16, the speed targets, the quality of Tabu
+against the assignment lower bound on single-robot instances, and on team instances (a
+fifth of the tasks need 2-4 robots) the search beside the search without its
+ruin-and-recreate step, an exact synchronised CP-SAT model given 10 s, and the lower
+bound (the team section needs ``pip install '.[bench]'``).
 
-    python bench/allocation.py            # everything (about two minutes)
+    python bench/allocation.py            # everything (about six minutes)
     python bench/allocation.py --quick    # small sizes only
+    python bench/allocation.py --teams    # the team instances only
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import statistics
 import sys
 import time
@@ -29,11 +34,13 @@ from allocation import (  # noqa: E402
     Objective,
     Problem,
     Schedule,
+    TabuParams,
     allocate,
     assignment_bound,
     contract_net,
     default_stop,
     local_search,
+    lower_bound,
     tabu_search,
 )
 from app.world import build_world  # noqa: E402
@@ -208,13 +215,87 @@ def quality(sizes: list[tuple[int, int, float]], seeds: list[int], grid_sizes) -
         )
 
 
+def _cpsat():
+    """bench/cpsat_reference.py, loaded beside this file."""
+    path = Path(__file__).with_name("cpsat_reference.py")
+    spec = importlib.util.spec_from_file_location("cpsat_reference", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def teams(sizes: list[tuple[int, int, float]], seeds: list[int], ref_s: float) -> None:
+    """Team instances: objective of the search without and with ruin and recreate,
+    and ``auto``, over a CP-SAT reference given ``ref_s`` and over the lower bound."""
+    ref = _cpsat()
+    print(
+        "\n== Team instances (20% team tasks of 2-4 robots): search over an exact "
+        f"synchronised CP-SAT model given {ref_s:g} s, and over the lower bound =="
+    )
+    print(
+        f"{'size':>12} {'seed':>4} {'objective':>10} | {'no R&R':>8} {'tabu':>8} "
+        f"{'ms':>6} {'auto':>8} | {'CP-SAT':>8} {'status':>8} | {'bound':>8} | "
+        f"{'tabu/ref':>8} {'old/ref':>8} {'tabu/bnd':>8}"
+    )
+    worst: dict[tuple[int, int], float] = {}
+    for n, m, budget in sizes:
+        for seed in seeds:
+            p, _ = problem_of(n, m, seed, team_share=0.2)
+            for objective in (Objective.TRAVEL, Objective.COMPLETION):
+                # first, before numpy's thread pools are awake to compete with it
+                r = ref.cpsat_reference(p, objective, ref_s)
+                cnp = contract_net(p, objective)
+                old = tabu_search(
+                    p,
+                    objective,
+                    cnp.schedule.queues,
+                    params=TabuParams(ruin_size=0),
+                    stop=default_stop(max(0.0, budget - cnp.compute_s)),
+                )
+                new = allocate(p, "tabu", objective, time_budget_s=budget)
+                auto = allocate(p, "auto", objective, time_budget_s=budget)
+                bound = lower_bound(p, objective)
+                o, v = old.objectives.of(objective), new.objectives.of(objective)
+                rv = None if r.objectives is None else r.objectives.of(objective)
+                ratio = "-" if rv is None else f"{v / rv:.4f}"
+                old_ratio = "-" if rv is None else f"{o / rv:.4f}"
+                if rv is not None:
+                    key = (n, m)
+                    worst[key] = max(worst.get(key, 0.0), v / rv)
+                print(
+                    f"{n:>5} x {m:<4} {seed:>4} {objective.value:>10} | {o:>8.1f} "
+                    f"{v:>8.1f} {new.compute_s * 1e3:>6.0f} "
+                    f"{auto.objectives.of(objective):>8.1f} | "
+                    f"{'-' if rv is None else f'{rv:.1f}':>8} {r.status:>8} | "
+                    f"{bound:>8.1f} | {ratio:>8} {old_ratio:>8} {v / bound:>8.4f}",
+                    flush=True,
+                )
+    for (n, m), w in worst.items():
+        budget = next(b for nn, mm, b in sizes if (nn, mm) == (n, m))
+        print(
+            f"{n} x {m}: worst tabu/CP-SAT {w:.4f} within {budget:g} s (goal <= 1.00)"
+        )
+
+
 def main() -> None:
     """Run every section; --quick skips the large sizes."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--teams", action="store_true", help="only the team instances")
+    ap.add_argument("--reference-s", type=float, default=10.0)
     args = ap.parse_args()
     seeds = list(range(args.seeds))
+    team_sizes = [(5, 40, 0.2), (10, 40, 0.2)]
+    if not args.quick:
+        team_sizes.append((20, 200, 2.0))
+    if args.teams:
+        t0 = time.perf_counter()
+        teams(team_sizes, seeds, args.reference_s)
+        print(f"\nbenchmark wall time {time.perf_counter() - t0:.0f} s")
+        return
     thesis = [(n, m) for n in (2, 5, 10) for m in (5, 10, 20, 40)]
     big = [] if args.quick else [(20, 200), (50, 1000)]
     t0 = time.perf_counter()
@@ -225,6 +306,7 @@ def main() -> None:
         [] if args.quick else [(20, 200, 1.0), (50, 1000, 10.0)]
     )
     quality(goal_sizes, seeds, [(5, 10), (10, 20), (5, 40)])
+    teams(team_sizes, seeds, args.reference_s)
     print(f"\nbenchmark wall time {time.perf_counter() - t0:.0f} s")
 
 

@@ -19,10 +19,10 @@ queues the iteration has not touched are applied in the same iteration.
 
 With team tasks, these moves alone get stuck: moving one member's share of a team
 shifts the whole team's start and every member's queue after it, so a cheap-looking
-move rarely is. Once an iteration has brought no new best, every other iteration is
-a ruin and recreate instead (:mod:`allocation.ruin`): up to ``ruin_size`` related
-tasks, a team first, leave the plan and go back where they price best, the whole
-team at once, and the result is kept if it beats the current plan.
+move rarely is. Once an iteration has brought no new best, each iteration's moves are
+followed by a ruin and recreate (:mod:`allocation.ruin`): up to ``ruin_size``
+related tasks, a team first, leave the plan and go back where they price best, the
+whole team at once, and the result is kept if it beats the current plan.
 """
 
 from __future__ import annotations
@@ -55,7 +55,6 @@ __all__ = ["SearchResult", "TabuParams", "default_stop", "local_search", "tabu_s
 _EPS = 1e-9
 _TIE = 1e-3  # weight of travel per robot that breaks makespan ties between moves
 _DUE_SOON_S = 30.0  # a task this close to its deadline is priced as if late
-_RUIN_EVERY = 2  # once stuck, every other iteration is a ruin and recreate
 
 
 def _score(obj: Objectives, objective: Objective, n: int) -> float:
@@ -199,39 +198,39 @@ def tabu_search(
         )
     ):
         it += 1
-        if rec is not None and since and it % _RUIN_EVERY == 0:
+        applied = nb.step(
+            sched,
+            objective,
+            tabu_until if use_tabu else None,
+            it,
+            best,
+            params.candidates,
+            extra,
+            improving_only=not use_tabu,
+        )
+        if not applied and use_tabu:  # every move is tabu: take the best one anyway
+            applied = nb.step(
+                sched, objective, None, it, best, params.candidates, extra
+            )
+        if not applied:
+            break
+        for t, r_from, _ in applied:
+            if use_tabu:
+                tabu_until[t, r_from] = (
+                    it + tenure + int(rng.integers(0, tenure // 2 + 1))
+                )
+        moves += len(applied)
+        if rec is not None and since:
             size = int(rng.integers(1, params.ruin_size + 1))
             tasks = related_tasks(rec, sched, size, rng)
             work = rec.ruin(sched, tasks)
             if (
                 rec.insert(work, tasks)
-                and _score(work.objectives, objective, n) < current - _EPS
+                and _score(work.objectives, objective, n)
+                < _score(sched.objectives, objective, n) - _EPS
             ):
                 sched = Schedule(problem, work.queues, partial)
                 moves += 1
-        else:
-            applied = nb.step(
-                sched,
-                objective,
-                tabu_until if use_tabu else None,
-                it,
-                best,
-                params.candidates,
-                extra,
-                improving_only=not use_tabu,
-            )
-            if not applied and use_tabu:  # every move is tabu: take the best anyway
-                applied = nb.step(
-                    sched, objective, None, it, best, params.candidates, extra
-                )
-            if not applied:
-                break
-            for t, r_from, _ in applied:
-                if use_tabu:
-                    tabu_until[t, r_from] = (
-                        it + tenure + int(rng.integers(0, tenure // 2 + 1))
-                    )
-            moves += len(applied)
         now = sched.objectives
         current = _score(now, objective, n)
         if _better(now, best_obj, objective):

@@ -93,3 +93,14 @@ def test_bad_ruin_size() -> None:
     """TabuParams names a negative ruin size."""
     with pytest.raises(InvalidInput, match="ruin_size"):
         TabuParams(ruin_size=-1)
+
+
+def test_single_robot_plans_search_as_before(rng: np.random.Generator) -> None:
+    """Without team tasks there is no ruin and recreate: the same plan as with it off,
+    iteration for iteration."""
+    p = random_problem(rng, 6, 40)
+    a = tabu_search(p, "completion", stop=MaxIterations(60), seed=3)
+    b = tabu_search(
+        p, "completion", params=TabuParams(ruin_size=0), stop=MaxIterations(60), seed=3
+    )
+    assert a.plan == b.plan and a.objectives == b.objectives

@@ -20,7 +20,7 @@ members' queues, whichever prices best: the team moves of the Tabu search.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -37,9 +37,15 @@ _EXACT = 3  # best-priced insertions of a task evaluated exactly
 class Recreate:
     """Removes tasks from plans of one problem and inserts them again (module doc)."""
 
-    def __init__(self, problem: Problem, objective: Objective) -> None:
+    def __init__(
+        self,
+        problem: Problem,
+        objective: Objective,
+        score: Callable[[Objectives], float] | None = None,
+    ) -> None:
         self.problem = problem
         self.objective = objective
+        self.score = score or (lambda obj: obj.of(objective))
         costs = problem.costs
         self.fn = costs.from_node
         self.carry = costs.carry
@@ -50,7 +56,6 @@ class Recreate:
         # how alike two tasks are: the legs between them, both ways (smaller: nearer)
         trans = costs.trans
         self.apart = trans + trans.T if self.m else np.zeros((0, 0))
-        self.partial = problem.energy is not None
 
     # -- ruin --------------------------------------------------------------------
 
@@ -95,13 +100,12 @@ class Recreate:
     ) -> list[tuple[float, dict[int, int]]]:
         """The best-priced insertions of task ``t``: (price, {robot: position}), best
         first, at most one per candidate start time."""
+        if sched.members[t]:  # a task still in the plan is not re-slotted here
+            return []
         robot, pos, before, after, free, coef = slots
         fn, c, L = self.fn, float(self.carry[t]), int(self.req[t])
         arrive = free + fn[before, t]
         base = c + fn[t, after] - fn[before, after] - free
-        holders = set(sched.members[t])
-        if holders:  # only re-slotting a task still in the plan: not done here
-            return []
         starts = np.unique(arrive)
         cost = np.where(
             arrive[None, :] <= starts[:, None] + _EPS,
@@ -170,7 +174,7 @@ class Recreate:
                 obj = sched.evaluate(changes)
                 if obj is None:
                     continue
-                v = _value(obj, self.objective, self.n)
+                v = self.score(obj)
                 if chosen is None or v < chosen[0] - _EPS:
                     chosen = (v, changes)
             if chosen is None:
@@ -178,13 +182,6 @@ class Recreate:
             sched.apply(chosen[1])
             left.remove(best_t)
         return True
-
-
-def _value(obj: Objectives, objective: Objective, n: int) -> float:
-    """The objective, makespan with the search's travel tie-break."""
-    if objective is Objective.MAKESPAN:
-        return obj.makespan_s + 1e-3 * obj.travel_s / max(n, 1)
-    return obj.of(objective)
 
 
 def related_tasks(

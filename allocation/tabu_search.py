@@ -185,7 +185,11 @@ def tabu_search(
     by_iteration: list[tuple[int, float]] = [(0, seed_obj.of(objective))]
     it = since = moves = 0
     nb = _Neighbourhood(problem, params.block, rng)
-    rec = Recreate(problem, objective) if nb.teams and params.ruin_size else None
+    rec = (
+        Recreate(problem, objective, lambda obj: _score(obj, objective, n))
+        if nb.teams and params.ruin_size
+        else None
+    )
     while m and not stop(
         SearchState(
             it,

@@ -3,7 +3,11 @@ of an instance small enough to enumerate."""
 
 from __future__ import annotations
 
+import importlib.util
 import itertools
+import sys
+from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import pytest
@@ -84,3 +88,17 @@ def brute_force(problem: Problem, objective: Objective) -> float:
             best = min(best, value)
     assert m == 0 or np.isfinite(best)
     return float(best)
+
+
+def bench_module(name: str) -> ModuleType:
+    """``bench/<name>.py`` as a module (bench/ is not a package), loaded once."""
+    key = f"bench_{name}"
+    if key in sys.modules:
+        return sys.modules[key]
+    path = Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(key, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[key] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module

@@ -3,30 +3,17 @@ small enough to enumerate, plans valid on larger ones."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 import pytest
 
 from allocation import InvalidInput, Objective, Schedule
-from tests.conftest import brute_force, random_problem
-
-ROOT = Path(__file__).resolve().parents[2]
+from tests.conftest import bench_module, brute_force, random_problem
 
 
 def _reference() -> ModuleType:
-    if "bench_cpsat_reference" in sys.modules:
-        return sys.modules["bench_cpsat_reference"]
-    path = ROOT / "bench" / "cpsat_reference.py"
-    spec = importlib.util.spec_from_file_location("bench_cpsat_reference", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return bench_module("cpsat_reference")
 
 
 @pytest.mark.parametrize(

@@ -5,24 +5,14 @@ doubled, every task ends, the robots end idle, and every task that completed had
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 from types import ModuleType
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.conftest import bench_module
 
 
 def _chaos() -> ModuleType:
-    if "bench_chaos" in sys.modules:
-        return sys.modules["bench_chaos"]
-    path = ROOT / "bench" / "chaos.py"
-    spec = importlib.util.spec_from_file_location("bench_chaos", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_chaos"] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+    return bench_module("chaos")
 
 
 def test_sigkill_restarts_lose_nothing(db_url: str, tmp_path: Path) -> None:

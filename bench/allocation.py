@@ -41,6 +41,7 @@ from allocation import (  # noqa: E402
     default_stop,
     local_search,
     lower_bound,
+    queues_of,
     tabu_search,
 )
 from app.world import build_world  # noqa: E402
@@ -226,6 +227,9 @@ def _cpsat():
     return module
 
 
+_POLISH_MAX_TASKS = 60  # above this CP-SAT cannot even load a plan in 10 s here
+
+
 def teams(sizes: list[tuple[int, int, float]], seeds: list[int], ref_s: float) -> None:
     """Team instances: objective of the search without and with ruin and recreate,
     and ``auto``, over a CP-SAT reference given ``ref_s`` and over the lower bound."""
@@ -237,7 +241,11 @@ def teams(sizes: list[tuple[int, int, float]], seeds: list[int], ref_s: float) -
     print(
         f"{'size':>12} {'seed':>4} {'objective':>10} | {'no R&R':>8} {'tabu':>8} "
         f"{'ms':>6} {'auto':>8} | {'CP-SAT':>8} {'status':>8} | {'bound':>8} | "
-        f"{'tabu/ref':>8} {'old/ref':>8} {'tabu/bnd':>8}"
+        f"{'tabu/ref':>8} {'old/ref':>8} {'tabu/bnd':>8} {'room':>7}"
+    )
+    print(
+        "(room: how much better CP-SAT makes the tabu plan in the same time, started "
+        "from it)"
     )
     worst: dict[tuple[int, int], float] = {}
     for n, m, budget in sizes:
@@ -258,6 +266,15 @@ def teams(sizes: list[tuple[int, int, float]], seeds: list[int], ref_s: float) -
                 auto = allocate(p, "auto", objective, time_budget_s=budget)
                 bound = lower_bound(p, objective)
                 o, v = old.objectives.of(objective), new.objectives.of(objective)
+                # how much CP-SAT, started from our plan, still finds in the same time
+                room = "-"
+                if m <= _POLISH_MAX_TASKS:
+                    polish = ref.cpsat_reference(
+                        p, objective, ref_s, hint=queues_of(p, new.plan)
+                    )
+                    if polish.objectives is not None:
+                        room = f"{100 * (1 - polish.objectives.of(objective) / v):.1f}%"
+
                 rv = None if r.objectives is None else r.objectives.of(objective)
                 ratio = "-" if rv is None else f"{v / rv:.4f}"
                 old_ratio = "-" if rv is None else f"{o / rv:.4f}"
@@ -269,7 +286,8 @@ def teams(sizes: list[tuple[int, int, float]], seeds: list[int], ref_s: float) -
                     f"{v:>8.1f} {new.compute_s * 1e3:>6.0f} "
                     f"{auto.objectives.of(objective):>8.1f} | "
                     f"{'-' if rv is None else f'{rv:.1f}':>8} {r.status:>8} | "
-                    f"{bound:>8.1f} | {ratio:>8} {old_ratio:>8} {v / bound:>8.4f}",
+                    f"{bound:>8.1f} | {ratio:>8} {old_ratio:>8} {v / bound:>8.4f} "
+                    f"{room:>7}",
                     flush=True,
                 )
     for (n, m), w in worst.items():

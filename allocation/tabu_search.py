@@ -95,7 +95,7 @@ class TabuParams:
     candidates: int = 8
     extra_moves: int | None = None
     block: int = 192
-    ruin_size: int = 6
+    ruin_size: int = 10
 
     def __post_init__(self) -> None:
         if self.tenure < 0:

@@ -20,9 +20,13 @@ queues the iteration has not touched are applied in the same iteration.
 With team tasks, these moves alone get stuck: moving one member's share of a team
 shifts the whole team's start and every member's queue after it, so a cheap-looking
 move rarely is. Once an iteration has brought no new best, each iteration's moves are
-followed by a ruin and recreate (:mod:`allocation.ruin`): up to ``ruin_size``
-related tasks, a team first, leave the plan and go back where they price best, the
-whole team at once, and the result is kept if it beats the current plan.
+followed by two steps of :mod:`allocation.ruin`, each kept if it beats the current
+plan. A ruin and recreate: up to ``ruin_size`` related tasks, a team first, leave the
+plan and go back where they price best, a team's members all at once. Then a team
+move: the next team task, in a seeded order, is taken out alone and put back with
+the synchronised start priced, so it moves to another member set, swaps a member for
+a robot free sooner, or shifts earlier or later in its members' queues, whichever is
+best.
 """
 
 from __future__ import annotations
@@ -190,6 +194,7 @@ def tabu_search(
         if nb.teams and params.ruin_size
         else None
     )
+    team_tasks = rng.permutation(np.flatnonzero(problem.required > 1))
     while m and not stop(
         SearchState(
             it,
@@ -226,15 +231,16 @@ def tabu_search(
         moves += len(applied)
         if rec is not None and since:
             size = int(rng.integers(1, params.ruin_size + 1))
-            tasks = related_tasks(rec, sched, size, rng)
-            work = rec.ruin(sched, tasks)
-            if (
-                rec.insert(work, tasks)
-                and _score(work.objectives, objective, n)
-                < _score(sched.objectives, objective, n) - _EPS
-            ):
-                sched = Schedule(problem, work.queues, partial)
-                moves += 1
+            team = int(team_tasks[it % len(team_tasks)])
+            for tasks in (related_tasks(rec, sched, size, rng), [team]):
+                work = rec.ruin(sched, tasks)
+                if (
+                    rec.insert(work, tasks)
+                    and _score(work.objectives, objective, n)
+                    < _score(sched.objectives, objective, n) - _EPS
+                ):
+                    sched = Schedule(problem, work.queues, partial)
+                    moves += 1
         now = sched.objectives
         current = _score(now, objective, n)
         if _better(now, best_obj, objective):

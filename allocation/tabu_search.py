@@ -194,7 +194,13 @@ def tabu_search(
         if nb.teams and params.ruin_size
         else None
     )
-    team_tasks = rng.permutation(np.flatnonzero(problem.required > 1))
+    # the team moves' order; drawn only when they run, so the search without them
+    # keeps its random stream
+    team_tasks = (
+        rng.permutation(np.flatnonzero(problem.required > 1))
+        if rec is not None
+        else np.zeros(0, dtype=np.int64)
+    )
     while m and not stop(
         SearchState(
             it,

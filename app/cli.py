@@ -252,9 +252,15 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from app.api import load_service_scenario
     from app.world import build_world
 
+    from app.ha import SecondInstance, single_instance_lock
+
     scenario = load_service_scenario(settings.scenario)
     build_world(scenario)  # every robot, place and task checked against the map
     _check_ports(settings)
+    try:
+        single_instance_lock(settings.database_url)
+    except SecondInstance as exc:
+        raise CliError(str(exc)) from None
     rep = layout_report(scenario)
     if not rep["clean"]:
         print(f"warning: {_layout_line(rep)}; see dispatcher check-layout")

@@ -36,11 +36,14 @@ from sqlalchemy.sql.expression import false
 __all__ = [
     "AttemptRow",
     "Base",
+    "CommandRow",
     "DecisionRow",
     "DeliveryRow",
     "EventRow",
     "IdempotencyRow",
+    "LeaseRow",
     "RobotRow",
+    "SnapshotRow",
     "TaskLabelRow",
     "TaskRow",
     "WebhookRow",
@@ -240,6 +243,45 @@ class AttemptRow(Base):
     duration_ms: Mapped[float] = mapped_column(Float)
 
 
+class LeaseRow(Base):
+    """Who runs the floor: the leader's lease, on the database's clock. ``epoch``
+    rises with every new holder and fences the writes of any earlier one."""
+
+    __tablename__ = "leader_lease"
+
+    name: Mapped[str] = mapped_column(String(32), primary_key=True)
+    holder: Mapped[str] = mapped_column(String(128))
+    epoch: Mapped[int] = mapped_column(Integer)
+    expires_at: Mapped[datetime] = mapped_column(UTCDateTime())
+    acquired_at: Mapped[datetime] = mapped_column(UTCDateTime())
+
+
+class CommandRow(Base):
+    """A write any instance took for the runtime (a task to admit, a cancel, a robot
+    out of service): the leader applies each once, oldest first."""
+
+    __tablename__ = "commands"
+    __table_args__ = (Index("ix_commands_pending", "done_at", "id"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    kind: Mapped[str] = mapped_column(String(32))
+    payload: Mapped[dict[str, Any]] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime())
+    done_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+
+
+class SnapshotRow(Base):
+    """The leader's last fleet snapshot, for standbys to serve robots and fleet."""
+
+    __tablename__ = "fleet_snapshots"
+
+    name: Mapped[str] = mapped_column(String(32), primary_key=True)
+    holder: Mapped[str] = mapped_column(String(128))
+    epoch: Mapped[int] = mapped_column(Integer)
+    at: Mapped[datetime] = mapped_column(UTCDateTime())
+    body: Mapped[dict[str, Any]] = mapped_column(JSON)
+
+
 def create_engine_for(url: str) -> Engine:
     """An engine for ``url``; SQLite gets WAL, a busy timeout and foreign keys."""
     if url.startswith("sqlite"):
@@ -259,7 +301,19 @@ def create_engine_for(url: str) -> Engine:
         return engine
     if url.startswith("postgresql://"):
         url = "postgresql+psycopg://" + url[len("postgresql://") :]
-    return create_engine(url, pool_pre_ping=True)
+    # a session left idle inside a transaction (a process hung by SIGSTOP) is ended
+    # by the server, so the locks it held cannot keep a standby from taking over
+    return create_engine(
+        url,
+        pool_pre_ping=True,
+        connect_args={
+            "options": f"-c idle_in_transaction_session_timeout={IDLE_TX_MS}"
+        },
+    )
+
+
+IDLE_TX_MS = 3000
+"""How long PostgreSQL lets a session sit idle inside a transaction."""
 
 
 def table(model: type[Base]) -> Table:

@@ -84,6 +84,17 @@ class ServiceMetrics:
             registry=self.registry,
         )
 
+        self.leader = Gauge(
+            "dispatcher_leader",
+            "1 while this instance holds the lease and runs the floor, else 0.",
+            registry=self.registry,
+        )
+        self.leader_changes = Counter(
+            "dispatcher_leader_changes",
+            "Times this instance saw the lease pass to a new holder.",
+            registry=self.registry,
+        )
+
     def webhook_result(self, result: str) -> None:
         """Count one webhook attempt's outcome."""
         self.webhook_attempts.labels(result=result).inc()

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
+import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
@@ -22,6 +24,7 @@ from sqlalchemy.exc import IntegrityError
 
 from allocation import InfeasibleTask, InvalidInput
 from app.db import (
+    CommandRow,
     EventRow,
     IdempotencyRow,
     TaskLabelRow,
@@ -38,6 +41,8 @@ from app.errors import (
     ServiceError,
     invalid_field,
 )
+from app.ha import add_command
+from app.lease import NotLeader
 from app.metrics import ServiceMetrics
 from app.runtime import RobotView, Runtime
 from app.runtime.loop import sim_deadline
@@ -47,6 +52,8 @@ from app.webhooks import Subscriptions, WebhookEvent, write_deliveries
 from sim import MapError, Scenario, SimError, TaskSpec
 
 __all__ = ["Admission", "TaskService", "describe_error", "spec_of", "task_out"]
+
+log = logging.getLogger("dispatcher.service")
 
 # Core statements, compiled once: the ORM's per-call work is most of a POST's cost
 _INSERT_TASK = insert(table(TaskRow)).returning(table(TaskRow).c.seq)
@@ -207,8 +214,10 @@ class TaskService:
         metrics: ServiceMetrics | None = None,
         subscriptions: Subscriptions | None = None,
         admission: Admission | None = None,
+        shared: bool = False,
     ) -> None:
         self.runtime = runtime
+        self.shared = shared  # other instances may lead: store commands for them
         self.engine = runtime.engine
         self.lock = lock
         self.metrics = metrics
@@ -372,6 +381,8 @@ class TaskService:
                 [_created_hook(values, sim_time) for values in rows],
                 at,
             )
+            if self.shared:  # whichever instance leads admits them from here
+                add_command(conn, "admit", {"tasks": [r["id"] for r in rows]})
 
     def _admit(
         self,
@@ -380,41 +391,79 @@ class TaskService:
     ) -> None:
         for spec, assign in jobs:
             try:
-                sim.add_task(spec, assign)
+                self.runtime.admit(spec, assign, reserved=True)
             except (InvalidInput, SimError, InfeasibleTask) as exc:
                 # the fleet changed between the check and now (a robot went offline)
-                self._fail(spec.id, str(exc))
+                self.runtime.fail_stored(spec.id, str(exc))
+                self.runtime.release()
 
-    def _fail(self, task_id: str, reason: str) -> None:
-        at = now_utc()
-        sim_time = self.runtime.snapshot.time
-        with self.lock, self.sessions.begin() as s:
+    def cancel(self, task_id: str) -> TaskOut:
+        """Cancel a task that has not ended (a carrying team sets its load down):
+        at once where this instance runs the floor, else through the leader,
+        waiting a few seconds for it. :class:`Conflict` if it already ended."""
+        row = self._task(task_id)
+        if row.status in FINAL:
+            raise Conflict(f"task {task_id!r} is already {row.status}")
+
+        def cancel(sim: Simulation) -> None:
+            sim.cancel(task_id, "canceled by request")
+
+        try:
+            self.runtime.call(cancel)
+        except InvalidInput as exc:
+            raise Conflict(str(exc)) from None
+        except NotLeader:
+            self._command("cancel", {"task_id": task_id})
+            self._wait(lambda: self._task(task_id).status in FINAL)
+        return task_out(self._task(task_id))
+
+    def _task(self, task_id: str) -> TaskRow:
+        with self.sessions() as s:
             row = s.scalar(select(TaskRow).where(TaskRow.id == task_id))
-            if row is None or row.status in FINAL:
-                return
-            row.status, row.reason, row.finished_at = TaskStatus.FAILED, reason, at
-            s.add(
-                EventRow(
-                    at=at,
-                    sim_time=sim_time,
-                    kind=TaskStatus.FAILED,
-                    task_id=task_id,
-                    robot_id=None,
-                    data={"detail": reason, "status": TaskStatus.FAILED},
-                )
-            )
-            hook = WebhookEvent(
-                "task.failed",
-                {
-                    "task_id": task_id,
-                    "status": str(TaskStatus.FAILED),
-                    "detail": reason,
-                    "robots": [],
-                    "sim_time": sim_time,
-                },
-            )
-            write_deliveries(s.connection(), self.subscriptions, [hook], at)
-        self.runtime.release()
+        if row is None:
+            raise NotFound(f"no task {task_id!r}")
+        return row
+
+    def _command(self, kind: str, payload: dict[str, Any]) -> None:
+        with self.lock, self.engine.begin() as conn:
+            add_command(conn, kind, payload)
+
+    @staticmethod
+    def _wait(done: Callable[[], bool], limit_s: float = 5.0) -> None:
+        """Wait for the leader to apply a command (no longer than ``limit_s``)."""
+        end = time.monotonic() + limit_s
+        while not done() and time.monotonic() < end:
+            time.sleep(0.1)
+
+    def apply_commands(self, rows: Sequence[CommandRow]) -> None:
+        """The leader applies commands any instance stored, in order; each is
+        idempotent (a takeover may repeat one)."""
+        admit = [tid for r in rows if r.kind == "admit" for tid in r.payload["tasks"]]
+        stored: dict[str, TaskRow] = {}
+        if admit:
+            with self.sessions() as s:
+                stored = {
+                    r.id: r
+                    for r in s.scalars(select(TaskRow).where(TaskRow.id.in_(admit)))
+                }
+        rt = self.runtime
+
+        def apply(sim: Simulation) -> None:
+            for r in rows:
+                p = r.payload
+                try:
+                    if r.kind == "admit":
+                        rt.admit_rows([stored[t] for t in p["tasks"] if t in stored])
+                    elif r.kind == "cancel":
+                        sim.cancel(p["task_id"], "canceled by request")
+                    elif r.kind == "online":
+                        sim.set_online(p["robot_id"], bool(p["online"]))
+                    elif r.kind == "charger":
+                        sim.set_charger(p["name"], bool(p["online"]))
+                except (InvalidInput, SimError) as exc:  # ended, or gone: nothing to do
+                    log.info("command %s %s: %s", r.kind, p, exc)
+
+        rt.call(apply)
 
     def _replay(self, key: str, digest: str) -> list[TaskOut] | None:
         # most keys are new: one indexed lookup, no session, answers them
@@ -448,10 +497,32 @@ class TaskService:
         return robot
 
     def set_online(self, robot_id: str, online: bool) -> RobotView:
-        """Take a robot out of service (what it held is reallocated) or back."""
+        """Take a robot out of service (what it held is reallocated) or back: at
+        once where this instance runs the floor, else through the leader."""
         self.robot(robot_id)
-        self.runtime.call(lambda sim: sim.set_online(robot_id, online))
+        try:
+            self.runtime.call(lambda sim: sim.set_online(robot_id, online))
+        except NotLeader:
+            self._command("online", {"robot_id": robot_id, "online": online})
+            self._wait(lambda: self.robot(robot_id).online == online)
         return self.robot(robot_id)
+
+    def set_charger(self, name: str, online: bool) -> None:
+        """Take a charger out of service or back (:class:`NotFound` if there is
+        none of that name); through the leader where this instance stands by,
+        its own view changed at once."""
+
+        def act(sim: Simulation) -> None:
+            try:
+                sim.set_charger(name, online)
+            except InvalidInput:
+                raise NotFound(f"no charger {name!r}") from None
+
+        try:
+            self.runtime.call(act)
+        except NotLeader:
+            self.runtime.call(act, write=False)  # this standby's view
+            self._command("charger", {"name": name, "online": online})
 
 
 def _digest(body: Any) -> str:

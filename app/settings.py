@@ -103,6 +103,8 @@ class Settings(BaseSettings):
     webhook_max_attempts: int = 10
     webhook_retry_base_s: float = 2.0
     webhook_retry_max_s: float = 600.0
+    lease_ttl_s: float = 5.0
+    lease_renew_s: float = 1.0
 
     @field_validator("api_keys", mode="before")
     @classmethod
@@ -141,6 +143,8 @@ class Settings(BaseSettings):
         "webhook_timeout_s",
         "webhook_retry_base_s",
         "webhook_retry_max_s",
+        "lease_ttl_s",
+        "lease_renew_s",
         mode="after",
     )
     @classmethod
@@ -185,6 +189,12 @@ class Settings(BaseSettings):
         for name in ("max_open_tasks", "max_batch", "webhook_max_attempts"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be at least 1")
+        if not 0 < self.lease_renew_s < self.lease_ttl_s:
+            raise ValueError(
+                f"lease_renew_s: {self.lease_renew_s:g} must be above 0 and below "
+                f"lease_ttl_s ({self.lease_ttl_s:g}), or the lease lapses between "
+                "renewals"
+            )
         if not self.database_url.startswith(("sqlite", "postgresql")):
             raise ValueError(
                 f"database_url: {self.database_url.split(':', 1)[0]!r} is not a "

@@ -42,6 +42,7 @@ from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.orm import Session
 
 from app.db import AttemptRow, DeliveryRow, WebhookRow, now_utc, table
+from app.lease import Fence, Fenced, fenced_begin
 
 __all__ = [
     "ENDED_DELIVERY",
@@ -358,9 +359,13 @@ class DeliveryWorker:
         poll_s: float = 0.2,
         senders: int = 4,
         on_result: Callable[[str], None] | None = None,
+        fence: Fence | None = None,
+        may_send: Callable[[], bool] | None = None,
     ) -> None:
         self.engine = engine
         self.lock = lock
+        self.fence = fence if fence is not None else Fence()
+        self.may_send = may_send  # only the leader delivers
         self.policy = policy
         self.poll_s = poll_s
         self.on_result = on_result
@@ -405,6 +410,8 @@ class DeliveryWorker:
         """Start an attempt at each subscription's oldest pending delivery that is
         due (and not already being tried); how many were started. With ``wait``,
         return only once they are done."""
+        if self.may_send is not None and not self.may_send():
+            return 0
         now = now_utc()
         heads = (
             select(func.min(DeliveryRow.id))
@@ -436,6 +443,8 @@ class DeliveryWorker:
     def _attempt(self, d: DeliveryRow, url: str, secret: str) -> None:
         try:
             self._try(d, url, secret)
+        except Fenced:  # another instance leads: it delivers this one again
+            log.info("delivery %s not recorded: this instance no longer leads", d.id)
         except Exception:
             log.exception("webhook attempt failed to record")
         finally:
@@ -493,7 +502,7 @@ class DeliveryWorker:
             values["next_attempt_at"] = at + timedelta(seconds=wait)
         else:
             values["status"] = FAILED
-        with self.lock, self.engine.begin() as conn:
+        with fenced_begin(self.engine, self.lock, self.fence) as conn:
             conn.execute(
                 update(table(DeliveryRow))
                 .where(

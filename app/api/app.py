@@ -30,6 +30,8 @@ from app.api.errors import error_docs, install_handlers
 from app.api.middleware import BodyLimit, RequestTimer
 from app.api.ratelimit import RateLimiter
 from app.db import create_engine_for, session_factory, write_lock
+from app.ha import Node
+from app.lease import Fence, Lease, instance_name
 from app.metrics import ServiceMetrics
 from app.migrate import upgrade
 from app.runtime import Runtime
@@ -65,6 +67,7 @@ class _Service:
     runtime: Runtime
     service: TaskService
     worker: DeliveryWorker | None
+    node: Node
 
 
 def create_app(
@@ -83,9 +86,31 @@ def create_app(
     subscriptions.load(engine)
     scenario = scenario or load_service_scenario(settings.scenario)
     metrics = ServiceMetrics()
+    instance = instance_name()
+    shared = engine.dialect.name == "postgresql"  # several instances may share it
+    lease = Lease(engine, instance, settings.lease_ttl_s) if shared else None
     runtime = _runtime(
-        settings, engine, lock, scenario, metrics, subscriptions, threaded
+        settings, engine, lock, scenario, metrics, subscriptions, threaded, lease
     )
+    service = TaskService(
+        runtime,
+        lock,
+        metrics,
+        subscriptions,
+        Admission(settings.max_open_tasks, settings.max_batch),
+        shared=shared,
+    )
+    node = Node(
+        engine,
+        runtime,
+        instance,
+        lease,
+        settings.lease_renew_s,
+        metrics,
+        subscriptions,
+        apply=service.apply_commands,
+    )
+    node.join()
     parts = _Service(
         settings,
         engine,
@@ -94,14 +119,9 @@ def create_app(
         metrics,
         subscriptions,
         runtime,
-        TaskService(
-            runtime,
-            lock,
-            metrics,
-            subscriptions,
-            Admission(settings.max_open_tasks, settings.max_batch),
-        ),
-        _webhook_worker(settings, engine, lock, metrics),
+        service,
+        _webhook_worker(settings, engine, lock, metrics, runtime.fence, node),
+        node,
     )
     app = FastAPI(
         title="Warehouse dispatcher",
@@ -135,6 +155,7 @@ def _runtime(
     metrics: ServiceMetrics,
     subscriptions: Subscriptions,
     threaded: bool,
+    lease: Lease | None = None,
 ) -> Runtime:
     """The simulation and its dispatcher as the settings ask, and the metrics that
     read from it."""
@@ -158,6 +179,8 @@ def _runtime(
         lock=lock,
         subscriptions=subscriptions,
         executor=ExecutorParams(traffic=settings.traffic),
+        fence=Fence(lease),
+        active=False,  # the node activates it while this instance leads
     )
     metrics.bind(
         lambda: float(runtime.snapshot.pool),
@@ -177,6 +200,8 @@ def _webhook_worker(
     engine: Engine,
     lock: AbstractContextManager[Any],
     metrics: ServiceMetrics,
+    fence: Fence,
+    node: Node,
 ) -> DeliveryWorker | None:
     """What delivers webhooks, None when they are turned off."""
     if not settings.webhooks:
@@ -192,6 +217,8 @@ def _webhook_worker(
             allowed=settings.webhook_destinations(),
         ),
         on_result=metrics.webhook_result,
+        fence=fence,
+        may_send=lambda: node.is_leader,
     )
 
 
@@ -204,6 +231,8 @@ def _lifespan(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         parts.runtime.start()
+        if threaded:
+            parts.node.start()
         if parts.worker is not None and threaded:
             parts.worker.start()
         dashboard = _dashboard(parts)
@@ -215,7 +244,9 @@ def _lifespan(
                 dashboard.stop()
             if parts.worker is not None:
                 parts.worker.stop()
+            parts.node.stop()
             parts.runtime.stop()
+            parts.node.release()  # after the runtime stored what it held
             parts.engine.dispose()
 
     return lifespan
@@ -235,11 +266,24 @@ def _dashboard(parts: _Service) -> Any:
         settings.dashboard_host,
         settings.dashboard_port,
         settings.dashboard_rate_hz,
+        role=lambda: _role_line(parts.node),
     )
     dashboard.start()
     print(f"Dashboard: {dashboard.url}  (local only, no authentication)")
     sys.stdout.flush()
     return dashboard
+
+
+def _role_line(node: Node) -> str:
+    """The dashboard's line on this instance, where several share the database."""
+    if node.lease is None:
+        return ""
+    if node.is_leader:
+        return f"**Leader** ({node.instance})"
+    return (
+        f"**Standby** ({node.instance}): the fleet as leader {node.leader or '?'} "
+        f"stored it {node.snapshot_age_s():.1f} s ago"
+    )
 
 
 def _state(app: FastAPI, parts: _Service) -> None:
@@ -255,6 +299,7 @@ def _state(app: FastAPI, parts: _Service) -> None:
     app.state.subscriptions = parts.subscriptions
     app.state.write_lock = parts.lock
     app.state.webhook_worker = parts.worker
+    app.state.node = parts.node
     app.state.dashboard = None
 
 

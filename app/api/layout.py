@@ -6,13 +6,13 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Query
+from fastapi import APIRouter, Query
 
-from allocation import InvalidInput
-from app.api.deps import Reader, RuntimeDep, Writer
+from app.api.deps import Reader, RuntimeDep, ServiceDep, Writer
 from app.api.errors import error_docs
 from app.runtime import Runtime
 from app.schemas import ChargerOut, HomeOut, LayoutOut, MapOut, PlaceOut
+from app.service import TaskService
 from app.simulation import Simulation
 from sim.scenario import LocationKind
 
@@ -74,18 +74,12 @@ def _chargers(sim: Simulation) -> list[ChargerOut]:
 def chargers(_: Reader, runtime: RuntimeDep) -> list[ChargerOut]:
     """The chargers (with a battery model), whether in service, and the robot
     booked on each."""
-    return runtime.call(_chargers)
+    return runtime.call(_chargers, write=False)
 
 
-def _set(runtime: Runtime, name: str, on: bool) -> ChargerOut:
-    def act(sim: Simulation) -> ChargerOut:
-        try:
-            sim.set_charger(name, on)
-        except InvalidInput:
-            raise HTTPException(404, f"no charger {name!r}") from None
-        return next(c for c in _chargers(sim) if c.name == name)
-
-    return runtime.call(act)
+def _set(service: TaskService, runtime: Runtime, name: str, on: bool) -> ChargerOut:
+    service.set_charger(name, on)
+    return next(c for c in runtime.call(_chargers, write=False) if c.name == name)
 
 
 @router.post(
@@ -93,9 +87,11 @@ def _set(runtime: Runtime, name: str, on: bool) -> ChargerOut:
     response_model=ChargerOut,
     responses=error_docs(404),
 )
-def charger_offline(name: str, _: Writer, runtime: RuntimeDep) -> ChargerOut:
+def charger_offline(
+    name: str, _: Writer, service: ServiceDep, runtime: RuntimeDep
+) -> ChargerOut:
     """Take a charger out of service: its robot goes to another one, or queues."""
-    return _set(runtime, name, False)
+    return _set(service, runtime, name, False)
 
 
 @router.post(
@@ -103,6 +99,8 @@ def charger_offline(name: str, _: Writer, runtime: RuntimeDep) -> ChargerOut:
     response_model=ChargerOut,
     responses=error_docs(404),
 )
-def charger_online(name: str, _: Writer, runtime: RuntimeDep) -> ChargerOut:
+def charger_online(
+    name: str, _: Writer, service: ServiceDep, runtime: RuntimeDep
+) -> ChargerOut:
     """Put a charger back in service."""
-    return _set(runtime, name, True)
+    return _set(service, runtime, name, True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from app.api.deps import MetricsDep, RuntimeDep
@@ -19,10 +19,20 @@ class _PrometheusText(Response):
 
 
 @router.get("/healthz")
-def healthz(runtime: RuntimeDep) -> dict[str, Any]:
-    """Liveness: the runtime's clock and tick count."""
+def healthz(request: Request, runtime: RuntimeDep) -> dict[str, Any]:
+    """Liveness: the runtime's clock and tick count, this instance's role
+    (``leader`` or ``standby``) and name, and the leader the database names."""
     snap = runtime.snapshot
-    return {"status": "ok", "sim_time_s": snap.time, "ticks": snap.tick}
+    node = request.app.state.node
+    return {
+        "status": "ok",
+        "sim_time_s": snap.time,
+        "ticks": snap.tick,
+        "role": node.role,
+        "instance": node.instance,
+        "leader": node.instance if node.is_leader else node.leader,
+        "snapshot_age_s": round(node.snapshot_age_s(), 3),
+    }
 
 
 @router.get(

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Header, HTTPException, Query, Response
 from sqlalchemy import String, cast, select
 from sqlalchemy.orm import Session
 
-from allocation import InfeasibleTask, InvalidInput
+from allocation import InfeasibleTask
 from app.api.deps import (
     Reader,
     RuntimeDep,
@@ -31,7 +31,6 @@ from app.schemas import (
     TaskPage,
 )
 from app.service import geometry_error, task_out
-from app.simulation import FINAL, Simulation
 from sim import SimError
 
 __all__ = ["router"]
@@ -187,24 +186,9 @@ def task_allocation(task_id: str, _: Reader, sessions: SessionsDep) -> Allocatio
     response_model=TaskOut,
     responses=error_docs(404, 409),
 )
-def cancel_task(
-    task_id: str, _: Writer, sessions: SessionsDep, runtime: RuntimeDep
-) -> TaskOut:
+def cancel_task(task_id: str, _: Writer, service: ServiceDep) -> TaskOut:
     """Cancel a task that has not ended; a carrying team sets the load down."""
-    with sessions() as s:
-        row = _row(s, task_id)
-        if row.status in FINAL:
-            raise HTTPException(409, f"task {task_id!r} is already {row.status}")
-
-    def cancel(sim: Simulation) -> None:
-        sim.cancel(task_id, "canceled by request")
-
-    try:
-        runtime.call(cancel)
-    except InvalidInput as exc:
-        raise HTTPException(409, str(exc)) from None
-    with sessions() as s:
-        return task_out(_row(s, task_id))
+    return service.cancel(task_id)
 
 
 @router.post("/v1/estimates", response_model=EstimateOut)
@@ -214,7 +198,7 @@ def estimate(
     """What the task would cost and when it would finish, without booking it."""
     spec = service.spec("estimate", body)
     try:
-        now, quote = runtime.call(lambda sim: (sim.time, sim.quote(spec)))
+        now, quote = runtime.call(lambda sim: (sim.time, sim.quote(spec)), write=False)
     except (InfeasibleTask, SimError) as exc:
         raise geometry_error(exc) from None
     return EstimateOut(

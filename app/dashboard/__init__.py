@@ -23,6 +23,7 @@ import collections
 import logging
 import threading
 import time
+from collections.abc import Callable
 
 import viser
 
@@ -101,8 +102,10 @@ class Dashboard:
         host: str = "127.0.0.1",
         port: int = 8080,
         rate_hz: float = 10.0,
+        role: Callable[[], str] | None = None,
     ) -> None:
         self.runtime = runtime
+        self.role = role  # this instance's role line, where several may run
         self.service = service
         self.scenario = scenario
         self.host = host
@@ -216,7 +219,7 @@ class Dashboard:
             if self.frames % 2 == 0:  # labels at half the frame rate
                 self.floor.draw_labels(snap, self.fleet.labels)
         if self.frames % 5 == 0:
-            self.fleet.draw(snap)
+            self.fleet.draw(snap, self.role() if self.role else "")
             self.allocation.draw(snap)
             self.robot.draw(snap)
             self.plot.draw()

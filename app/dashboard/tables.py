@@ -145,9 +145,10 @@ class FleetPanel:
         """Whether robots are coloured by charge rather than by stage."""
         return bool(self.cb_charge.value)
 
-    def draw(self, snap: Snapshot) -> None:
-        """The summary of ``snap``."""
-        self.md_fleet.content = fleet_markdown(snap)
+    def draw(self, snap: Snapshot, role: str = "") -> None:
+        """The summary of ``snap``, under a line on this instance's ``role``."""
+        text = fleet_markdown(snap)
+        self.md_fleet.content = f"{role}\n\n{text}" if role else text
 
 
 class TaskTable:

@@ -26,16 +26,19 @@ from typing import Any, TypeVar
 from sqlalchemy import delete, func, select
 from sqlalchemy.engine import Engine
 
-from allocation import DispatcherParams, InvalidInput
+from allocation import DispatcherParams, InfeasibleTask, InvalidInput
 from app.db import (
     AttemptRow,
+    CommandRow,
     DeliveryRow,
     EventRow,
     RobotRow,
     TaskRow,
     session_factory,
+    table,
     write_lock,
 )
+from app.lease import Fence, Fenced, NotLeader
 from app.metrics import ServiceMetrics
 from app.migrate import reclaim
 from app.runtime.outbox import (
@@ -49,7 +52,7 @@ from app.runtime.outbox import (
 from app.runtime.snapshot import Snapshot, SnapshotBuilder
 from app.simulation import FINAL, Simulation, TaskRecord, TaskStatus
 from app.webhooks import ENDED_DELIVERY, Subscriptions, WebhookEvent
-from sim import Scenario, TaskSpec
+from sim import Scenario, SimError, TaskSpec
 from sim.executor import ExecutorParams
 
 __all__ = ["Runtime", "spec_of_row"]
@@ -113,6 +116,8 @@ class Runtime:
         lock: AbstractContextManager[Any] | None = None,
         subscriptions: Subscriptions | None = None,
         executor: ExecutorParams | None = None,
+        fence: Fence | None = None,
+        active: bool = True,
     ) -> None:
         self.engine = engine
         self.write_lock = lock if lock is not None else write_lock(engine)
@@ -123,43 +128,80 @@ class Runtime:
         self.threaded = threaded
         self.event_retention = event_retention
         self.on_tick = on_tick
-        poses, offline, charge = self._stored_robots()
         # the service takes its tasks from the API, not from the scenario file
-        scenario = scenario.model_copy(update={"tasks": [], "events": []})
-        self.scenario = scenario
-        self.sim = Simulation(
-            scenario,
-            dt=self.dt,
-            dispatcher=params,
-            retry_budget=retry_budget,
-            executor=executor,
-            poses=poses,
-            charge=charge,
+        self.scenario = scenario.model_copy(update={"tasks": [], "events": []})
+        self._sim_args: dict[str, Any] = {
+            "dt": self.dt,
+            "dispatcher": params,
+            "retry_budget": retry_budget,
+            "executor": executor,
+        }
+        self.fence = fence if fence is not None else Fence()
+        self.on_fenced: Callable[[], None] | None = None
+        self.outbox = Outbox(
+            engine, self.write_lock, metrics, subscriptions, self.fence
         )
-        self.sim.listener = self._changed
-        self.outbox = Outbox(engine, self.write_lock, metrics, subscriptions)
-        self._open = 0  # tasks stored and not ended: what admission bounds
         self._open_lock = threading.Lock()
-        self._snapshots = SnapshotBuilder(self.sim)
-        self._decisions_seen = 0
-        self._robot_states: dict[str, tuple[str, str | None]] = {}
-        # (command, its future, whether a caller waits on it and reads the snapshot)
-        self._commands: queue.Queue[
-            tuple[Callable[[Simulation], Any], Future[Any], bool]
-        ] = queue.Queue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._wanted = False  # start() was called: tick while active
         self._lock = threading.Lock()
-        self._last_pose_save = -math.inf
-        self._last_prune = 0.0
         self.tick_s: list[float] = []
         self.ticks = 0
         self.paused = False
-        for rid in offline:
-            self.sim.set_online(rid, False)
-        self._recover()
+        self.active = False
+        self.stored_open = 0  # a standby's view of the leader's open tasks
+        self._build()
         self.snapshot = self._snapshots.build(self.ticks)
-        self._flush()
+        if active:
+            self.activate()
+
+    def _build(self) -> None:
+        """A simulation of the floor as the database last stored it: robots at
+        their poses, charge and service state; no tasks yet."""
+        poses, offline, charge = self._stored_robots()
+        sim = Simulation(self.scenario, poses=poses, charge=charge, **self._sim_args)
+        self._commands: queue.Queue[
+            tuple[Callable[[Simulation], Any], Future[Any], bool]
+        ] = queue.Queue()
+        self.outbox.discard()
+        self._open = 0  # tasks stored and not ended: what admission bounds
+        self._seen: set[str] = set()  # tasks handed to this simulation
+        self._decisions_seen = 0
+        self._robot_states: dict[str, tuple[str, str | None]] = {}
+        self._last_pose_save = -math.inf
+        self._last_prune = 0.0
+        self._snapshots = SnapshotBuilder(sim)
+        self._fresh = True  # nothing has run on it yet
+        self.sim = sim
+        sim.listener = self._changed
+        for rid in offline:
+            sim.set_online(rid, False)
+
+    def activate(self) -> None:
+        """Run the floor: rebuilt from the database as after a restart (robots at
+        their stored poses, every task that had not ended requeued), then ticking
+        if :meth:`start` was called."""
+        with self._lock:
+            if self.active:
+                return
+            if not self._fresh:  # a standby taking over: what it built is stale
+                self._build()
+            self._fresh = False
+            self._recover()
+            self.active = True
+            self.snapshot = self._snapshots.build(self.ticks)
+            self._flush()
+        if self._wanted:
+            self._spawn()
+
+    def deactivate(self) -> None:
+        """Stop running the floor without writing (another instance leads now);
+        the simulation is kept only to validate requests."""
+        self.active = False
+        self._halt()
+        with self._lock:
+            self.outbox.discard()
 
     # -- start-up ----------------------------------------------------------------
 
@@ -186,19 +228,10 @@ class Runtime:
             try:
                 self.sim.add_task(spec, row.assign_to or None)
             except Exception as exc:  # the fleet changed under it: fail, say why
-                detail = str(exc)
-                self.outbox.add(
-                    TaskChange(row.id, TaskStatus.FAILED, None, {"reason": detail}),
-                    self._record(
-                        TaskStatus.FAILED,
-                        row.id,
-                        None,
-                        {"detail": detail, "status": TaskStatus.FAILED},
-                        _task_hook("task.failed", row.id, TaskStatus.FAILED, detail),
-                    ),
-                )
+                self.fail_stored(row.id, str(exc))
                 continue
             self._open += 1
+            self._seen.add(row.id)
             why = "service restarted"
             self.outbox.add(
                 TaskChange(
@@ -213,6 +246,52 @@ class Runtime:
                 ),
             )
 
+    def fail_stored(self, task_id: str, detail: str) -> None:
+        """A stored task the simulation could not take fails, saying why."""
+        self.outbox.add(
+            TaskChange(task_id, TaskStatus.FAILED, None, {"reason": detail}),
+            self._record(
+                TaskStatus.FAILED,
+                task_id,
+                None,
+                {"detail": detail, "status": TaskStatus.FAILED},
+                _task_hook("task.failed", task_id, TaskStatus.FAILED, detail),
+            ),
+        )
+
+    def admit(
+        self,
+        spec: TaskSpec,
+        assign: tuple[str, ...] | None = None,
+        reserved: bool = False,
+    ) -> None:
+        """Hand a stored task to the simulation, once however often it comes: from
+        this instance's own request (``reserved``: already counted open) or from
+        a stored command. Runs in the runtime; the simulation's errors are
+        raised."""
+        if spec.id in self._seen:
+            if reserved:
+                self.release()
+            return
+        self.sim.add_task(spec, assign)
+        self._seen.add(spec.id)
+        if not reserved:
+            with self._open_lock:
+                self._open += 1
+
+    def admit_rows(self, rows: list[TaskRow]) -> None:
+        """Admit stored tasks another instance accepted (runs in the runtime); one
+        the fleet cannot take fails, saying why."""
+        for row in rows:
+            if row.id in self._seen or row.status in FINAL:
+                continue
+            spec = spec_of_row(row, self.sim.time, self.speed)
+            try:
+                self.admit(spec, tuple(row.assign_to) if row.assign_to else None)
+            except (InvalidInput, SimError, InfeasibleTask) as exc:
+                self._seen.add(row.id)
+                self.fail_stored(row.id, str(exc))
+
     # -- admission ---------------------------------------------------------------
 
     @property
@@ -223,7 +302,8 @@ class Runtime:
     def reserve(self, n: int, limit: int) -> bool:
         """Count ``n`` new tasks as open, unless that would pass ``limit``."""
         with self._open_lock:
-            if self._open + n > limit:
+            held = self._open if self.active else self.stored_open
+            if held + n > limit:
                 return False
             self._open += n
             return True
@@ -236,25 +316,44 @@ class Runtime:
     # -- the thread --------------------------------------------------------------
 
     def start(self) -> None:
-        """Run ticks in a background thread at the control rate times the speed."""
-        if not self.threaded or self._thread is not None:
+        """Run ticks in a background thread at the control rate times the speed,
+        whenever this instance runs the floor."""
+        if not self.threaded:
+            return
+        self._wanted = True
+        if self.active:
+            self._spawn()
+
+    def _spawn(self) -> None:
+        if self._thread is not None:
             return
         # the runtime computes in long stretches (a batch, a tick of 50 robots);
         # handing the interpreter over every 1 ms instead of 5 keeps the request
         # latency tail short while it does
         sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
+        self._stop.clear()
         self._thread = threading.Thread(target=self._loop, name="runtime", daemon=True)
         self._thread.start()
 
-    def stop(self, timeout: float = 5.0) -> None:
-        """Stop the thread after its current tick and store the robots' poses."""
+    def _halt(self, timeout: float = 5.0) -> None:
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
-            self._thread = None
+        thread, self._thread = self._thread, None
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the thread after its current tick and store the robots' poses (if
+        this instance still runs the floor)."""
+        self._wanted = False
+        self._halt(timeout)
+        if not self.active:
+            return
         with self._lock:
-            self._save_robots(force=True)
-            self._flush()
+            try:
+                self._save_robots(force=True)
+                self._flush()
+            except Fenced:
+                self.active = False
 
     def _loop(self) -> None:
         next_at = time.perf_counter()
@@ -266,6 +365,10 @@ class Runtime:
                 continue
             try:
                 self._tick()
+            except Fenced as exc:  # another instance leads: change nothing more
+                log.warning("runtime stopped: %s", exc)
+                self._fenced()
+                return
             except Exception:  # keep the service up; the tick is logged and skipped
                 log.exception("runtime tick failed")
             next_at += self.dt / self.speed
@@ -278,6 +381,12 @@ class Runtime:
                 time.sleep(0.001)
                 if delay < -1.0:
                     next_at = time.perf_counter()  # do not try to catch up
+
+    def _fenced(self) -> None:
+        self.active = False
+        self.outbox.discard()
+        if self.on_fenced is not None:
+            self.on_fenced()
 
     def _run_commands(self) -> None:
         """Every queued command, then one write for all they changed."""
@@ -298,7 +407,11 @@ class Runtime:
                     done.append((fut, None, exc))
             if not done:
                 return
-            self._flush()
+            try:
+                self._flush()
+            except Fenced as exc:
+                done = [(f, None, exc) for f, _, _ in done]
+                self._fenced()
             if waited:  # posted commands (new tasks) wait for the tick's snapshot
                 self.snapshot = self._snapshots.build(self.ticks)
         for fut, result, error in done:
@@ -309,7 +422,10 @@ class Runtime:
 
     def post(self, fn: Callable[[Simulation], Any]) -> None:
         """Run ``fn(sim)`` in the runtime before its next tick, without waiting (at
-        once in deterministic mode). Failures are logged."""
+        once in deterministic mode). Failures are logged; on an instance that does
+        not run the floor nothing runs (the leader takes the stored command)."""
+        if not self.active:
+            return
         if not self.threaded or self._thread is None:
             try:
                 self.call(fn)
@@ -320,9 +436,18 @@ class Runtime:
         fut.add_done_callback(_log_failure)
         self._commands.put((fn, fut, False))
 
-    def call(self, fn: Callable[[Simulation], T], timeout: float = 10.0) -> T:
+    def call(
+        self, fn: Callable[[Simulation], T], timeout: float = 10.0, write: bool = True
+    ) -> T:
         """Run ``fn(sim)`` in the runtime (at once in deterministic mode) and return
-        its result; its exceptions are raised here."""
+        its result; its exceptions are raised here. On an instance that does not
+        run the floor only reads (``write`` False) run, on the simulation it keeps
+        for checks; a write raises :class:`NotLeader`."""
+        if not self.active:
+            if write:
+                raise NotLeader("this instance does not run the floor")
+            with self._lock:
+                return fn(self.sim)
         if not self.threaded or self._thread is None:
             with self._lock:
                 result = fn(self.sim)
@@ -335,9 +460,15 @@ class Runtime:
 
     def advance(self, seconds: float) -> None:
         """Deterministic mode: run ``seconds`` of simulated time now."""
+        if not self.active:
+            return
         steps = max(1, round(seconds / self.dt))
-        for _ in range(steps):
-            self._tick()
+        try:
+            for _ in range(steps):
+                self._tick()
+        except Fenced as exc:
+            log.warning("runtime stopped: %s", exc)
+            self._fenced()
 
     def _tick(self) -> None:
         t0 = time.perf_counter()
@@ -459,8 +590,9 @@ class Runtime:
         """Keep the newest ``event_retention`` events, and as many webhook
         deliveries that have ended (with their attempts); an SQLite file gives the
         freed pages back."""
-        with self.write_lock, self.engine.begin() as conn:
+        with self.outbox.begin() as conn:
             keep = self.event_retention
+            _prune_commands(conn, keep)
             top = conn.scalar(select(func.max(EventRow.id)))
             if top is not None and top > keep:
                 conn.execute(delete(EventRow).where(EventRow.id <= top - keep))
@@ -476,6 +608,18 @@ class Runtime:
                 )
                 conn.execute(delete(DeliveryRow).where(old))
             reclaim(conn)
+
+
+def _prune_commands(conn: Any, keep: int) -> None:
+    """Forget applied commands but the newest ``keep``."""
+    commands = table(CommandRow)
+    top = conn.scalar(select(func.max(commands.c.id)))
+    if top is not None and top > keep:
+        conn.execute(
+            delete(commands).where(
+                commands.c.id <= top - keep, commands.c.done_at.is_not(None)
+            )
+        )
 
 
 _TASK_HOOKS: dict[str, str] = {

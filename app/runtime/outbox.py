@@ -19,6 +19,7 @@ from sqlalchemy.engine import Connection, Engine
 
 from allocation import Decision
 from app.db import DecisionRow, EventRow, RobotRow, TaskRow, now_utc, table
+from app.lease import Fence, fenced_begin
 from app.metrics import ServiceMetrics
 from app.simulation import FINAL, TaskRecord, TaskStatus
 from app.webhooks import Subscriptions, WebhookEvent, write_deliveries
@@ -119,12 +120,23 @@ class Outbox:
         lock: AbstractContextManager[Any],
         metrics: ServiceMetrics | None = None,
         subscriptions: Subscriptions | None = None,
+        fence: Fence | None = None,
     ) -> None:
         self.engine = engine
         self.lock = lock
         self.metrics = metrics
         self.subscriptions = subscriptions
+        self.fence = fence if fence is not None else Fence()
         self._groups: list[tuple[Record, ...]] = []
+
+    def begin(self) -> AbstractContextManager[Connection]:
+        """A write transaction of the runtime's: the writers' lock, then the fence
+        (:class:`~app.lease.Fenced` once another instance leads)."""
+        return fenced_begin(self.engine, self.lock, self.fence)
+
+    def discard(self) -> None:
+        """Drop what is queued (this instance no longer writes for the floor)."""
+        self._groups = []
 
     def add(self, *records: Record) -> None:
         """Queue ``records``, one change, for the next :meth:`flush`."""
@@ -146,7 +158,7 @@ class Outbox:
                 )
             decision_rows.extend(_decision_rows(d, at))
         for k in range(0, len(decision_rows), _SLICE):
-            with self.lock, self.engine.begin() as conn:
+            with self.begin() as conn:
                 conn.execute(insert(table(DecisionRow)), decision_rows[k : k + _SLICE])
         forgotten: list[str] = []
         robots: tuple[dict[str, Any], ...] | None = None
@@ -165,7 +177,7 @@ class Outbox:
                 elif isinstance(rec, TaskForgotten):
                     forgotten.append(rec.task_id)
         if robots is not None:
-            with self.lock, self.engine.begin() as conn:
+            with self.begin() as conn:
                 _upsert_robots(conn, list(robots), at)
         return forgotten
 
@@ -195,7 +207,7 @@ class Outbox:
         if not (events or by_columns):
             return
         tasks = table(TaskRow)
-        with self.lock, self.engine.begin() as conn:
+        with self.begin() as conn:
             if events:
                 conn.execute(insert(table(EventRow)), events)
             for cols, rows in by_columns.items():

@@ -86,6 +86,17 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
     return POSTGRES_URL
 
 
+@pytest.fixture
+def pg_url() -> str:
+    """A fresh, empty PostgreSQL database (what several instances share)."""
+    if _PG_REASON is not None:
+        if os.environ.get("DISPATCHER_REQUIRE_POSTGRES"):
+            pytest.fail(_PG_REASON)
+        pytest.skip(_PG_REASON)
+    _reset_postgres()
+    return POSTGRES_URL
+
+
 def make_settings(db_url: str, **kw: Any) -> Settings:
     """Settings for a test: both keys, the demo warehouse, a 1 s batch."""
     base: dict[str, Any] = {

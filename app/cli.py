@@ -250,9 +250,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     settings = _settings(args)
     from app.api import load_service_scenario
-    from app.world import build_world
-
     from app.ha import SecondInstance, single_instance_lock
+    from app.world import build_world
 
     scenario = load_service_scenario(settings.scenario)
     build_world(scenario)  # every robot, place and task checked against the map

@@ -7,10 +7,11 @@ consensus system of our own:
 - **A lease** (``leader_lease``): holder, epoch and expiry on the database's clock.
   The leader renews it every ``renew_s``; a standby takes it once it has passed
   ``ttl_s`` with one compare-and-set statement that bumps the epoch. A session
-  advisory lock that the leader holds on a connection of its own is a fast path
-  only: a killed leader's connection closes and frees the lock at once, and the
-  standby that gets it may take the lease before it expires. A hung leader keeps
-  its connection, so its lease must run out first.
+  advisory lock keyed by its epoch, which the leader holds on a connection of
+  its own, is a fast path only: a killed leader's connection closes and frees the
+  lock at once, and a standby that finds it free takes the lease from that epoch
+  before it expires. A hung leader keeps its connection, and so its lock: its
+  lease must run out first.
 - **Fencing.** Every transaction the runtime writes in starts by reading the lease
   row ``FOR SHARE`` where the epoch is still its own (:class:`Fence`): after a
   takeover it finds none, raises :class:`Fenced` and rolls back, so a leader that
@@ -58,7 +59,8 @@ __all__ = [
 
 log = logging.getLogger("dispatcher.ha")
 
-_FAST_LOCK = 0x64697370_00000002  # "disp" . 2: held by the leader's own connection
+_LEADER_LOCK = 0x64697370  # "disp": with the epoch, the key the leader holds
+_PROBE_AFTER_S = 2.0  # a new leader has this long to take its lock
 
 
 class SecondInstance(Exception):
@@ -208,7 +210,7 @@ class Node:
         self.leader: str | None = instance if lease is None else None
         self.snapshot_at: datetime | None = None
         self._valid_until = 0.0  # monotonic: the lease is surely ours until then
-        self._holds_fast_lock = False
+        self._locked: int | None = None  # the epoch whose advisory lock we hold
         self._lock_conn: Connection | None = None
         self._stop = threading.Event()
         self._lost = threading.Event()
@@ -234,6 +236,11 @@ class Node:
     def role(self) -> str:
         """``leader`` or ``standby``."""
         return "leader" if self.is_leader else "standby"
+
+    @property
+    def seen_epoch(self) -> int:
+        """The newest lease epoch this instance has seen."""
+        return self._seen_epoch
 
     def snapshot_age_s(self) -> float:
         """How old the fleet view this instance serves is (0 on the leader)."""
@@ -279,7 +286,7 @@ class Node:
             except SQLAlchemyError:
                 log.warning("could not release the lease; it expires by itself")
             self.epoch = None
-        self._unlock_fast()
+        self._unlock()
         if self._lock_conn is not None:
             self._lock_conn.close()
             self._lock_conn = None
@@ -320,22 +327,26 @@ class Node:
         sent = time.monotonic()
         if self.lease.renew(self.epoch):
             self._valid_until = sent + self.lease.ttl_s - 0.5
-            if not self._holds_fast_lock:
-                self._lock_fast()
+            if self._locked is None:
+                self._lock(self.epoch)
         else:
             self._step_down("the lease passed to another instance")
 
     def _try_lead(self) -> None:
+        """Take the lease if it expired, or if its holder is gone: a holder takes
+        an advisory lock keyed by its epoch on a connection of its own, which
+        the server frees the moment that process dies."""
         assert self.lease is not None
-        fast = self._lock_fast()
         sent = time.monotonic()
         state = self.lease.current()
-        if state.live and not fast:
-            self._saw(state)
-            return
-        epoch = self.lease.acquire(force=fast)
+        self._saw(state)
+        if state.live:
+            if state.held_s < _PROBE_AFTER_S or not self._probe(state.epoch):
+                return
+            epoch = self.lease.acquire(seen_epoch=state.epoch)
+        else:
+            epoch = self.lease.acquire()
         if epoch is None:
-            self._unlock_fast()
             self._saw(self.lease.current())
             return
         self._valid_until = sent + self.lease.ttl_s - 0.5
@@ -344,6 +355,7 @@ class Node:
     def _lead(self, epoch: int, previous: str | None) -> None:
         self.epoch = epoch
         self.fence.epoch = epoch
+        self._lock(epoch)
         self.leader = self.instance
         self._seen_epoch = epoch
         t0 = time.perf_counter()
@@ -392,7 +404,7 @@ class Node:
         self.fence.epoch = None
         self._valid_until = 0.0
         self.runtime.deactivate()
-        self._unlock_fast()
+        self._unlock()
         self._set_metrics()
         if self.on_role is not None:
             self.on_role("standby")
@@ -410,37 +422,44 @@ class Node:
                 1.0 if self.epoch is not None or not self.lease else 0.0
             )
 
-    def _lock_fast(self) -> bool:
-        """Try for the leader's advisory lock on a connection of our own: got only
-        when no live process holds it."""
-        if self._holds_fast_lock:
-            return True
+    def _conn(self) -> Connection:
+        if self._lock_conn is None:
+            self._lock_conn = self.engine.connect().execution_options(
+                isolation_level="AUTOCOMMIT"
+            )
+        return self._lock_conn
+
+    def _advisory(self, fn: str, epoch: int) -> bool:
         try:
-            if self._lock_conn is None:
-                self._lock_conn = self.engine.connect().execution_options(
-                    isolation_level="AUTOCOMMIT"
-                )
-            got = self._lock_conn.execute(
-                text(f"SELECT pg_try_advisory_lock({_FAST_LOCK})")
-            ).scalar()
+            got = (
+                self._conn()
+                .execute(text(f"SELECT {fn}({_LEADER_LOCK}, :epoch)"), {"epoch": epoch})
+                .scalar()
+            )
         except SQLAlchemyError:
             if self._lock_conn is not None:
                 self._lock_conn.invalidate()
                 self._lock_conn = None
+            self._locked = None  # the server freed what that connection held
             return False
-        self._holds_fast_lock = bool(got)
-        return self._holds_fast_lock
+        return bool(got)
 
-    def _unlock_fast(self) -> None:
-        if not self._holds_fast_lock or self._lock_conn is None:
-            self._holds_fast_lock = False
-            return
-        self._holds_fast_lock = False
-        try:
-            self._lock_conn.execute(text(f"SELECT pg_advisory_unlock({_FAST_LOCK})"))
-        except SQLAlchemyError:
-            self._lock_conn.invalidate()
-            self._lock_conn = None
+    def _lock(self, epoch: int) -> None:
+        """Hold the lock that tells standbys the holder of ``epoch`` lives."""
+        if self._advisory("pg_try_advisory_lock", epoch):
+            self._locked = epoch
+
+    def _unlock(self) -> None:
+        if self._locked is not None:
+            self._advisory("pg_advisory_unlock", self._locked)
+            self._locked = None
+
+    def _probe(self, epoch: int) -> bool:
+        """Whether the holder of ``epoch`` is gone: its lock is free."""
+        if not self._advisory("pg_try_advisory_lock", epoch):
+            return False
+        self._advisory("pg_advisory_unlock", epoch)
+        return True
 
     # -- commands, snapshots, subscriptions -------------------------------------
 

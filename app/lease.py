@@ -50,12 +50,13 @@ def instance_name() -> str:
 @dataclass(frozen=True)
 class LeaseState:
     """The lease as the database has it: its holder, epoch, whether it is live
-    (not expired), and the seconds left."""
+    (not expired), the seconds left and the seconds since it was taken."""
 
     holder: str | None
     epoch: int
     live: bool
     left_s: float
+    held_s: float = 0.0
 
 
 class Lease:
@@ -66,16 +67,17 @@ class Lease:
         self.instance = instance
         self.ttl_s = float(ttl_s)
 
-    def acquire(self, force: bool = False) -> int | None:
-        """Take the lease if it is free or has expired (or, with ``force``, in any
-        case): one statement that bumps the epoch. The new epoch, or None."""
+    def acquire(self, seen_epoch: int | None = None) -> int | None:
+        """Take the lease if it is free or has expired, or if its epoch is still
+        ``seen_epoch`` (a holder known dead): one statement that bumps the epoch.
+        The new epoch, or None."""
         sql = text(
             "INSERT INTO leader_lease (name, holder, epoch, expires_at, acquired_at) "
             "VALUES (:name, :me, 1, now() + make_interval(secs => :ttl), now()) "
             "ON CONFLICT (name) DO UPDATE SET holder = excluded.holder, "
             "epoch = leader_lease.epoch + 1, expires_at = excluded.expires_at, "
             "acquired_at = excluded.acquired_at "
-            "WHERE leader_lease.expires_at < now() OR :force "
+            "WHERE leader_lease.expires_at < now() OR leader_lease.epoch = :seen "
             "RETURNING epoch"
         )
         with self.engine.begin() as conn:
@@ -83,7 +85,12 @@ class Lease:
             conn.execute(text("SET LOCAL lock_timeout = 1000"))
             epoch = conn.execute(
                 sql,
-                {"name": LEASE, "me": self.instance, "ttl": self.ttl_s, "force": force},
+                {
+                    "name": LEASE,
+                    "me": self.instance,
+                    "ttl": self.ttl_s,
+                    "seen": -1 if seen_epoch is None else seen_epoch,
+                },
             ).scalar()
         return int(epoch) if epoch is not None else None
 
@@ -118,14 +125,17 @@ class Lease:
             row = conn.execute(
                 text(
                     "SELECT holder, epoch, expires_at > now(), "
-                    "extract(epoch from expires_at - now()) "
+                    "extract(epoch from expires_at - now()), "
+                    "extract(epoch from now() - acquired_at) "
                     "FROM leader_lease WHERE name = :name"
                 ),
                 {"name": LEASE},
             ).first()
         if row is None:
             return LeaseState(None, 0, False, 0.0)
-        return LeaseState(row[0], int(row[1]), bool(row[2]), float(row[3]))
+        return LeaseState(
+            row[0], int(row[1]), bool(row[2]), float(row[3]), float(row[4])
+        )
 
     def check(self, conn: Connection, epoch: int) -> None:
         """Raise :class:`Fenced` unless ``epoch`` is still the lease's, and hold the

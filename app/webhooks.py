@@ -39,6 +39,7 @@ from urllib.parse import urlsplit
 import httpx
 from sqlalchemy import func, insert, select, update
 from sqlalchemy.engine import Connection, Engine
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
 
 from app.db import AttemptRow, DeliveryRow, WebhookRow, now_utc, table
@@ -441,17 +442,46 @@ class DeliveryWorker:
         return len(started)
 
     def _attempt(self, d: DeliveryRow, url: str, secret: str) -> None:
+        """Deliver ``d``, then, while they go through, the subscription's next due
+        ones at once (a poll apart each, a busy outbox would never drain)."""
         try:
-            self._try(d, url, secret)
+            for _ in range(_RUN):
+                if not self._try(d, url, secret) or self._stop.is_set():
+                    break
+                if self.may_send is not None and not self.may_send():
+                    break
+                nxt = self._next(d.webhook_id)
+                if nxt is None:
+                    break
+                d = nxt
         except Fenced:  # another instance leads: it delivers this one again
             log.info("delivery %s not recorded: this instance no longer leads", d.id)
+        except OperationalError as exc:  # the database went away mid-write
+            log.warning("webhook attempt not recorded: %s", str(exc).splitlines()[0])
         except Exception:
             log.exception("webhook attempt failed to record")
         finally:
             with self._busy_lock:
                 self._busy.discard(d.webhook_id)
 
-    def _try(self, d: DeliveryRow, url: str, secret: str) -> None:
+    def _next(self, webhook_id: str) -> DeliveryRow | None:
+        """The subscription's oldest pending delivery, if it is due."""
+        with Session(self.engine) as s:
+            d = s.scalars(
+                select(DeliveryRow)
+                .where(
+                    DeliveryRow.webhook_id == webhook_id,
+                    DeliveryRow.status == PENDING,
+                )
+                .order_by(DeliveryRow.id)
+                .limit(1)
+            ).first()
+        if d is None or d.next_attempt_at > now_utc():
+            return None
+        return d
+
+    def _try(self, d: DeliveryRow, url: str, secret: str) -> bool:
+        """One attempt at ``d``; whether it was delivered."""
         with self.engine.connect() as conn:
             now = conn.execute(
                 select(DeliveryRow.status, DeliveryRow.attempts).where(
@@ -459,7 +489,7 @@ class DeliveryWorker:
                 )
             ).one_or_none()
         if now is None or tuple(now) != (PENDING, d.attempts):
-            return  # another round tried it since this one read it
+            return False  # another round tried it since this one read it
         body = d.body.encode()
         t0 = time.perf_counter()
         code: int | None = None
@@ -524,6 +554,10 @@ class DeliveryWorker:
             )
         if self.on_result is not None:
             self.on_result(values.get("status", "retry"))
+        return values.get("status") == DELIVERED
+
+
+_RUN = 500  # deliveries one sender makes in a row before the next poll
 
 
 class _Refused(Exception):

@@ -31,6 +31,7 @@ def healthz(request: Request, runtime: RuntimeDep) -> dict[str, Any]:
         "role": node.role,
         "instance": node.instance,
         "leader": node.instance if node.is_leader else node.leader,
+        "epoch": node.epoch if node.is_leader else node.seen_epoch,
         "snapshot_age_s": round(node.snapshot_age_s(), 3),
     }
 

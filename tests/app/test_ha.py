@@ -115,7 +115,7 @@ def test_a_stale_leader_writes_nothing_and_stands_by(pg_url: str) -> None:
         run_until(c, task["id"], {"in_progress"}, 60)
         engine = app.state.engine
         # another instance takes the lease while this one is not looking
-        assert Lease(engine, "usurper").acquire(force=True) == 2
+        assert Lease(engine, "usurper").acquire(seen_epoch=1) == 2
         before = _counts(engine)
         advance(c, 5.0)  # ticks that move robots and would store their poses
         assert _counts(engine) == before

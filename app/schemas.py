@@ -307,6 +307,11 @@ class FleetOut(BaseModel):
     queue_depth: int
     teams: int
     allocation: dict[str, Any]
+    snapshot_age_s: float = Field(
+        0.0,
+        description="How old the fleet view is: 0 on the leader; on a standby, the "
+        "age of the snapshot the leader last stored",
+    )
 
 
 class ErrorItem(BaseModel):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from sqlalchemy import func, select
 
 from app.api.deps import Reader, RuntimeDep, SessionsDep
@@ -24,8 +24,11 @@ def count_states(runtime: Runtime) -> dict[str, int]:
 
 
 @router.get("/v1/fleet", response_model=FleetOut)
-def fleet(_: Reader, runtime: RuntimeDep, sessions: SessionsDep) -> FleetOut:
-    """Robots by state, tasks by status, queue depth, the last allocation."""
+def fleet(
+    request: Request, _: Reader, runtime: RuntimeDep, sessions: SessionsDep
+) -> FleetOut:
+    """Robots by state, tasks by status, queue depth, the last allocation, and
+    how old this view is (a standby serves the leader's stored snapshot)."""
     snap = runtime.snapshot
     with sessions() as s:
         counts = dict(
@@ -40,4 +43,5 @@ def fleet(_: Reader, runtime: RuntimeDep, sessions: SessionsDep) -> FleetOut:
         queue_depth=snap.pool,
         teams=len(snap.teams),
         allocation=snap.allocation,
+        snapshot_age_s=round(request.app.state.node.snapshot_age_s(), 3),
     )

@@ -282,8 +282,10 @@ class SnapshotRow(Base):
     body: Mapped[dict[str, Any]] = mapped_column(JSON)
 
 
-def create_engine_for(url: str) -> Engine:
-    """An engine for ``url``; SQLite gets WAL, a busy timeout and foreign keys."""
+def create_engine_for(url: str, application_name: str | None = None) -> Engine:
+    """An engine for ``url``; SQLite gets WAL, a busy timeout and foreign keys.
+    PostgreSQL sessions carry ``application_name`` (the instance, in the lease), so
+    a successor can end a hung holder's sessions."""
     if url.startswith("sqlite"):
         engine = create_engine(
             url, connect_args={"check_same_thread": False, "timeout": 30}

@@ -40,7 +40,7 @@ from typing import IO, Any
 
 from sqlalchemy import insert, select, text, update
 from sqlalchemy.engine import Connection, Engine
-from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.exc import OperationalError, SQLAlchemyError
 
 from app.db import CommandRow, EventRow, SnapshotRow, now_utc, table
 from app.lease import Fence, Fenced, Lease, LeaseState
@@ -216,6 +216,7 @@ class Node:
         self._lost = threading.Event()
         self._threads: list[threading.Thread] = []
         self._last_snapshot_tick = -1
+        self._snapshot_sent = -1e9
         self._last_subs = 0.0
         self._seen_epoch = 0
         runtime.on_fenced = self._on_fenced
@@ -340,12 +341,25 @@ class Node:
         sent = time.monotonic()
         state = self.lease.current()
         self._saw(state)
-        if state.live:
-            if state.held_s < _PROBE_AFTER_S or not self._probe(state.epoch):
-                return
-            epoch = self.lease.acquire(seen_epoch=state.epoch)
-        else:
-            epoch = self.lease.acquire()
+        try:
+            if state.live:
+                if state.held_s < _PROBE_AFTER_S or not self._probe(state.epoch):
+                    return
+                epoch = self.lease.acquire(seen_epoch=state.epoch)
+            else:
+                epoch = self.lease.acquire()
+        except OperationalError as exc:
+            # the old holder, lapsed or gone, holds the lease row from a
+            # transaction it never ends: end its sessions, try again next round
+            if state.holder and state.holder != self.instance:
+                n = self.lease.evict(state.holder)
+                log.warning(
+                    "lease row held by %s (%s): ended its %d sessions",
+                    state.holder,
+                    str(exc).splitlines()[0],
+                    n,
+                )
+            return
         if epoch is None:
             self._saw(self.lease.current())
             return
@@ -510,11 +524,14 @@ class Node:
             )
         return len(rows)
 
-    def store_snapshot(self) -> None:
-        """Store the runtime's snapshot for standbys, if it changed."""
+    def store_snapshot(self, every_s: float = 0.5) -> None:
+        """Store the runtime's snapshot for standbys, if it changed and ``every_s``
+        passed since the last one."""
         snap = self.runtime.snapshot
-        if snap.tick == self._last_snapshot_tick:
+        now = time.monotonic()
+        if snap.tick == self._last_snapshot_tick or now - self._snapshot_sent < every_s:
             return
+        self._snapshot_sent = now
         body = snapshot_body(snap, self.runtime.open_tasks)
         at = now_utc()
         values = {"holder": self.instance, "epoch": self.epoch, "at": at, "body": body}

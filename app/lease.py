@@ -119,6 +119,22 @@ class Lease:
                 {"name": LEASE, "me": self.instance, "epoch": epoch},
             )
 
+    def evict(self, holder: str) -> int:
+        """End every database session of ``holder`` (a holder whose lease lapsed,
+        hung with a transaction open, blocks the takeover with its row lock: the
+        server's idle-in-transaction timeout does not end a session stuck mid
+        message). How many were ended."""
+        with self.engine.connect() as conn:
+            ended = conn.execute(
+                text(
+                    "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity "
+                    "WHERE application_name = :holder AND pid <> pg_backend_pid()"
+                ),
+                {"holder": holder[:63]},
+            ).scalar()
+            conn.commit()
+        return int(ended or 0)
+
     def current(self) -> LeaseState:
         """Who holds the lease now."""
         with self.engine.connect() as conn:

@@ -81,12 +81,12 @@ def create_app(
     The wiring order: settings, database, runtime, services, the app with its
     state, middleware and routers; the dashboard starts with the app."""
     settings = settings or Settings()
-    engine, lock = _database(settings)
+    instance = instance_name()
+    engine, lock = _database(settings, instance)
     subscriptions = Subscriptions()
     subscriptions.load(engine)
     scenario = scenario or load_service_scenario(settings.scenario)
     metrics = ServiceMetrics()
-    instance = instance_name()
     shared = engine.dialect.name == "postgresql"  # several instances may share it
     lease = Lease(engine, instance, settings.lease_ttl_s) if shared else None
     runtime = _runtime(
@@ -140,10 +140,12 @@ def create_app(
     return app
 
 
-def _database(settings: Settings) -> tuple[Engine, AbstractContextManager[Any]]:
+def _database(
+    settings: Settings, instance: str
+) -> tuple[Engine, AbstractContextManager[Any]]:
     """The database at its newest schema, and the lock its writers share."""
     upgrade(settings.database_url)
-    engine = create_engine_for(settings.database_url)
+    engine = create_engine_for(settings.database_url, application_name=instance)
     return engine, write_lock(engine)
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import sqlalchemy
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
@@ -86,6 +87,33 @@ def test_racing_standbys_take_an_expired_lease_once(engine: Any) -> None:
         t.join()
     assert sorted(e for e in won if e is not None) == [2]
     assert won.count(None) == len(leases) - 1
+
+
+def test_a_holder_hung_mid_transaction_is_evicted(pg_url: str, engine: Any) -> None:
+    """A lapsed holder whose open transaction holds the lease row blocks the
+    compare-and-set (it times out, not hangs); ending the holder's sessions lets
+    the standby take over."""
+    from sqlalchemy.exc import OperationalError
+
+    hung = sqlalchemy.create_engine(
+        pg_url.replace("postgresql://", "postgresql+psycopg://", 1),
+        connect_args={"application_name": "old"},
+    )
+    old = Lease(hung, "old", ttl_s=0.3)
+    assert old.acquire() == 1
+    conn = hung.connect()
+    conn.begin()
+    old.check(conn, 1)  # holds the row FOR SHARE, and never ends
+    time.sleep(0.5)
+    standby = Lease(engine, "standby", ttl_s=5.0)
+    t0 = time.monotonic()
+    with pytest.raises(OperationalError):
+        standby.acquire()
+    assert time.monotonic() - t0 < 3.0
+    assert standby.evict("old") >= 1
+    assert standby.acquire() == 2
+    conn.invalidate()
+    hung.dispose()
 
 
 def _counts(engine: Any) -> tuple[Any, ...]:

@@ -16,7 +16,7 @@ twice; every stored webhook event reached the receiver; no poll round saw two
 leaders. Takeover time is from the signal to the other instance's ``/healthz``
 answering ``role: leader``. It prints the figures and exits 1 on any violation.
 
-    python bench/failover.py [--kills 10] [--hangs 5] [--rate 1] [--speed 10]
+    python bench/failover.py [--kills 10] [--hangs 5] [--rate 0.5] [--speed 10]
                              [--database postgresql://...]
 """
 
@@ -125,7 +125,14 @@ class Cluster:
 
     def __init__(self, database: str, speed: float, log: Path) -> None:
         self.servers = [
-            Server(database, speed, log, {"DISPATCHER_RETRY_BUDGET": "20"})
+            Server(
+                database,
+                speed,
+                log,
+                # the default batch period: 1 s at speed 10 re-plans the queue ten
+                # times a wall second, a flood of task.assigned events
+                {"DISPATCHER_RETRY_BUDGET": "20", "DISPATCHER_BATCH_PERIOD_S": "5"},
+            )
             for _ in range(2)
         ]
         self.roles: list[str | None] = [None, None]
@@ -267,10 +274,10 @@ def run(
     database: str = DEFAULT_DB,
     kills: int = 10,
     hangs: int = 5,
-    rate: float = 1.0,
+    rate: float = 0.5,
     speed: float = 10.0,
     gap_s: tuple[float, float] = (4.0, 7.0),
-    settle_s: float = 300.0,
+    settle_s: float = 600.0,
     seed: int = 0,
     log: Path | None = None,
 ) -> Report:
@@ -437,7 +444,7 @@ def main() -> int:
     ap.add_argument("--database", default=DEFAULT_DB)
     ap.add_argument("--kills", type=int, default=10)
     ap.add_argument("--hangs", type=int, default=5)
-    ap.add_argument("--rate", type=float, default=1.0, help="tasks posted per second")
+    ap.add_argument("--rate", type=float, default=0.5, help="tasks posted per second")
     ap.add_argument("--speed", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()

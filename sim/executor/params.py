@@ -50,6 +50,9 @@ class ExecutorParams:
     drop_m: float = 0.01
     drop_heading_rad: float = 0.004
     settle_m: float = 0.3
+    make_way_after_s: float = 2.0  # another robot inside a forming shape this long
+    make_way_m: float = 1.5  # beyond its reach, where the members step back to
+    make_way_tries: int = 3
     # right of way between carrying teams
     meet_gap_m: float = 2.0  # beyond both reaches: the teams are meeting
     give_way_s: float = 15.0  # how long the one giving way holds

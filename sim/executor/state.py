@@ -208,6 +208,8 @@ class TeamRun:
     path_full: bool = True  # the path ends at the dropoff (not where the plan stops)
     held: bool = False  # planned traffic: waiting for robots planned before it
     errand: np.ndarray | None = None  # idle, sent to stay at this point (a charger)
+    intruded_since: float = math.inf  # forming with another robot inside the shape
+    made_way: int = 0  # times the members stepped back to let one out
 
     @property
     def reach(self) -> float:

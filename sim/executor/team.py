@@ -217,6 +217,12 @@ def command(
     poses = fleet.estimate[t.members]
     pts = fleet.points_of(t.members)
     centre = pts.mean(axis=0)
+    if _intruded(ctx, t, near):
+        commands[t.members] = 0.0
+        if fleet.time - team.intruded_since >= params.make_way_after_s:
+            _make_way(ctx, t)
+        return
+    team.intruded_since = math.inf
     if team.yield_until > fleet.time and not team.final:
         ctl.navigation.set_target(float(centre[0]), float(centre[1]), None)
     elif (ctl.stage is Stage.S2 or t.lifted) and not team.final:
@@ -264,6 +270,49 @@ def command(
         rec.carry_samples += 1
         team.load_heading = float(ctl.navigation.pose(pts)[2])
         _watch(ctx, t, centre, rep)
+
+
+def _intruded(ctx: Context, t: TaskRun, near: Surroundings) -> bool:
+    """A team forming its shape (load not yet on) has a robot outside the team
+    standing inside the shape's footprint (noting since when)."""
+    team = t.team
+    assert team is not None
+    if t.lifted or t.phase is not Phase.FORMING or team.slots is None:
+        return False
+    if team.made_way >= ctx.params.make_way_tries:
+        return False  # it does not leave: the forming watchdog decides
+    centre = team.slots.mean(axis=0)[None, :]
+    if not len(near.robots_near(centre, team.reach, t.members)):
+        return False
+    team.intruded_since = min(team.intruded_since, ctx.fleet.time)
+    return True
+
+
+def _make_way(ctx: Context, t: TaskRun) -> None:
+    """A robot of no concern to the team stands inside the shape it forms: S1
+    would circle it for good while it yields to them, and the ring is too tight to
+    drive out of. The members step back, each straight away from the load, and
+    gather again there; the shape then forms from the wider ring."""
+    fleet, params, team = ctx.fleet, ctx.params, t.team
+    assert team is not None and team.slots is not None
+    centre = team.slots.mean(axis=0)
+    team.made_way += 1
+    team.intruded_since = math.inf
+    t.phase = Phase.GATHERING
+    team.controller = None
+    team.at_slot = set()
+    team.near_slot = {}
+    out = team.reach + params.make_way_m
+    pts = fleet.points_of(t.members)
+    for m, p in zip(t.members, pts, strict=True):
+        d = p - centre
+        norm = float(np.hypot(*d))
+        way = d / norm if norm > 1e-6 else np.array([1.0, 0.0])
+        goal = centre + out * way
+        if not bool(ctx.maps.free(goal[None, :])[0]):
+            goal = p  # no room behind it: it stays where it is
+        route(ctx, fleet.robots[m], (float(goal[0]), float(goal[1])))
+    ctx.log.task("phase", t, Phase.GATHERING.value)
 
 
 def _watch(ctx: Context, t: TaskRun, centre: np.ndarray, rep: TickReport) -> None:

@@ -283,3 +283,36 @@ def test_a_plan_that_comes_back_past_its_start_is_driven_not_held() -> None:
     r.seg = 3  # on the last segment, the end is the goal again
     _, final, _ = target(ex._ctx, r, p + right / 3)
     assert final
+
+
+def test_a_forming_team_steps_back_to_let_a_robot_out_of_its_shape() -> None:
+    """A robot with work of its own stands inside the shape a team is forming: S1
+    would circle it while it yields to the members, and the ring is too tight to
+    drive out of. The members step back, it drives out, and the team forms from
+    the wider ring and carries."""
+    robots = [
+        ("a", [3.0, 8.0, 0.0]),
+        ("b", [3.0, 11.0, 0.5]),
+        ("c", [5.5, 9.5, -0.5]),
+        ("x", [20.0, 16.0, 0.0]),
+    ]
+    world = World(_scenario(robots))
+    ex = Executor(world)
+    events = ex.assign(Job("carry", ("a", "b", "c"), (8.0, 9.5), (26.0, 10.0), 0.0))
+    while not any(e.detail == "forming" for e in events) and ex.time < 120:
+        events.extend(ex.step())
+    assert any(e.detail == "forming" for e in events)
+    team = ex.fleet.tasks["carry"].team
+    assert team is not None and team.slots is not None
+    world.poses[3, :2] = team.slots.mean(axis=0)  # it stands in the middle
+    ex.assign(Job("errand", ("x",), (8.0, 2.0), (14.0, 2.0)))
+    while ex.time < 400 and len({e.task for e in events if e.kind == "completed"}) < 2:
+        events.extend(ex.step())
+    done = {e.task for e in events if e.kind == "completed"}
+    assert done == {"carry", "errand"}, [e for e in events if e.kind != "phase"]
+    assert team.made_way == 1
+    phases = [e.detail for e in events if e.kind == "phase" and e.task == "carry"]
+    assert phases == ["gathering", "forming", "gathering", "forming", "carrying"]
+    assert world.collisions.robot_robot == 0
+    rec = ex.records[0]
+    assert rec.completed and rec.carry_max_interdistance_error_m < 0.005

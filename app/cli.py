@@ -272,6 +272,17 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         )
         print(f"  {key}")
     app = create_app(settings, scenario=scenario)
+    node = app.state.node
+    if node.lease is not None:  # several instances may share this database
+        if node.is_leader:
+            print(
+                f"Role: leader ({node.instance}); standbys on this database take over"
+            )
+        else:
+            print(
+                f"Role: standby ({node.instance}); {node.leader or 'another instance'} "
+                "leads, this one serves the API and takes over if it stops"
+            )
     base = f"http://{settings.host}:{settings.port}"
     print(f"API:  {base}/v1   docs: {base}/docs   health: {base}/healthz")
     sys.stdout.flush()

@@ -26,3 +26,4 @@ def test_kill_and_hang_of_the_leader_lose_nothing(pg_url: str, tmp_path: Path) -
     assert report.lost == 0 and report.completed_twice == 0 and report.hooks_lost == 0
     text = log.read_text()
     assert "stands by: the lease passed to another instance" in text
+    assert "Role: leader (" in text and "Role: standby (" in text

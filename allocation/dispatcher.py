@@ -35,6 +35,7 @@ from allocation.energy import EnergyBudget, EnergyModel
 from allocation.errors import InfeasibleTask, InvalidInput, InvalidPlan
 from allocation.oracle import TravelTimeOracle
 from allocation.problem import Objective, Objectives, Plan, Robot, Task
+from allocation.ruin import Recreate
 from allocation.schedule import Schedule
 from allocation.stop import FirstOf, MaxIterations, MaxRuntime, NetGain
 from allocation.tabu_search import SearchResult, default_stop, tabu_search
@@ -244,7 +245,10 @@ class DispatcherParams:
     pool or the queues hold a task with a deadline, or when a robot stands idle
     beside queued work (a batch then runs with an empty pool too, and changes
     nothing unless an idle robot is given work). Work booked with :meth:`assign`
-    is never moved.
+    is never moved. ``queue_move_gain``: a re-plan moves queued work only if it
+    saves more than this share of the objective over keeping the queues as they
+    were (the pool's new tasks placed as it places them); plans of equal cost
+    would otherwise shuffle queued tasks between robots at every batch.
     """
 
     urgent_threshold: int = 80
@@ -256,6 +260,7 @@ class DispatcherParams:
     max_batch: int = 200
     urgent_slack_s: float = 120.0
     replan_queued: bool | Auto = "auto"
+    queue_move_gain: float = 0.01
 
     def __post_init__(self) -> None:
         if not 0 <= self.urgent_threshold <= 101:
@@ -280,6 +285,8 @@ class DispatcherParams:
                 ) from None
         if self.replan_queued not in (True, False, "auto"):
             raise InvalidInput("replan_queued: must be true, false or auto")
+        if not 0 <= self.queue_move_gain < 1:
+            raise InvalidInput("queue_move_gain: must be at least 0 and below 1")
 
     def objective_for(self, tasks: Sequence[Task]) -> Objective:
         """The objective allocating ``tasks`` minimises (``auto`` resolved)."""
@@ -676,9 +683,12 @@ class Dispatcher:
             self.params.time_budget_s,
             self.params.seed,
         )
+        queues = {rid: list(res.plan.queue(rid)) for rid in ids}
+        if before and energy is None:
+            queues = self._kept(problem, res, objective, queues, saved, before)
         assignments: dict[str, list[str]] = {}
         for rid in ids:
-            for tid in res.plan.queue(rid):
+            for tid in queues[rid]:
                 self._robots[rid].queue.append(tid)
                 assignments.setdefault(tid, []).append(rid)
         for tid, holders in before.items():
@@ -726,6 +736,41 @@ class Dispatcher:
             reason,
             objective,
         )
+
+    def _kept(
+        self,
+        problem: Problem,
+        res: AllocationResult,
+        objective: Objective,
+        planned: dict[str, list[str]],
+        saved: dict[str, list[str]],
+        before: dict[str, tuple[str, ...]],
+    ) -> dict[str, list[str]]:
+        """``planned``, unless keeping the queued work where it was (each robot's
+        queue in its old order, the pool's new tasks inserted where they cost
+        least) costs at most ``queue_move_gain`` more: then those queues."""
+        index = {t.id: k for k, t in enumerate(problem.tasks)}
+        try:
+            old_only = [
+                [index[t] for t in saved[r.id] if t in before] for r in problem.robots
+            ]
+            sched = Schedule(problem, old_only, partial=True)
+        except (InvalidPlan, KeyError):
+            return planned
+        new = [
+            index[t]
+            for t in dict.fromkeys(t for q in planned.values() for t in q)
+            if t not in before
+        ]
+        if new and not Recreate(problem, objective).insert(sched, new):
+            return planned
+        kept = sched.objectives.of(objective)
+        if res.objectives.of(objective) < kept * (1.0 - self.params.queue_move_gain):
+            return planned
+        return {
+            r.id: [problem.tasks[k].id for k in sched.queues[i]]
+            for i, r in enumerate(problem.robots)
+        }
 
     def _movable(self, ids: list[str]) -> list[str]:
         """Queued, unstarted work of robots ``ids`` that a batch may move: all but

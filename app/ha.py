@@ -272,8 +272,8 @@ class Node:
             self._threads.append(t)
 
     def stop(self) -> None:
-        """Stop the threads; a leader lets its lease go, so a standby takes over at
-        once (after the runtime has stored what it holds)."""
+        """Stop the threads (then the runtime stores what it holds, and
+        :meth:`release` lets the lease go, so a standby takes over at once)."""
         self._stop.set()
         for t in self._threads:
             t.join(5.0)

@@ -9,6 +9,7 @@ from typing import Any
 import pytest
 
 import scenarios
+from allocation import DispatcherParams
 from app.cli import main
 from app.simulation import Simulation
 from sim import Noise, load_scenario, parse_scenario
@@ -113,6 +114,34 @@ def test_robot_offline_on_the_way_hands_its_task_to_another() -> None:
     assert rec.robots == ("far",)
     assert rec.attempts == 2
     assert _no_collisions(res.metrics)
+
+
+def test_queued_work_is_not_shuffled_between_robots_for_nothing() -> None:
+    """Tasks arrive one by one while two robots work; each batch searches the
+    queued work again with the new task. A queued task moves to another robot
+    only if that saves more than ``queue_move_gain`` of the objective over
+    keeping it where it was: with Tabu's ties, 10 tasks were assigned 18 times."""
+    sc = _floor(
+        [("a", [2.0, 2.0, 0.0]), ("b", [2.0, 16.0, 0.0])],
+        [
+            {
+                "id": f"t{k}",
+                "pickup": [20.0 + (k % 3), 3.0 + k],
+                "dropoff": [5.0, 15.0 - (k % 4)],
+                "release_time": 2.0 * k,
+            }
+            for k in range(10)
+        ],
+    )
+    params = DispatcherParams(batch_period_s=1.0, replan_queued=True, method="tabu")
+    sim = Simulation(sc, dispatcher=params)
+    assigned: list[str] = []
+    sim.listener = lambda rec, kind, detail: (
+        assigned.append(rec.id) if kind == "assigned" else None
+    )
+    res = sim.run(600)
+    assert all(r.status == "completed" for r in res.tasks.values())
+    assert len(assigned) <= 12, sorted(assigned)
 
 
 def test_robot_offline_with_the_load_on_it_fails_the_task_with_a_reason() -> None:

@@ -76,6 +76,7 @@ class Settings(BaseSettings):
     method: Literal["cnp", "tabu", "auto"] = "auto"
     objective: Literal["auto", "travel", "makespan", "completion", "lateness"] = "auto"
     replan_queued: bool | Literal["auto"] = "auto"
+    queue_move_gain: float = 0.01
     traffic: Literal["reactive", "planned", "pibt"] = "reactive"
     time_budget_s: float = 0.2
     retry_budget: int = 2
@@ -189,6 +190,8 @@ class Settings(BaseSettings):
         for name in ("max_open_tasks", "max_batch", "webhook_max_attempts"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be at least 1")
+        if not 0 <= self.queue_move_gain < 1:
+            raise ValueError("queue_move_gain: must be at least 0 and below 1")
         if not 0 < self.lease_renew_s < self.lease_ttl_s:
             raise ValueError(
                 f"lease_renew_s: {self.lease_renew_s:g} must be above 0 and below "

@@ -171,6 +171,7 @@ def _runtime(
             objective=settings.objective,
             time_budget_s=settings.time_budget_s,
             replan_queued=settings.replan_queued,
+            queue_move_gain=settings.queue_move_gain,
         ),
         settings.control_rate_hz,
         settings.speed,

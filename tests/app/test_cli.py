@@ -238,6 +238,29 @@ def test_serve_refuses_what_it_cannot_run(
     assert not db.exists()
 
 
+@pytest.mark.parametrize(
+    ("env", "words"),
+    [
+        ({"DISPATCHER_QUEUE_MOVE_GAIN": "1.5"}, "queue_move_gain: must be at least 0"),
+        ({"DISPATCHER_LEASE_RENEW_S": "9"}, "lease_renew_s: 9 must be above 0 and"),
+        ({"DISPATCHER_LEASE_TTL_S": "-1"}, "lease_ttl_s"),
+    ],
+)
+def test_serve_refuses_bad_settings_naming_them(
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Path,
+    env: dict[str, str],
+    words: str,
+) -> None:
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    db = tmp_path / "never.db"
+    code, _, err = _run(capsys, "serve", "--database", f"sqlite:///{db}")
+    assert code == 2 and words in err and len(err.strip().splitlines()) == 1, err
+    assert not db.exists()
+
+
 def test_serve_refuses_a_busy_port(capsys: pytest.CaptureFixture[str]) -> None:
     """A port something else listens on is refused up front."""
     import socket

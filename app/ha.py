@@ -34,7 +34,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict
-from datetime import UTC, datetime
+from datetime import datetime
 from pathlib import Path
 from typing import IO, Any
 
@@ -193,7 +193,6 @@ class Node:
         renew_s: float = 1.0,
         metrics: ServiceMetrics | None = None,
         subscriptions: Subscriptions | None = None,
-        on_role: Callable[[str], None] | None = None,
         apply: Callable[[list[CommandRow]], None] | None = None,
     ) -> None:
         self.engine = engine
@@ -204,7 +203,6 @@ class Node:
         self.renew_s = float(renew_s)
         self.metrics = metrics
         self.subscriptions = subscriptions
-        self.on_role = on_role
         self.apply = apply
         self.epoch: int | None = None
         self.leader: str | None = instance if lease is None else None
@@ -409,8 +407,6 @@ class Node:
         if self.metrics is not None:
             self.metrics.leader_changes.inc()
         self._set_metrics()
-        if self.on_role is not None:
-            self.on_role("leader")
 
     def _step_down(self, why: str) -> None:
         log.warning("%s stands by: %s", self.instance, why)
@@ -420,8 +416,6 @@ class Node:
         self.runtime.deactivate()
         self._unlock()
         self._set_metrics()
-        if self.on_role is not None:
-            self.on_role("standby")
 
     def _saw(self, state: LeaseState) -> None:
         self.leader = state.holder if state.live else None
@@ -547,19 +541,19 @@ class Node:
         self._last_snapshot_tick = snap.tick
 
     def _read_snapshot(self) -> None:
-        """A standby serves the leader's last stored snapshot."""
+        """A standby serves the leader's last stored snapshot (read only when the
+        leader has stored a new one)."""
         with self.engine.connect() as conn:
-            row = conn.execute(
-                select(SnapshotRow.at, SnapshotRow.body).where(
-                    SnapshotRow.name == "fleet"
+            at = conn.scalar(select(SnapshotRow.at).where(SnapshotRow.name == "fleet"))
+            if at is None or at == self.snapshot_at or self.runtime.active:
+                return
+            body = conn.scalar(
+                select(SnapshotRow.body).where(
+                    SnapshotRow.name == "fleet", SnapshotRow.at == at
                 )
-            ).first()
-        if row is None:
+            )
+        if body is None:  # replaced between the two reads: the next round has it
             return
-        at, body = row
-        if at.tzinfo is None:
-            at = at.replace(tzinfo=UTC)
-        if self.snapshot_at != at and not self.runtime.active:
-            self.runtime.snapshot = snapshot_of(body)
-            self.runtime.stored_open = int(body.get("open", 0))
-            self.snapshot_at = at
+        self.runtime.snapshot = snapshot_of(body)
+        self.runtime.stored_open = int(body.get("open", 0))
+        self.snapshot_at = at

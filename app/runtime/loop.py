@@ -273,8 +273,8 @@ class Runtime:
             if reserved:
                 self.release()
             return
+        self._seen.add(spec.id)  # once, even when it fails: its failure is stored
         self.sim.add_task(spec, assign)
-        self._seen.add(spec.id)
         if not reserved:
             with self._open_lock:
                 self._open += 1
@@ -289,7 +289,6 @@ class Runtime:
             try:
                 self.admit(spec, tuple(row.assign_to) if row.assign_to else None)
             except (InvalidInput, SimError, InfeasibleTask) as exc:
-                self._seen.add(row.id)
                 self.fail_stored(row.id, str(exc))
 
     # -- admission ---------------------------------------------------------------

@@ -212,6 +212,44 @@ def test_a_standby_serves_reads_and_passes_writes_to_the_leader(pg_url: str) -> 
             assert standby_app.state.runtime.ticks == 0
 
 
+def test_a_task_the_fleet_refused_is_not_admitted_again_from_its_command(
+    tmp_path: Path,
+) -> None:
+    """A task this instance's own request handed over fails (the fleet changed
+    under it); the stored command for it, read while its row still said queued,
+    must not hand it over a second time."""
+    from allocation import InfeasibleTask
+    from app.runtime import spec_of_row
+
+    app = create_app(make_settings(f"sqlite:///{tmp_path / 'x.db'}"), threaded=False)
+    with TestClient(app):
+        rt = app.state.runtime
+        row = TaskRow(
+            id="t-refused",
+            status="queued",
+            pickup_x=46.0,
+            pickup_y=2.0,
+            dropoff_x=22.43,
+            dropoff_y=13.1,
+            robots_required=1,
+            priority=50,
+        )
+        calls: list[str] = []
+        real = rt.sim.add_task
+
+        def refuse(spec: Any, assign: Any = None) -> None:
+            calls.append(spec.id)
+            raise InfeasibleTask(spec.id, "no robot can take it now")
+
+        rt.sim.add_task = refuse
+        with pytest.raises(InfeasibleTask):
+            rt.admit(spec_of_row(row), reserved=True)
+        rt.sim.add_task = real
+        rt.call(lambda sim: rt.admit_rows([row]))
+        assert calls == ["t-refused"]
+        assert "t-refused" not in rt.sim.records
+
+
 def test_a_takeover_rebuilds_the_floor_and_says_so(pg_url: str) -> None:
     """The standby takes the lease once the leader's passes: it requeues the work
     in progress as a restart does, writes ``leader.changed``, and its metrics

@@ -35,7 +35,6 @@ from app.db import (
     RobotRow,
     TaskRow,
     session_factory,
-    table,
     write_lock,
 )
 from app.lease import Fence, Fenced, NotLeader
@@ -586,12 +585,18 @@ class Runtime:
             self.sim.forget(tid)
 
     def prune(self) -> None:
-        """Keep the newest ``event_retention`` events, and as many webhook
-        deliveries that have ended (with their attempts); an SQLite file gives the
-        freed pages back."""
+        """Keep the newest ``event_retention`` events, and as many applied
+        commands and webhook deliveries that have ended (with their attempts); an
+        SQLite file gives the freed pages back."""
         with self.outbox.begin() as conn:
             keep = self.event_retention
-            _prune_commands(conn, keep)
+            top = conn.scalar(select(func.max(CommandRow.id)))
+            if top is not None and top > keep:
+                conn.execute(
+                    delete(CommandRow).where(
+                        CommandRow.id <= top - keep, CommandRow.done_at.is_not(None)
+                    )
+                )
             top = conn.scalar(select(func.max(EventRow.id)))
             if top is not None and top > keep:
                 conn.execute(delete(EventRow).where(EventRow.id <= top - keep))
@@ -607,18 +612,6 @@ class Runtime:
                 )
                 conn.execute(delete(DeliveryRow).where(old))
             reclaim(conn)
-
-
-def _prune_commands(conn: Any, keep: int) -> None:
-    """Forget applied commands but the newest ``keep``."""
-    commands = table(CommandRow)
-    top = conn.scalar(select(func.max(commands.c.id)))
-    if top is not None and top > keep:
-        conn.execute(
-            delete(commands).where(
-                commands.c.id <= top - keep, commands.c.done_at.is_not(None)
-            )
-        )
 
 
 _TASK_HOOKS: dict[str, str] = {

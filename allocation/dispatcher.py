@@ -247,8 +247,8 @@ class DispatcherParams:
     nothing unless an idle robot is given work). Work booked with :meth:`assign`
     is never moved. ``queue_move_gain``: a re-plan moves queued work only if it
     saves more than this share of the objective over keeping the queues as they
-    were (the pool's new tasks placed as it places them); plans of equal cost
-    would otherwise shuffle queued tasks between robots at every batch.
+    were (the pool's new tasks inserted where they cost least); plans of equal
+    cost would otherwise shuffle queued tasks between robots at every batch.
     """
 
     urgent_threshold: int = 80

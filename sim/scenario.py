@@ -27,6 +27,7 @@ __all__ = [
     "BatterySpec",
     "BoxObstacle",
     "CircleObstacle",
+    "DriverSpec",
     "Event",
     "Formation",
     "Location",
@@ -146,13 +147,31 @@ class RobotModel(_Strict):
         return self.wheel_radius * self.max_wheel_speed
 
 
+TopicLevel = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[^/$+#]+$")]
+"""A name that is one MQTT topic level: no ``/``, ``$``, ``+`` or ``#``."""
+
+
+class DriverSpec(_Strict):
+    """Who drives a robot: ``vda5050``, a vehicle on the MQTT broker known by its
+    manufacturer and serial number (each one topic level; the serial only
+    ``A-Z a-z 0-9 _ . : -``). Without a driver the robot is simulated."""
+
+    kind: Literal["vda5050"]
+    manufacturer: TopicLevel
+    serial_number: Annotated[
+        str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:\-]+$")
+    ]
+
+
 class RobotSpec(_Strict):
     """A robot, its starting pose ``[x, y, theta]`` of the axle centre, and its state
-    of charge at start (0 to 1; used only with a ``robot_model.battery``)."""
+    of charge at start (0 to 1; used only with a ``robot_model.battery``); a
+    ``driver`` if it is a real vehicle, not simulated."""
 
     id: Annotated[str, Field(min_length=1, max_length=64)]
     pose: Pose
     battery: Annotated[float, Field(ge=0, le=1)] = 1.0
+    driver: DriverSpec | None = None
 
 
 class Formation(_Strict):
@@ -307,6 +326,17 @@ class Scenario(_Strict):
     @model_validator(mode="after")
     def _check_ids(self) -> Scenario:
         _unique([r.id for r in self.robots], "robots")
+        vehicles: dict[tuple[str, str], str] = {}
+        for k, r in enumerate(self.robots):
+            if r.driver is None:
+                continue
+            key = (r.driver.manufacturer, r.driver.serial_number)
+            if key in vehicles:
+                raise ValueError(
+                    f"robots[{k}].driver: vehicle {key[0]}/{key[1]} already drives "
+                    f"robot {vehicles[key]!r}"
+                )
+            vehicles[key] = r.id
         _unique([t.id for t in self.tasks], "tasks")
         _unique([loc.name for loc in self.locations], "locations", "name")
         for k, loc in enumerate(self.locations):

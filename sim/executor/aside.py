@@ -48,7 +48,11 @@ def move_aside(ctx: Context) -> None:
     idle = [
         r.index
         for r in fleet.robots
-        if r.online and r.task is None and not r.aside and r.errand is None
+        if r.online
+        and r.task is None
+        and not r.aside
+        and r.errand is None
+        and not r.external
     ]
     if not idle:
         return

@@ -176,6 +176,11 @@ class Executor:
         p = self.fleet.estimate[self.fleet.robot(robot_id).index]
         return (float(p[0]), float(p[1]))
 
+    def job(self, task_id: str) -> Job | None:
+        """What a running task was started with, None if it is not running."""
+        t = self.fleet.tasks.get(task_id)
+        return None if t is None else t.job
+
     def phase(self, task_id: str) -> Phase | None:
         """The phase of a running task, None if it is not running."""
         t = self.fleet.tasks.get(task_id)
@@ -249,6 +254,8 @@ class Executor:
         for r in robots:
             if not r.online or r.task is not None:
                 raise ValueError(f"task {job.task!r}: robot {r.id!r} is not free")
+            if r.external and len(robots) > 1:
+                raise ValueError(f"task {job.task!r}: {r.id!r} cannot join a team")
         for r in robots:
             r.task = job.task
             r.aside = False
@@ -259,7 +266,11 @@ class Executor:
         if len(robots) == 1:
             t = TaskRun(job, members, Phase.TO_PICKUP, fleet.time)
             fleet.tasks[job.task] = t
-            route(self._ctx, robots[0], job.pickup)
+            if robots[0].external:
+                robots[0].reports.clear()  # its driver sends the order
+            else:
+                route(self._ctx, robots[0], job.pickup)
+
         else:
             t = team.start(self._ctx, job, members)
         return [self.log.take(self.log.task("phase", t, t.phase.value))]
@@ -313,6 +324,8 @@ class Executor:
         r = self.fleet.robot(robot_id)
         if not r.online or r.task is not None:
             raise ValueError(f"robot {robot_id!r}: not idle")
+        if r.external:
+            raise ValueError(f"robot {robot_id!r}: driven from outside")
         r.errand = np.array(point, dtype=float)
         r.clear_motion()
         r.aside = True
@@ -347,6 +360,46 @@ class Executor:
         r.online = True
         r.clear_motion()
         return self.log.take(self.log.task("online", None, "", robots=(r.id,)))
+
+    def set_external(self, robot_id: str) -> None:
+        """The robot is driven from outside (a VDA 5050 vehicle): it gets no
+        commands; its pose and progress come through :meth:`drive_external`."""
+        r = self.fleet.robot(robot_id)
+        r.external = True
+        r.clear_motion()
+
+    def external(self, robot_id: str) -> bool:
+        """Whether the robot is driven from outside."""
+        return self.fleet.robot(robot_id).external
+
+    def drive_external(
+        self,
+        robot_id: str,
+        pose: tuple[float, float, float] | None = None,
+        charge: float | None = None,
+        reports: list[tuple[str, str]] | None = None,
+    ) -> None:
+        """What a robot driven from outside says: where it stands, its charge
+        (0 to 1), and progress on its task (``picked``, ``dropped``, ``failed``
+        with its words), taken on the next :meth:`step`."""
+        r = self.fleet.robot(robot_id)
+        if not r.external:
+            raise ValueError(f"robot {robot_id!r}: not driven from outside")
+        k = r.index
+        if pose is not None:
+            self.world.poses[k] = pose
+            self.fleet.estimate[k] = pose
+        if charge is not None and self.batteries is not None:
+            self.batteries.soc[k] = charge
+        if reports:
+            r.reports.extend(reports)
+
+    def plan_path(self, start: Point, goal: Point) -> np.ndarray | None:
+        """Waypoints ``(k, 2)`` from ``start`` to ``goal`` round the racks and what
+        was sensed, None if the way is shut."""
+        clearance = self.params.drive.robot_safety + self.params.route_clearance_m
+        path = self.maps.planner.plan(start, goal, None, clearance)
+        return None if path is None else np.array(path, dtype=float)
 
     def forget(self, task_id: str) -> None:
         """Drop the formation record of an ended task (a long run keeps no history)."""
@@ -475,7 +528,7 @@ class Executor:
                 team.command(self._ctx, t, commands, seen, near)
         rows = []
         for r in fleet.robots:
-            if not r.online:
+            if not r.online or r.external:
                 continue
             run = fleet.task_of(r)
             if (
@@ -494,6 +547,9 @@ class Executor:
         near = self._near  # the estimate has not moved since the commands
         assert near is not None
         for r in fleet.robots:
+            if r.external:
+                self._external_progress(r)
+                continue
             if not r.online:
                 continue
             p = pts[r.index]
@@ -518,6 +574,24 @@ class Executor:
                     f"not done {timeout:g} s after it started",
                     retry=True,
                 )
+
+    def _external_progress(self, r: RobotRun) -> None:
+        """A robot driven from outside: what its driver reported since the last
+        tick moves its task on, as arriving does for one of ours."""
+        reports, r.reports = r.reports, []
+        t = self.fleet.task_of(r)
+        if t is None or not r.online:
+            return
+        for kind, detail in reports:
+            if kind == "picked" and t.phase is Phase.TO_PICKUP:
+                t.phase = Phase.CARRYING
+                self.log.task("phase", t, Phase.CARRYING.value)
+            elif kind == "dropped" and t.phase is Phase.CARRYING:
+                finish(self._ctx, t, "completed", "")
+                return
+            elif kind == "failed":
+                finish(self._ctx, t, "failed", detail, retry=True)
+                return
 
     def _aside_progress(self, r: RobotRun, p: np.ndarray) -> None:
         """An idle robot sent aside is there (or as close as it gets). One on an

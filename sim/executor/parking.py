@@ -29,7 +29,7 @@ def park_idle(ctx: Context, parking: Parking, now: float) -> None:
     pts = fleet.points()
     wait = ctx.params.park_after_s
     for r in fleet.robots:
-        if not r.online or r.task is not None or r.errand is not None:
+        if not r.online or r.task is not None or r.errand is not None or r.external:
             parking.idle_since.pop(r.index, None)
             continue
         since = parking.idle_since.setdefault(r.index, now)

@@ -159,6 +159,9 @@ class RobotRun:
     plan_limit: int | None = None  # planned traffic: waypoints it may drive to now
     held: bool = False  # planned traffic: waiting for robots planned before it
     errand: np.ndarray | None = None  # idle, sent to stay at this point (a charger)
+    # driven from outside (a VDA 5050 vehicle): no commands of ours, its own reports
+    external: bool = False
+    reports: list[tuple[str, str]] = field(default_factory=list)
 
     def clear_motion(self) -> None:
         """Stop following anything: no route, no recovery under way."""

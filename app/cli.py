@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -222,6 +224,63 @@ def _layout_line(rep: dict[str, Any]) -> str:
     )
 
 
+def _pose(value: str) -> tuple[float, float, float]:
+    try:
+        x, y, theta = (float(v) for v in value.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{value!r} is not x,y,theta (three numbers)"
+        ) from None
+    if not all(math.isfinite(v) for v in (x, y, theta)):
+        raise argparse.ArgumentTypeError(f"{value!r}: numbers must be finite")
+    return (x, y, theta)
+
+
+def _cmd_agv(args: argparse.Namespace) -> int:
+    from app.agv import AgvParams, SimulatedAgv, run_agv
+    from app.settings import mqtt_endpoint
+    from app.vda5050 import check_level
+
+    try:
+        check_level(args.serial, "--serial", serial=True)
+        check_level(args.manufacturer, "--manufacturer")
+        check_level(args.interface, "--interface")
+        url = (
+            args.mqtt
+            or os.environ.get("DISPATCHER_MQTT_URL")
+            or ("mqtt://127.0.0.1:1883")
+        )
+        broker = mqtt_endpoint(url)
+    except ValueError as exc:
+        raise CliError(str(exc).replace("mqtt_url", "--mqtt")) from None
+    if broker.username is None and os.environ.get("DISPATCHER_MQTT_USERNAME"):
+        broker = broker._replace(
+            username=os.environ["DISPATCHER_MQTT_USERNAME"],
+            password=os.environ.get("DISPATCHER_MQTT_PASSWORD"),
+        )
+    agv = SimulatedAgv(
+        broker,
+        args.serial,
+        args.pose,
+        args.manufacturer,
+        args.interface,
+        args.map_id,
+        "2.1.0",
+        AgvParams(
+            speed_mps=args.vehicle_speed,
+            state_period_s=args.state_period,
+            action_s=args.action_s,
+        ),
+    )
+    print(
+        f"VDA 5050 2.1.0 vehicle {args.manufacturer}/{args.serial} at "
+        f"{args.pose[0]:g},{args.pose[1]:g} on {broker!r} (map {args.map_id})",
+        flush=True,
+    )
+    run_agv(agv)
+    return 0
+
+
 def _cmd_check_layout(args: argparse.Namespace) -> int:
     scenario = load_scenario(_scenario_path(args.scenario))
     rep = layout_report(scenario)
@@ -430,6 +489,35 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--database", metavar="URL", help="database URL (default SQLite)")
     p.set_defaults(func=_cmd_serve)
+
+    p = sub.add_parser(
+        "agv", help="run one simulated robot as a VDA 5050 2.1.0 vehicle on MQTT"
+    )
+    p.add_argument("--serial", required=True, help="its serial number")
+    p.add_argument(
+        "--pose", type=_pose, required=True, metavar="X,Y,THETA", help="where it starts"
+    )
+    p.add_argument("--manufacturer", default="dispatcher", help="default dispatcher")
+    p.add_argument(
+        "--mqtt",
+        metavar="URL",
+        help="broker (default $DISPATCHER_MQTT_URL, else mqtt://127.0.0.1:1883)",
+    )
+    p.add_argument("--interface", default="uagv", help="topic prefix (default uagv)")
+    p.add_argument(
+        "--map-id", default="warehouse-demo", help="its map (default warehouse-demo)"
+    )
+    p.add_argument("--vehicle-speed", type=float, default=1.0, help="m/s (default 1.0)")
+    p.add_argument(
+        "--state-period", type=float, default=1.0, help="s between states (default 1)"
+    )
+    p.add_argument(
+        "--action-s",
+        type=float,
+        default=1.0,
+        help="s for each stage of a pick or drop (default 1)",
+    )
+    p.set_defaults(func=_cmd_agv)
 
     p = sub.add_parser(
         "check-layout",

@@ -94,6 +94,30 @@ class ServiceMetrics:
             "Times this instance saw the lease pass to a new holder.",
             registry=self.registry,
         )
+        self.vda5050_messages = Counter(
+            "dispatcher_vda5050_messages",
+            "VDA 5050 messages received from vehicles, by subtopic.",
+            ["subtopic"],
+            registry=self.registry,
+        )
+        self.vda5050_rejected = Counter(
+            "dispatcher_vda5050_messages_rejected",
+            "VDA 5050 messages from vehicles not taken, by reason (malformed, "
+            "schema, unknown_serial, unknown_action, mismatch, topic).",
+            ["reason"],
+            registry=self.registry,
+        )
+        self.vda5050_broker = Gauge(
+            "dispatcher_vda5050_broker_connected",
+            "1 while the MQTT connection to the VDA 5050 broker is up.",
+            registry=self.registry,
+        )
+        self.vda5050_order_latency = Histogram(
+            "dispatcher_vda5050_order_latency_seconds",
+            "From the tick a task started on a VDA 5050 robot to its order sent.",
+            buckets=(0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0),
+            registry=self.registry,
+        )
 
     def webhook_result(self, result: str) -> None:
         """Count one webhook attempt's outcome."""

@@ -25,6 +25,7 @@ __all__ = [
     "BatchIn",
     "BatchOut",
     "DeliveryOut",
+    "DriverOut",
     "ErrorOut",
     "EstimateOut",
     "FormationIn",
@@ -271,6 +272,14 @@ class BatteryOut(BaseModel):
     range_min: float
 
 
+class DriverOut(BaseModel):
+    """Who drives a real robot: a VDA 5050 vehicle on the broker."""
+
+    kind: Literal["vda5050"]
+    manufacturer: str
+    serial_number: str
+
+
 class RobotOut(BaseModel):
     """A robot's pose, state, task and queue, and its battery (None where the
     warehouse has no battery model)."""
@@ -285,6 +294,12 @@ class RobotOut(BaseModel):
     queue: list[str]
     stage: str
     battery: BatteryOut | None = None
+    driver: DriverOut | None = None
+    connection: Literal["ONLINE", "OFFLINE", "CONNECTIONBROKEN"] | None = Field(
+        default=None,
+        description="A VDA 5050 vehicle's connection as it last reported it "
+        "(OFFLINE until it does); None for a simulated robot.",
+    )
 
 
 class TeamOut(BaseModel):

@@ -460,7 +460,9 @@ class TaskService:
                         sim.set_online(p["robot_id"], bool(p["online"]))
                     elif r.kind == "charger":
                         sim.set_charger(p["name"], bool(p["online"]))
-                except (InvalidInput, SimError) as exc:  # ended, or gone: nothing to do
+                    elif r.kind == "pause" and rt.drivers is not None:
+                        rt.drivers.pause(p["robot_id"], bool(p["on"]))
+                except (InvalidInput, SimError, RuntimeError) as exc:  # nothing to do
                     log.info("command %s %s: %s", r.kind, p, exc)
 
         rt.call(apply)
@@ -505,6 +507,30 @@ class TaskService:
         except NotLeader:
             self._command("online", {"robot_id": robot_id, "online": online})
             self._wait(lambda: self.robot(robot_id).online == online)
+        return self.robot(robot_id)
+
+    def pause(self, robot_id: str, on: bool) -> RobotView:
+        """``startPause`` / ``stopPause`` to a VDA 5050 vehicle (:class:`Conflict`
+        for a simulated robot, or a vehicle not connected); through the leader
+        where this instance stands by."""
+        robot = self.robot(robot_id)
+        if robot.driver is None:
+            raise Conflict(
+                f"robot {robot_id!r} is simulated: only VDA 5050 vehicles pause"
+            )
+        drivers = self.runtime.drivers
+        if drivers is None:
+            raise Conflict(f"robot {robot_id!r}: no VDA 5050 driver runs")
+
+        def act(sim: Simulation) -> None:
+            drivers.pause(robot_id, on)
+
+        try:
+            self.runtime.call(act)
+        except NotLeader:
+            self._command("pause", {"robot_id": robot_id, "on": on})
+        except RuntimeError as exc:
+            raise Conflict(str(exc)) from None
         return self.robot(robot_id)
 
     def set_charger(self, name: str, online: bool) -> None:

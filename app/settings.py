@@ -7,14 +7,23 @@ import hashlib
 import ipaddress
 import json
 import math
-from typing import Annotated, Literal
+from typing import Annotated, Literal, NamedTuple
+from urllib.parse import unquote, urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from app.webhooks import Destinations
 
-__all__ = ["MAX_SPEED", "ApiKey", "Role", "Settings", "hash_key"]
+__all__ = [
+    "MAX_SPEED",
+    "ApiKey",
+    "MqttEndpoint",
+    "Role",
+    "Settings",
+    "hash_key",
+    "mqtt_endpoint",
+]
 
 Role = Literal["operator", "read-only"]
 
@@ -57,6 +66,44 @@ class ApiKey(BaseModel):
     def digest(self) -> str:
         """The key's hash, however it was given."""
         return self.sha256 if self.sha256 is not None else hash_key(self.key or "")
+
+
+class MqttEndpoint(NamedTuple):
+    """A broker: host, port, whether TLS, and the credentials (never logged)."""
+
+    host: str
+    port: int
+    tls: bool
+    username: str | None
+    password: str | None
+
+    def __repr__(self) -> str:
+        scheme = "mqtts" if self.tls else "mqtt"
+        return f"{scheme}://{self.host}:{self.port}"
+
+
+def mqtt_endpoint(url: str) -> MqttEndpoint:
+    """``mqtt://[user[:password]@]host[:port]`` or ``mqtts://...``; ValueError
+    naming ``mqtt_url`` and why (without the password)."""
+    parts = urlsplit(url)
+    if parts.scheme not in ("mqtt", "mqtts"):
+        raise ValueError(
+            f"mqtt_url: scheme {parts.scheme!r} is not mqtt:// or mqtts://"
+        )
+    try:
+        port = parts.port
+    except ValueError:
+        raise ValueError("mqtt_url: the port is not a number from 1 to 65535") from None
+    if not parts.hostname:
+        raise ValueError("mqtt_url: no host")
+    tls = parts.scheme == "mqtts"
+    return MqttEndpoint(
+        parts.hostname,
+        port or (8883 if tls else 1883),
+        tls,
+        unquote(parts.username) if parts.username else None,
+        unquote(parts.password) if parts.password else None,
+    )
 
 
 class Settings(BaseSettings):
@@ -106,6 +153,15 @@ class Settings(BaseSettings):
     webhook_retry_max_s: float = 600.0
     lease_ttl_s: float = 5.0
     lease_renew_s: float = 1.0
+    mqtt_url: str | None = Field(default=None, repr=False)
+    mqtt_username: str | None = Field(default=None, repr=False)
+    mqtt_password: str | None = Field(default=None, repr=False)
+    vda5050_interface: str = "uagv"
+    vda5050_version: Literal["2.0.0", "2.1.0"] = "2.1.0"
+    vda5050_map_id: str | None = None  # None: the scenario's name
+    vda5050_station_type: str = "floor"
+    vda5050_load_type: str = "EPAL"
+    vda5050_base_nodes: int = 3  # nodes released ahead of the vehicle
 
     @field_validator("api_keys", mode="before")
     @classmethod
@@ -198,12 +254,34 @@ class Settings(BaseSettings):
                 f"lease_ttl_s ({self.lease_ttl_s:g}), or the lease lapses between "
                 "renewals"
             )
+        if self.mqtt_url is not None:
+            mqtt_endpoint(self.mqtt_url)
+        for name in ("vda5050_interface", "vda5050_map_id"):
+            value = getattr(self, name)
+            if value is not None and (not value or set(value) & set("/$+#")):
+                raise ValueError(
+                    f"{name}: {value!r} must be one MQTT topic level "
+                    "(not empty, no / $ + #)"
+                )
+        if self.vda5050_base_nodes < 2:
+            raise ValueError("vda5050_base_nodes: must be at least 2")
         if not self.database_url.startswith(("sqlite", "postgresql")):
             raise ValueError(
                 f"database_url: {self.database_url.split(':', 1)[0]!r} is not a "
                 "supported database (sqlite:///FILE or postgresql://...)"
             )
         return self
+
+    def mqtt(self) -> MqttEndpoint | None:
+        """The broker to reach VDA 5050 vehicles on (None: no broker set); user
+        and password from the URL, else from their own settings."""
+        if self.mqtt_url is None:
+            return None
+        ep = mqtt_endpoint(self.mqtt_url)
+        return ep._replace(
+            username=ep.username or self.mqtt_username,
+            password=ep.password or self.mqtt_password,
+        )
 
     def keys(self) -> list[tuple[str, Role]]:
         """``(sha256, role)`` of every configured key."""

@@ -73,6 +73,9 @@ class Simulation:
         self.scenario = scenario
         self.retry_budget = retry_budget
         self.listener: Callable[[TaskRecord, str, str], None] | None = None
+        # a driver that must stop a real vehicle before its task is canceled:
+        # True when it took the cancel (and calls cancel again when stopped)
+        self.on_cancel: Callable[[str, str], bool] | None = None
         self.fleet: Fleet = build_world(scenario)
         noise = noise or Noise()
         self.world = World(scenario, dt, noise, seed)
@@ -205,6 +208,8 @@ class Simulation:
             raise InvalidInput(f"task {task_id!r}: unknown")
         if rec.status in FINAL:
             raise InvalidInput(f"task {task_id!r}: already {rec.status}")
+        if self.on_cancel is not None and self.on_cancel(task_id, reason):
+            return rec  # its driver stops the vehicle first, then cancels it
         ev = self.executor.abort(task_id, reason)
         robots = ev.robots if ev is not None else rec.robots
         self.dispatcher.abort(task_id, self.time, self._positions(robots))
@@ -214,10 +219,12 @@ class Simulation:
         self._set(rec, TaskStatus.CANCELED, reason)
         return rec
 
-    def set_online(self, robot_id: str, online: bool) -> None:
-        """Maintenance: take a robot out of service (what it held is reallocated)
-        or return it."""
-        self._fault(robot_id, "online" if online else "offline", self.time)
+    def set_online(
+        self, robot_id: str, online: bool, reason: str | None = None
+    ) -> None:
+        """Maintenance: take a robot out of service (what it held is reallocated;
+        ``reason`` says why) or return it."""
+        self._fault(robot_id, "online" if online else "offline", self.time, reason)
 
     def quote(self, spec: TaskSpec) -> dict[str, Any]:
         """What the task would cost and when it would finish, booking nothing."""
@@ -378,11 +385,13 @@ class Simulation:
             rec.robots = tuple(robots)
             self._set(rec, TaskStatus.ASSIGNED, decision.reason)
 
-    def _fault(self, robot: str, kind: str, now: float) -> None:
+    def _fault(
+        self, robot: str, kind: str, now: float, reason: str | None = None
+    ) -> None:
         if kind == "offline":
-            for ev in self.executor.set_offline(robot):
+            for ev in self.executor.set_offline(robot, reason):
                 self._report(ev)
-            self._robot_gone(robot, now, f"robot {robot} went offline")
+            self._robot_gone(robot, now, reason or f"robot {robot} went offline")
         else:
             self.executor.set_online(robot)
             self.dispatcher.set_online(robot, now, self.executor.position(robot))

@@ -30,6 +30,7 @@ from app.api.errors import error_docs, install_handlers
 from app.api.middleware import BodyLimit, RequestTimer
 from app.api.ratelimit import RateLimiter
 from app.db import create_engine_for, session_factory, write_lock
+from app.drivers import Vda5050Drivers
 from app.ha import Node
 from app.lease import Fence, Lease, instance_name
 from app.metrics import ServiceMetrics
@@ -68,6 +69,7 @@ class _Service:
     service: TaskService
     worker: DeliveryWorker | None
     node: Node
+    drivers: Vda5050Drivers | None
 
 
 def create_app(
@@ -92,6 +94,10 @@ def create_app(
     runtime = _runtime(
         settings, engine, lock, scenario, metrics, subscriptions, threaded, lease
     )
+    drivers = None
+    if any(r.driver is not None for r in scenario.robots):
+        drivers = Vda5050Drivers(runtime, scenario, settings, metrics)
+        runtime.attach(drivers)
     service = TaskService(
         runtime,
         lock,
@@ -122,6 +128,7 @@ def create_app(
         service,
         _webhook_worker(settings, engine, lock, metrics, runtime.fence, node),
         node,
+        drivers,
     )
     app = FastAPI(
         title="Warehouse dispatcher",
@@ -234,6 +241,8 @@ def _lifespan(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         parts.runtime.start()
+        if parts.drivers is not None:
+            parts.drivers.start()
         if threaded:
             parts.node.start()
         if parts.worker is not None and threaded:
@@ -248,6 +257,8 @@ def _lifespan(
             if parts.worker is not None:
                 parts.worker.stop()
             parts.node.stop()
+            if parts.drivers is not None:
+                parts.drivers.stop()
             parts.runtime.stop()
             parts.node.release()  # after the runtime stored what it held
             parts.engine.dispose()

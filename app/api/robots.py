@@ -50,6 +50,26 @@ def online(robot_id: str, _: Writer, service: ServiceDep) -> RobotOut:
     return _out(service.set_online(robot_id, True))
 
 
+@router.post(
+    "/v1/robots/{robot_id}/pause",
+    response_model=RobotOut,
+    responses=error_docs(404, 409),
+)
+def pause(robot_id: str, _: Writer, service: ServiceDep) -> RobotOut:
+    """Pause a VDA 5050 vehicle where it is (``startPause``); its task waits."""
+    return _out(service.pause(robot_id, True))
+
+
+@router.post(
+    "/v1/robots/{robot_id}/resume",
+    response_model=RobotOut,
+    responses=error_docs(404, 409),
+)
+def resume(robot_id: str, _: Writer, service: ServiceDep) -> RobotOut:
+    """Let a paused VDA 5050 vehicle go on (``stopPause``)."""
+    return _out(service.pause(robot_id, False))
+
+
 @router.get("/v1/teams", response_model=list[TeamOut])
 def teams(_: Reader, runtime: RuntimeDep) -> list[TeamOut]:
     """Teams carrying or forming now."""

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from contextlib import AbstractContextManager
 from datetime import UTC, datetime
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
 from sqlalchemy import delete, func, select
 from sqlalchemy.engine import Engine
@@ -54,7 +54,7 @@ from app.webhooks import ENDED_DELIVERY, Subscriptions, WebhookEvent
 from sim import Scenario, SimError, TaskSpec
 from sim.executor import ExecutorParams
 
-__all__ = ["Runtime", "spec_of_row"]
+__all__ = ["Drivers", "Runtime", "spec_of_row"]
 
 log = logging.getLogger("dispatcher.runtime")
 PRUNE_EVERY_S = 60.0  # simulated seconds between prunes of the event log
@@ -95,6 +95,24 @@ def spec_of_row(
             "deadline": due,
         }
     )
+
+
+class Drivers(Protocol):
+    """Drivers of real vehicles: they mark their robots on each simulation the
+    runtime builds, and act after each of its ticks (in the runtime's thread)."""
+
+    def prepare(self, sim: Simulation, snapshots: SnapshotBuilder) -> None:
+        """Mark the driven robots on a newly built simulation."""
+        ...
+
+    def pause(self, robot_id: str, on: bool) -> None:
+        """Pause or resume a driven robot (RuntimeError: it cannot be reached)."""
+        ...
+
+    def tick(self, sim: Simulation, started: float) -> None:
+        """After a tick (begun at ``started``, ``time.perf_counter``): orders out
+        for what changed."""
+        ...
 
 
 class Runtime:
@@ -150,6 +168,7 @@ class Runtime:
         self.paused = False
         self.active = False
         self.stored_open = 0  # a standby's view of the leader's open tasks
+        self.drivers: Drivers | None = None  # real vehicles' drivers (VDA 5050)
         self._build()
         self.snapshot = self._snapshots.build(self.ticks)
         if active:
@@ -176,6 +195,16 @@ class Runtime:
         sim.listener = self._changed
         for rid in offline:
             sim.set_online(rid, False)
+        if self.drivers is not None:
+            self.drivers.prepare(sim, self._snapshots)
+
+    def attach(self, drivers: Drivers) -> None:
+        """Drive some robots through ``drivers`` from now on (and after every
+        rebuild)."""
+        with self._lock:
+            self.drivers = drivers
+            drivers.prepare(self.sim, self._snapshots)
+            self.snapshot = self._snapshots.build(self.ticks)
 
     def activate(self) -> None:
         """Run the floor: rebuilt from the database as after a restart (robots at
@@ -472,6 +501,8 @@ class Runtime:
         t0 = time.perf_counter()
         with self._lock:
             self.sim.tick()
+            if self.drivers is not None:
+                self.drivers.tick(self.sim, t0)
             self.ticks += 1
             self._robot_changes()
             self._save_robots()

@@ -3,6 +3,7 @@ simulation's and the executor's public methods."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -38,6 +39,8 @@ class RobotView:
     queue: tuple[str, ...]
     stage: str
     battery: BatteryView | None = None
+    driver: dict[str, str] | None = None  # who drives a real vehicle
+    connection: str | None = None  # a driven vehicle's connection state
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,11 @@ class SnapshotBuilder:
         self.sim = sim
         self.tally_every = tally_every
         self._tally: tuple[int, dict[str, int], tuple[OpenTask, ...]] | None = None
+        self.drivers: dict[str, dict[str, str]] = {
+            r.id: r.driver.model_dump() for r in sim.scenario.robots if r.driver
+        }
+        # a driven robot's connection state (set by whoever drives them)
+        self.connection: Callable[[str], str | None] = lambda _: None
 
     def build(self, tick: int) -> Snapshot:
         """The snapshot after tick number ``tick``."""
@@ -103,6 +111,8 @@ class SnapshotBuilder:
                     sim.dispatcher.queue(rid),
                     ex.stage_of(rid),
                     self._battery(rid),
+                    self.drivers.get(rid),
+                    self.connection(rid) if rid in self.drivers else None,
                 )
             )
             path = ex.path_of(rid)

@@ -126,9 +126,12 @@ def contract_net(
         )
         if j not in held
     ]
+    solo = problem.solo
     for j in todo:
         L = problem.tasks[j].robots_required
         arrival = end + fn[last, j]
+        if L > 1 and solo.any():  # those that work alone do not bid for a team
+            arrival = np.where(solo, np.inf, arrival)
         if energy is not None:
             arrival = np.where(
                 _affordable(energy, spent, end, arrival, float(carry[j]), j, L),

@@ -192,11 +192,19 @@ class Problem:
             raise InvalidInput("robots: ids must be unique")
         if len({t.id for t in tasks}) != len(tasks):
             raise InvalidInput("tasks: ids must be unique")
+        joiners = sum(r.teams for r in robots)
         for t in tasks:
             if t.robots_required > len(robots):
                 raise InfeasibleTask(
                     t.id,
                     f"needs {t.robots_required} robots but the fleet has {len(robots)}",
+                )
+            if t.robots_required > 1 and t.robots_required > joiners:
+                alone = ", ".join(r.id for r in robots if not r.teams)
+                raise InfeasibleTask(
+                    t.id,
+                    f"needs {t.robots_required} robots in a team but only {joiners} "
+                    f"can join one ({alone} work alone)",
                 )
         for r in robots:
             if not math.isfinite(r.available_at):
@@ -218,6 +226,11 @@ class Problem:
         return np.array(
             [math.inf if t.deadline is None else t.deadline for t in self.tasks]
         )
+
+    @cached_property
+    def solo(self) -> np.ndarray:
+        """Which robots work alone only (never in a team), shape ``(n,)``."""
+        return np.array([not r.teams for r in self.robots], dtype=bool)
 
     @property
     def available(self) -> np.ndarray:

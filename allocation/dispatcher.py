@@ -331,6 +331,7 @@ class _RobotState:
     queue: list[str] = field(default_factory=list)
     active: str | None = None
     soc: float = 1.0
+    teams: bool = True  # it may join a team
 
 
 class Dispatcher:
@@ -355,7 +356,9 @@ class Dispatcher:
         self.energy = energy
         self.chargers: tuple[Point, ...] = tuple(chargers)
         self.pace = 1.0
-        self._robots = {r.id: _RobotState(r.position, r.available_at) for r in robots}
+        self._robots = {
+            r.id: _RobotState(r.position, r.available_at, teams=r.teams) for r in robots
+        }
         if len(self._robots) != len(robots):
             raise InvalidInput("robots: ids must be unique")
         self._tasks: dict[str, Task] = {}
@@ -483,6 +486,7 @@ class Dispatcher:
                 rid,
                 self._robots[rid].position,
                 max(now, self._robots[rid].available_at),
+                self._robots[rid].teams,
             )
             for rid in ids
         ]
@@ -520,9 +524,19 @@ class Dispatcher:
             res.objectives,
             res.compute_s,
             res.awards,
-            f"urgent: {why}, auctioned at once",
+            f"urgent: {why}, auctioned at once{self._alone_note({task.id: winners})}",
             objective,
         )
+
+    def _alone_note(self, assignments: Mapping[str, Sequence[str]]) -> str:
+        """What an explanation says of robots that work alone when it places a
+        team task: they were left out of its team."""
+        if not any(len(r) > 1 for r in assignments.values()):
+            return ""
+        alone = [rid for rid, st in self._robots.items() if not st.teams]
+        if not alone:
+            return ""
+        return f"; {', '.join(alone)} work alone, so no team includes them"
 
     def _budget(
         self,
@@ -564,6 +578,10 @@ class Dispatcher:
         for rid in ids:
             if not self._state(rid).online:
                 raise InvalidInput(f"assign_to: robot {rid!r} is offline")
+            if len(ids) > 1 and not self._state(rid).teams:
+                raise InvalidInput(
+                    f"assign_to: robot {rid!r} works alone and cannot join a team"
+                )
         self._tasks[task.id] = task
         urgent = task.priority >= self.params.urgent_threshold
         for rid in ids:
@@ -596,7 +614,10 @@ class Dispatcher:
                 f"needs {task.robots_required} robots but {len(ids)} are online",
             )
         ends = self._queue_ends(ids, now)
-        robots = [Robot(rid, ends[rid][0], ends[rid][1]) for rid in ids]
+        robots = [
+            Robot(rid, ends[rid][0], ends[rid][1], self._robots[rid].teams)
+            for rid in ids
+        ]
         problem = Problem.build(robots, [task], self.oracle)
         res = contract_net(problem, self.params.objective_for([task]))
         winners = res.plan.robots_of(task.id)
@@ -672,7 +693,10 @@ class Dispatcher:
                 q[:] = [t for t in q if t in self._pinned]
             todo = queued + todo
         ends = self._queue_ends(ids, now)
-        robots = [Robot(rid, ends[rid][0], ends[rid][1]) for rid in ids]
+        robots = [
+            Robot(rid, ends[rid][0], ends[rid][1], self._robots[rid].teams)
+            for rid in ids
+        ]
         tasks = [self._planned(self._tasks[t], now) for t in todo]
         energy = self._budget(robots, tasks, ends) if self.energy is not None else None
         problem = Problem.build(robots, tasks, self.oracle, energy)
@@ -724,6 +748,7 @@ class Dispatcher:
         if self.params.replan_queued == "auto" and before:
             why = "a robot stands idle" if idle else "deadlines"
             reason = f"{reason}; queued work planned again with the pool ({why})"
+        reason += self._alone_note(changed)
         return Decision(
             2,
             now,

@@ -43,11 +43,14 @@ def priority_weight(priority: int) -> float:
 
 @dataclass(frozen=True)
 class Robot:
-    """A robot as the allocator sees it: where it is free next, and from when (s)."""
+    """A robot as the allocator sees it: where it is free next, and from when (s);
+    ``teams`` False for one that only works alone (a vehicle another controller
+    drives cannot hold a formation)."""
 
     id: str
     position: Point
     available_at: float = 0.0
+    teams: bool = True
 
     def __post_init__(self) -> None:
         if not self.id:

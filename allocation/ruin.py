@@ -50,6 +50,7 @@ class Recreate:
         self.fn = costs.from_node
         self.carry = costs.carry
         self.req = problem.required
+        self.solo = problem.solo
         self.w = problem.weights
         self.avail = problem.available
         self.m, self.n = len(problem.tasks), len(problem.robots)
@@ -105,8 +106,10 @@ class Recreate:
         robot, pos, before, after, free, coef = slots
         fn, c, L = self.fn, float(self.carry[t]), int(self.req[t])
         arrive = free + fn[before, t]
+        if L > 1 and self.solo.any():  # no team task for a robot working alone
+            arrive = np.where(self.solo[robot], np.inf, arrive)
         base = c + fn[t, after] - fn[before, after] - free
-        starts = np.unique(arrive)
+        starts = np.unique(arrive[np.isfinite(arrive)])
         cost = np.where(
             arrive[None, :] <= starts[:, None] + _EPS,
             (starts[:, None] + base[None, :]) * coef[None, :],

@@ -75,6 +75,10 @@ class Schedule:
                     f"task {task.id!r} is held by {len(mem)} queue entries, "
                     f"needs {task.robots_required} distinct robots"
                 )
+            if len(mem) > 1 and any(problem.solo[r] for r in mem):
+                raise InvalidPlan(
+                    f"task {task.id!r}: a robot that works alone holds a team task"
+                )
         self.start: list[float] = [0.0] * self.m
         self.finish: list[float] = [0.0] * self.m
         self.end: list[float] = list(self._avail)
@@ -302,7 +306,14 @@ class Schedule:
         had).
 
         The plan itself is unchanged; only what the change reaches is recomputed.
+        A team task in the queue of a robot that works alone is no plan either.
         """
+        solo = self.problem.solo
+        if solo.any():
+            req = self._req
+            for r, q in changes.items():
+                if solo[r] and any(req[t] > 1 for t in q):
+                    return None
         out = self._evaluate(changes)
         if out is None:
             return None

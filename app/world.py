@@ -50,7 +50,10 @@ def build_world(scenario: Scenario) -> World:
         cell = warehouse.cell_of(loc.point, what)
         if int(warehouse.component[cell]) not in components:
             raise MapError(loc.point, "cannot be reached by any robot", what)
-    robots = tuple(Robot(r.id, (r.pose[0], r.pose[1])) for r in scenario.robots)
+    robots = tuple(
+        Robot(r.id, (r.pose[0], r.pose[1]), teams=r.driver is None)
+        for r in scenario.robots
+    )
     world = World(scenario, warehouse, oracle, robots, (), components)
     tasks = tuple(task_of(world, spec) for spec in scenario.tasks)
     return World(scenario, warehouse, oracle, robots, tasks, components)
@@ -78,6 +81,13 @@ def task_of(world: World, spec: TaskSpec, what: str | None = None) -> Task:
             spec.id,
             f"needs {spec.robots_required} robots but the fleet has "
             f"{len(world.robots)}",
+        )
+    joiners = [r.id for r in world.robots if r.teams]
+    if spec.robots_required > 1 and spec.robots_required > len(joiners):
+        raise InfeasibleTask(
+            spec.id,
+            f"needs {spec.robots_required} robots in a team but only "
+            f"{len(joiners)} can join one (VDA 5050 vehicles work alone)",
         )
     return Task(
         spec.id,

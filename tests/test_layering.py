@@ -190,3 +190,23 @@ def test_traffic_algorithms_import_nothing_of_the_executor() -> None:
         for f in sorted((ROOT / "sim" / "traffic").glob("*.py"))
     }
     assert {k: v for k, v in bad.items() if v} == {}
+
+
+def test_the_vda5050_protocol_imports_nothing_else_of_ours() -> None:
+    """app/vda5050/ is the protocol, kept pure: it imports no module of ours but
+    its own (the driver that wires it in sits beside it, in app/drivers.py)."""
+    pkg = ROOT / "app" / "vda5050"
+    bad = {}
+    for f in sorted(pkg.rglob("*.py")):
+        tree = ast.parse(f.read_text(encoding="utf-8"))
+        found = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                found.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                found.add(node.module)
+        ours = {m for m in found if m.split(".")[0] in OURS}
+        outside = {m for m in ours if not m.startswith("app.vda5050")}
+        if outside:
+            bad[f.name] = sorted(outside)
+    assert bad == {}

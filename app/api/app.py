@@ -314,6 +314,7 @@ def _state(app: FastAPI, parts: _Service) -> None:
     app.state.write_lock = parts.lock
     app.state.webhook_worker = parts.worker
     app.state.node = parts.node
+    app.state.drivers = parts.drivers
     app.state.dashboard = None
 
 

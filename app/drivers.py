@@ -181,8 +181,21 @@ class Vda5050Drivers:
     # -- in: paho's thread ------------------------------------------------------
 
     def _broker(self, up: bool) -> None:
+        """The broker came or went. Lost, no vehicle can be told anything: each
+        goes offline until its retained connection message comes again."""
         if self.metrics is not None:
             self.metrics.vda5050_broker.set(1 if up else 0)
+        if not up:
+            self.runtime.post(self._broker_lost)
+
+    def _broker_lost(self, sim: Simulation) -> None:
+        for link in self.links.values():
+            v = link.vehicle
+            if self._usable(v):
+                v.connection = "OFFLINE"
+                v.drop_order()
+                sim.set_online(link.robot, False, "the MQTT broker is unreachable")
+            v.connection = "OFFLINE"
 
     def _reject(self, reason: str, detail: str) -> None:
         log.warning("VDA 5050 message rejected (%s): %s", reason, detail)
@@ -362,7 +375,8 @@ class Vda5050Drivers:
         names[pick] = self._name(job.pickup)
         names[-1] = self._name(job.dropoff)
         v = link.vehicle
-        v.start(task, points, pick, names)
+        heading = float(sim.world.poses[sim.world.ids.index(link.robot), 2])
+        v.start(task, points, pick, names, heading)
         if self._send(v, v.order(self._base(sim, link))) and self.metrics is not None:
             self.metrics.vda5050_order_latency.observe(time.perf_counter() - started)
 

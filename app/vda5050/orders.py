@@ -26,6 +26,7 @@ class Node:
     x: float
     y: float
     actions: tuple[dict[str, Any], ...] = ()
+    theta: float | None = None  # None: the way the path goes on from it
 
 
 def node_id(x: float, y: float, name: str | None = None) -> str:
@@ -79,8 +80,11 @@ class OrderPlan:
         return self.base >= len(self.nodes)
 
     def _heading(self, i: int) -> float:
-        """The way the path goes on at node i (the way it came, at the last)."""
+        """The node's own theta, else the way the path goes on at node i (the
+        way it came, at the last)."""
         nodes = self.nodes
+        if nodes[i].theta is not None:
+            return round(float(nodes[i].theta), 4)
         a, b = (i, i + 1) if i + 1 < len(nodes) else (i - 1, i)
         if a < 0:
             return 0.0

@@ -114,10 +114,12 @@ class Vehicle:
         points: Sequence[tuple[float, float]],
         pick: int,
         names: Sequence[str | None] | None = None,
+        heading: float | None = None,
     ) -> OrderPlan:
         """Plan a new order for ``task`` along ``points`` (first: where the vehicle
         stands; last: the dropoff), picking at node ``pick``; :meth:`order` sends
-        it."""
+        it. ``heading``: the vehicle's own, given as the first node's theta (a
+        vehicle checks its pose against the first node's)."""
         order_id = f"{task}.{uuid.uuid4().hex[:8]}"
         self._pick, self._drop = f"{order_id}.pick", f"{order_id}.drop"
         self._remember(self._pick)
@@ -140,7 +142,10 @@ class Vehicle:
                     ),
                 )
             ident = node_id(x, y, name)
-            nodes.append(Node(ident, round(float(x), 3), round(float(y), 3), acts))
+            theta = heading if i == 0 else None
+            nodes.append(
+                Node(ident, round(float(x), 3), round(float(y), 3), acts, theta)
+            )
         self.plan = OrderPlan(
             order_id, nodes, self.map_id, self.dialect, self.deviation_m
         )

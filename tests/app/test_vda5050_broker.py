@@ -202,7 +202,7 @@ class Site:
             if all(b["status"] == "completed" for b in bodies):
                 return bodies
             bad = [b for b in bodies if b["status"] in ("failed", "canceled")]
-            assert not bad, [(b["id"], b["status"], b["reason"], b["robots"]) for b in bad]
+            assert not bad, [(b["id"], b["reason"], b["robots"]) for b in bad]
             return None
 
         return list(

@@ -83,8 +83,9 @@ class OrderPlan:
         """The node's own theta, else the way the path goes on at node i (the
         way it came, at the last)."""
         nodes = self.nodes
-        if nodes[i].theta is not None:
-            return round(float(nodes[i].theta), 4)
+        own = nodes[i].theta
+        if own is not None:
+            return round(float(own), 4)
         a, b = (i, i + 1) if i + 1 < len(nodes) else (i - 1, i)
         if a < 0:
             return 0.0

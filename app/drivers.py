@@ -19,7 +19,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,12 +40,15 @@ from app.vda5050 import (
     topic,
 )
 from sim import Scenario
+from sim.executor import Executor
 
 __all__ = ["CANCEL_WAIT_S", "Vda5050Drivers", "order_points"]
 
 log = logging.getLogger("dispatcher.vda5050")
 CANCEL_WAIT_S = 10.0
 """How long a cancel waits for the vehicle to confirm ``cancelOrder`` (sim s)."""
+RECHECK_S = 0.5
+"""How often a vehicle held short of taken floor is looked at again (sim s)."""
 NODE_SPACING_M = 2.0
 NODE_MIN_M = 0.3
 
@@ -86,6 +88,8 @@ class _Link:
     vehicle: Vehicle
     cancel_reason: str | None = None
     cancel_at: float = 0.0
+    reached_seen: int = -2  # the node reached when the base was last looked at
+    checked_at: float = -math.inf
 
 
 class Vda5050Drivers:
@@ -108,6 +112,7 @@ class Vda5050Drivers:
         self.by_vehicle: dict[tuple[str, str], _Link] = {}
         self.clearance_m = 2.0 * scenario.robot_model.radius + 0.2
         self._places = [(loc.name, loc.x, loc.y) for loc in scenario.locations]
+        self._legs: dict[tuple[float, ...], list[tuple[float, float]]] = {}
         for r in scenario.robots:
             if r.driver is None:
                 continue
@@ -328,7 +333,13 @@ class Vda5050Drivers:
                 continue
             if task is not None and v.task is None:
                 self._start(sim, link, task, started)
-            elif v.plan is not None:
+            elif v.plan is not None and not v.plan.complete and (
+                v.reached != link.reached_seen
+                or sim.time - link.checked_at >= RECHECK_S
+            ):
+                # more base when the vehicle moved on, or now and then while the
+                # floor ahead was taken
+                link.reached_seen, link.checked_at = v.reached, sim.time
                 out = v.release(self._base(sim, link))
                 if out is not None:
                     self._send(v, out)
@@ -360,13 +371,8 @@ class Vda5050Drivers:
         if job is None:
             return
         here = ex.position(link.robot)
-        legs: list[Sequence[tuple[float, float]]] = []
-        for a, b in ((here, job.pickup), (job.pickup, job.dropoff)):
-            path = ex.plan_path(a, b)
-            if path is None:
-                path = np.array([a, b], dtype=float)
-            legs.append(order_points(path))
-        first, second = legs
+        first = self._leg(ex, here, job.pickup)
+        second = self._leg(ex, job.pickup, job.dropoff)
         if math.dist(here, job.pickup) < NODE_MIN_M:
             first = [job.pickup]
         points = list(first) + list(second[1:])
@@ -379,6 +385,24 @@ class Vda5050Drivers:
         v.start(task, points, pick, names, heading)
         if self._send(v, v.order(self._base(sim, link))) and self.metrics is not None:
             self.metrics.vda5050_order_latency.observe(time.perf_counter() - started)
+
+    def _leg(
+        self, ex: Executor, a: tuple[float, float], b: tuple[float, float]
+    ) -> list[tuple[float, float]]:
+        """Nodes from ``a`` to ``b`` round the racks. Legs are kept by start cell
+        (a quarter metre) and goal while the map is unchanged: vehicles start
+        where the last task left them, at named places, so most legs recur."""
+        key = (round(a[0] * 4), round(a[1] * 4), b[0], b[1], ex.maps.planner.version)
+        pts = self._legs.get(key)
+        if pts is None:
+            path = ex.plan_path(a, b)
+            if path is None:
+                path = np.array([a, b], dtype=float)
+            pts = order_points(path)
+            if len(self._legs) >= 4096:
+                self._legs.clear()
+            self._legs[key] = pts
+        return [a, *pts[1:]] if len(pts) > 1 else [a, b]
 
     def _base(self, sim: Simulation, link: _Link) -> int:
         """How many of the order's nodes may be released: up to ``base_nodes``
@@ -393,14 +417,13 @@ class Vda5050Drivers:
         want = min(n, max(v.reached, 0) + 1 + self.base_nodes)
         held = max(plan.base, 1)
         me = sim.world.ids.index(link.robot)
-        others = np.delete(sim.executor.estimate[:, :2], me, axis=0)
+        pts = sim.executor.estimate[:, :2]
 
         def clear(i: int) -> bool:
             node = plan.nodes[i]
-            if not len(others):
-                return True
-            gap = np.hypot(others[:, 0] - node.x, others[:, 1] - node.y).min()
-            return bool(gap >= self.clearance_m)
+            gap = np.hypot(pts[:, 0] - node.x, pts[:, 1] - node.y)
+            gap[me] = np.inf
+            return bool(gap.min() >= self.clearance_m)
 
         base = held
         while base < want and clear(base):

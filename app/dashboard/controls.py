@@ -129,10 +129,17 @@ class RobotControls:
         """The selected robot's state, unless a refusal is being shown."""
         robot = snap.robot(str(self.dd_robot.value))
         if robot is not None and not self.md_robot.content.startswith("**Refused"):
-            self.md_robot.content = (
+            text = (
                 f"`{robot.id}`: {robot.state}, stage {robot.stage}, "
                 f"task {robot.task or '-'}, queue {len(robot.queue)}"
             )
+            if robot.driver is not None:
+                d = robot.driver
+                text += (
+                    f"; VDA 5050 vehicle {d['manufacturer']}/{d['serial_number']}, "
+                    f"**{robot.connection or 'OFFLINE'}**"
+                )
+            self.md_robot.content = text
 
 
 class SimulationControls:

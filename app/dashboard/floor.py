@@ -194,8 +194,9 @@ class Floor:
         for r in snap.robots:
             label = self._labels.get(r.id)
             if label is None:
+                name = f"{r.id} [VDA 5050]" if r.driver is not None else r.id
                 label = self._labels[r.id] = self.scene.add_label(
-                    f"/labels/{r.id}", r.id, position=(r.x, r.y, BODY_H + 0.3)
+                    f"/labels/{r.id}", name, position=(r.x, r.y, BODY_H + 0.3)
                 )
             if label.visible != show:
                 label.visible = show

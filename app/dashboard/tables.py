@@ -47,6 +47,16 @@ def fleet_markdown(snap: Snapshot) -> str:
         f"**Queue depth**: {snap.pool} &nbsp; **Teams**: {len(snap.teams)} "
         f"&nbsp; **Sim time**: {snap.time:.1f} s",
     ]
+    driven = [r for r in snap.robots if r.driver is not None]
+    if driven:
+        links = collections.Counter(r.connection or "OFFLINE" for r in driven)
+        down = [r.id for r in driven if r.connection != "ONLINE"]
+        lines += [
+            "",
+            f"**VDA 5050 vehicles** ({len(driven)}): "
+            + ", ".join(f"{k} {v}" for k, v in sorted(links.items()))
+            + (f" &nbsp; **not connected**: {', '.join(down[:8])}" if down else ""),
+        ]
     charged = [r for r in snap.robots if r.battery is not None]
     if charged:
         low = min(charged, key=lambda r: r.battery.soc if r.battery else 1.0)

@@ -98,7 +98,10 @@ class Link:
     ) -> None:
         was, self.connected = self.connected, False
         if was:
-            log.warning("MQTT connection to %s:%s lost (%s)", self.host, self.port, rc)
+            level = logging.WARNING if rc.is_failure else logging.INFO
+            log.log(
+                level, "MQTT connection to %s:%s ended (%s)", self.host, self.port, rc
+            )
             if self.on_status is not None:
                 self.on_status(False)
 

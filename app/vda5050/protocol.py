@@ -19,6 +19,7 @@ from functools import cache
 from importlib import resources
 from typing import Any
 
+import jsonschema_rs
 from jsonschema import Draft202012Validator
 
 __all__ = [
@@ -168,8 +169,18 @@ def schema_errors(message: Mapping[str, Any], version: str, kind: str) -> list[s
     ]
 
 
+@cache
+def _fast(version: str, kind: str) -> Any:
+    return jsonschema_rs.validator_for(_validator(version, kind).schema)
+
+
 def validate(message: Mapping[str, Any], version: str, kind: str) -> None:
-    """Raise :class:`Rejected` (reason ``schema``) if ``message`` breaks the schema."""
-    errors = schema_errors(message, version, kind)
-    if errors:
-        raise Rejected("schema", f"{kind} breaks the {version} schema: {errors[0]}")
+    """Raise :class:`Rejected` (reason ``schema``) if ``message`` breaks the schema.
+    Every state a vehicle sends passes here, so the check is jsonschema-rs's
+    (about 40x jsonschema's speed); the words of a failure are jsonschema's."""
+    if _fast(version, kind).is_valid(message):
+        return
+    errors = schema_errors(message, version, kind) or [
+        next(iter(_fast(version, kind).iter_errors(message))).message
+    ]
+    raise Rejected("schema", f"{kind} breaks the {version} schema: {errors[0]}")

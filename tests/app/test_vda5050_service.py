@@ -394,3 +394,18 @@ def test_a_team_task_never_goes_to_vehicles(
     )
     assert r.status_code == 422, r.text
     assert "work alone" in r.text
+
+
+def test_the_dashboard_marks_vehicles_and_their_connection(
+    svc: tuple[TestClient, Vda5050Drivers, Recorder],
+) -> None:
+    """The fleet summary counts vehicles by connection and names those not
+    connected."""
+    from app.dashboard.tables import fleet_markdown
+
+    c, drivers, _ = svc
+    Agv(drivers, "a1").online()
+    advance(c, 0.1)
+    text = fleet_markdown(c.app.state.runtime.snapshot)  # type: ignore[attr-defined]
+    assert "**VDA 5050 vehicles** (2): OFFLINE 1, ONLINE 1" in text
+    assert "**not connected**: a2" in text

@@ -123,6 +123,7 @@ class Charging:
             if ex.is_free(rid)
             and dispatcher.active(rid) is None
             and not dispatcher.queue(rid)
+            and not ex.external(rid)  # a real vehicle charges by its own rules
         }
         for k, rid in list(self.booked.items()):
             charge = ex.charge(rid)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -109,6 +110,7 @@ class Vda5050Drivers:
         self.base_nodes = settings.vda5050_base_nodes
         map_id = settings.vda5050_map_id or scenario.name
         self.links: dict[str, _Link] = {}
+        self._lock = threading.Lock()  # vehicles, while a standby follows them
         self.by_vehicle: dict[tuple[str, str], _Link] = {}
         self.clearance_m = 2.0 * scenario.robot_model.radius + 0.2
         self._places = [(loc.name, loc.x, loc.y) for loc in scenario.locations]
@@ -164,6 +166,10 @@ class Vda5050Drivers:
         """Mark the driven robots; each is offline until its vehicle says ONLINE."""
         snapshots.connection = self.connection
         sim.on_cancel = self._cancel_requested
+        with self._lock:
+            self._prepare(sim)
+
+    def _prepare(self, sim: Simulation) -> None:
         for rid, link in self.links.items():
             sim.executor.set_external(rid)
             v = link.vehicle
@@ -171,6 +177,8 @@ class Vda5050Drivers:
                 sim.executor.drive_external(rid, v.pose, v.charge)
             if not self._usable(v):
                 sim.set_online(rid, False, self._why_offline(v))
+            elif sim.executor.robot_state(rid).value == "offline":
+                sim.set_online(rid, True)  # stored offline, connected now
             v.drop_order()  # a rebuilt floor requeued every task
 
     @staticmethod
@@ -224,7 +232,26 @@ class Vda5050Drivers:
             return
         if self.metrics is not None:
             self.metrics.vda5050_messages.labels(subtopic=sub).inc()
+        if not self.runtime.active:
+            self._follow(link, sub, msg)
+            return
         self.runtime.post(lambda sim: self._apply(sim, link, sub, msg))
+
+    def _follow(self, link: _Link, sub: str, msg: dict[str, Any]) -> None:
+        """A standby keeps each vehicle's connection, pose and charge as it says
+        (on paho's thread: nothing else touches them here), so that on a takeover
+        it knows which vehicles are there; it sends nothing."""
+        v = link.vehicle
+        with self._lock:
+            try:
+                if sub == "connection":
+                    v.on_connection(msg)
+                elif sub == "state":
+                    v.on_state(msg)
+            except Rejected as exc:
+                self._reject(exc.reason, f"{v.serial} {sub}: {exc}")
+            except (KeyError, TypeError, ValueError) as exc:
+                self._reject("malformed", f"{v.serial} {sub}: {exc!r}")
 
     # -- in: the runtime's thread ------------------------------------------------
 

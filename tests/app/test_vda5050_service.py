@@ -409,3 +409,25 @@ def test_the_dashboard_marks_vehicles_and_their_connection(
     text = fleet_markdown(c.app.state.runtime.snapshot)  # type: ignore[attr-defined]
     assert "**VDA 5050 vehicles** (2): OFFLINE 1, ONLINE 1" in text
     assert "**not connected**: a2" in text
+
+
+def test_a_standby_follows_the_vehicles_and_takes_over_with_them_online(
+    svc: tuple[TestClient, Vda5050Drivers, Recorder],
+) -> None:
+    """While another instance leads, connection and state are still followed (and
+    nothing sent); on a takeover the rebuilt floor has the vehicle online where
+    it last stood, and the one never heard from offline."""
+    c, drivers, rec = svc
+    runtime = c.app.state.runtime  # type: ignore[attr-defined]
+    runtime.deactivate()
+    a1 = Agv(drivers, "a1")
+    a1.online()
+    a1.x, a1.y = 4.0, 3.0
+    a1.state()
+    assert drivers.links["a1"].vehicle.connection == "ONLINE"
+    assert rec.sent == []
+    runtime.activate()
+    advance(c, 0.1)
+    robot = _robot(c, "a1")
+    assert robot["state"] == "idle" and (robot["x"], robot["y"]) == (4.0, 3.0)
+    assert _robot(c, "a2")["state"] == "offline"

@@ -186,6 +186,8 @@ class Planner:
         self._graph_version = -1
         self._free = warehouse.free
         self.plans = 0
+        # plan_to's searches by goal cell: (map version, distances, predecessors)
+        self._trees: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
 
     @property
     def free(self) -> np.ndarray:
@@ -303,6 +305,40 @@ class Planner:
         while cells[-1] != ca:
             cells.append(int(pred[cells[-1]]))
         cells.reverse()
+        pts = [start] + [self.warehouse.center_of(c) for c in cells] + [end]
+        return self._smooth(free, pts)
+
+    def plan_to(self, a: Sequence[float], b: Sequence[float]) -> list[Point] | None:
+        """What :meth:`plan` gives with nothing extra to avoid, from one search
+        per goal cell kept while the map is unchanged: the grid is undirected, so
+        the tree of shortest paths into ``b`` serves every start. For many paths
+        to a few goals (a fleet's orders to named places)."""
+        free = self._free
+        ca, cb = self._cell(free, a), self._cell(free, b)
+        if ca is None or cb is None:
+            return None
+        start = (float(a[0]), float(a[1]))
+        end = (float(b[0]), float(b[1]))
+        if ca == cb:
+            return [start, end]
+        tree = self._trees.get(cb)
+        if tree is None or tree[0] != self.version:
+            if len(self._trees) >= 256:
+                self._trees.clear()
+            dist, pred = dijkstra(
+                self._graph_for(free),
+                directed=False,
+                indices=cb,
+                return_predecessors=True,
+            )
+            tree = self._trees[cb] = (self.version, dist, pred)
+        _, dist, pred = tree
+        if not math.isfinite(dist[ca]):
+            return None
+        self.plans += 1
+        cells = [ca]
+        while cells[-1] != cb:
+            cells.append(int(pred[cells[-1]]))
         pts = [start] + [self.warehouse.center_of(c) for c in cells] + [end]
         return self._smooth(free, pts)
 

@@ -396,9 +396,9 @@ class Executor:
 
     def plan_path(self, start: Point, goal: Point) -> np.ndarray | None:
         """Waypoints ``(k, 2)`` from ``start`` to ``goal`` round the racks and what
-        was sensed, None if the way is shut."""
-        clearance = self.params.drive.robot_safety + self.params.route_clearance_m
-        path = self.maps.planner.plan(start, goal, None, clearance)
+        was sensed, None if the way is shut (one search per goal while the map
+        is unchanged: paths for vehicles to named places)."""
+        path = self.maps.planner.plan_to(start, goal)
         return None if path is None else np.array(path, dtype=float)
 
     def forget(self, task_id: str) -> None:

@@ -165,6 +165,39 @@ def test_planner_draws_sensed_points_and_routes_around_them() -> None:
     assert planner.plan((2.0, 5.0), (18.0, 5.0)) is None
 
 
+def test_paths_to_one_goal_share_a_search_until_the_map_changes() -> None:
+    """plan_to: clear paths as short as plan's from any start to a goal, one
+    search per goal cell; a sensed wall makes the next path go round it, and a
+    shut way gives None."""
+    wh = Warehouse(20.0, 10.0, 0.25, ((6.0, 0.0, 7.0, 7.0),), 0.6)
+    planner = Planner(wh)
+
+    def length(p: list) -> float:
+        arr = np.array(p)
+        return float(np.hypot(*np.diff(arr, axis=0).T).sum())
+
+    goal = (18.0, 5.0)
+    for start in ((2.0, 2.0), (2.0, 8.0), (4.0, 5.0)):
+        got = planner.plan_to(start, goal)
+        ref = planner.plan(start, goal)
+        assert got is not None and ref is not None
+        assert got[0] == start and got[-1] == goal and not planner.blocked(got)
+        assert length(got) <= 1.05 * length(ref)
+    assert len(planner._trees) == 1
+    straight = planner.plan_to((8.0, 5.0), goal)
+    assert straight is not None and len(straight) == 2
+    wall = np.column_stack([np.full(25, 12.0), np.linspace(2.0, 8.0, 25)])
+    assert planner.add_points(wall)
+    around = planner.plan_to((8.0, 5.0), goal)
+    assert around is not None and len(around) > 2 and not planner.blocked(around)
+    planner.add_points(
+        np.column_stack(
+            [np.full(9, 12.0), np.r_[np.linspace(0, 2, 5), np.linspace(8, 10, 4)]]
+        )
+    )
+    assert planner.plan_to((8.0, 5.0), goal) is None
+
+
 def test_batched_line_checks_match_one_by_one() -> None:
     """Smoothing checks every candidate line from a cell at once; each answer is
     the one the single-line check gives, sampled the same way."""

@@ -360,9 +360,13 @@ class Vda5050Drivers:
                 continue
             if task is not None and v.task is None:
                 self._start(sim, link, task, started)
-            elif v.plan is not None and not v.plan.complete and (
-                v.reached != link.reached_seen
-                or sim.time - link.checked_at >= RECHECK_S
+            elif (
+                v.plan is not None
+                and not v.plan.complete
+                and (
+                    v.reached != link.reached_seen
+                    or sim.time - link.checked_at >= RECHECK_S
+                )
             ):
                 # more base when the vehicle moved on, or now and then while the
                 # floor ahead was taken

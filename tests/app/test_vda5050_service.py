@@ -12,11 +12,9 @@ from fastapi.testclient import TestClient
 
 from app.api import create_app
 from app.drivers import Vda5050Drivers
-from app.vda5050 import Headers, dialect, schema_errors
+from app.vda5050 import Headers, schema_errors
 from sim import Scenario
 from tests.app.conftest import AUTH, advance, make_settings
-
-VERSION = "2.1.0"
 
 
 class Recorder:
@@ -24,13 +22,16 @@ class Recorder:
 
     connected = True
 
-    def __init__(self) -> None:
+    def __init__(self, version: str) -> None:
+        self.version = version
         self.sent: list[tuple[str, dict[str, Any], int]] = []
 
     def publish(
         self, topic: str, message: dict[str, Any], qos: int = 0, retain: bool = False
     ) -> bool:
-        assert schema_errors(message, VERSION, topic.rsplit("/", 1)[1]) == []
+        kind = topic.rsplit("/", 1)[1]
+        assert schema_errors(message, self.version, kind) == []
+        assert message["version"] == self.version
         self.sent.append((topic, message, qos))
         return True
 
@@ -69,16 +70,24 @@ def _scenario() -> Scenario:
     )
 
 
-@pytest.fixture
-def svc(tmp_path: Any) -> Iterator[tuple[TestClient, Vda5050Drivers, Recorder]]:
+def _instant(msg: dict[str, Any]) -> dict[str, Any]:
+    """The one action of an instant actions message, in either dialect."""
+    key = "instantActions" if msg["version"] == "2.0.0" else "actions"
+    return dict(msg[key][0])
+
+
+@pytest.fixture(params=["2.0.0", "2.1.0"])
+def svc(
+    request: pytest.FixtureRequest, tmp_path: Any
+) -> Iterator[tuple[TestClient, Vda5050Drivers, Recorder]]:
     settings = make_settings(
         f"sqlite:///{tmp_path / 'v.db'}",
         mqtt_url="mqtt://127.0.0.1:1",
-        vda5050_version=VERSION,
+        vda5050_version=request.param,
     )
     app = create_app(settings, threaded=False, scenario=_scenario())
     drivers = app.state.drivers
-    rec = Recorder()
+    rec = Recorder(request.param)
     drivers.link = rec  # type: ignore[assignment]
     with TestClient(app) as c:
         yield c, drivers, rec
@@ -90,7 +99,7 @@ class Agv:
     def __init__(self, drivers: Vda5050Drivers, serial: str) -> None:
         self.drivers = drivers
         self.serial = serial
-        self.headers = Headers(dialect(VERSION), "acme", serial)
+        self.headers = Headers(drivers.dialect, "acme", serial)
         self.x, self.y = 2.0, 2.0
 
     def say(self, sub: str, body: dict[str, Any] | bytes) -> None:
@@ -280,7 +289,7 @@ def test_connection_lost_hands_the_task_over_and_a_stale_order_is_canceled(
     )
     advance(c, 0.2)
     cancels = rec.of(lost.serial, "instantActions")
-    assert cancels and cancels[-1]["actions"][0]["actionType"] == "cancelOrder"
+    assert cancels and _instant(cancels[-1])["actionType"] == "cancelOrder"
     assert _robot(c, lost.serial)["state"] == "idle"
 
 
@@ -298,7 +307,7 @@ def test_a_cancel_waits_for_the_vehicle_to_finish_cancel_order(
     r = c.post(f"/v1/tasks/{tid}/cancel", headers=AUTH)
     assert r.status_code == 200, r.text
     advance(c, 0.2)
-    cancel = rec.of(holder.serial, "instantActions")[-1]["actions"][0]
+    cancel = _instant(rec.of(holder.serial, "instantActions")[-1])
     assert cancel["actionType"] == "cancelOrder"
     assert _task(c, tid)["status"] == "in_progress"
     holder.state(
@@ -366,7 +375,7 @@ def test_pause_and_resume_send_instant_actions_and_refuse_a_simulated_robot(
     _up(c, drivers)
     assert c.post("/v1/robots/a1/pause", headers=AUTH).status_code == 200
     assert c.post("/v1/robots/a1/resume", headers=AUTH).status_code == 200
-    kinds = [m["actions"][0]["actionType"] for m in rec.of("a1", "instantActions")]
+    kinds = [_instant(m)["actionType"] for m in rec.of("a1", "instantActions")]
     assert kinds == ["startPause", "stopPause"]
     r = c.post("/v1/robots/s1/pause", headers=AUTH)
     assert r.status_code == 409 and "simulated" in r.json()["detail"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -345,6 +346,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     base = f"http://{settings.host}:{settings.port}"
     print(f"API:  {base}/v1   docs: {base}/docs   health: {base}/healthz")
     sys.stdout.flush()
+    # what start-up built lives as long as the process: keep it out of the
+    # collector's full passes (some 200k objects: a 0.15 s pause whenever one
+    # ran mid-tick or mid-request)
+    gc.collect()
+    gc.freeze()
     uvicorn.run(
         app,
         host=settings.host,

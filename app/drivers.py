@@ -170,6 +170,7 @@ class Vda5050Drivers:
             self._prepare(sim)
 
     def _prepare(self, sim: Simulation) -> None:
+        sim.executor.warm_paths()  # the first order should not wait for it
         for rid, link in self.links.items():
             sim.executor.set_external(rid)
             v = link.vehicle

@@ -308,6 +308,11 @@ class Planner:
         pts = [start] + [self.warehouse.center_of(c) for c in cells] + [end]
         return self._smooth(free, pts)
 
+    def warm(self) -> None:
+        """Build the grid's graph now (the first plan would: a tenth of a second
+        on a big floor), so that no later plan waits for it."""
+        self._graph_for(self._free)
+
     def plan_to(self, a: Sequence[float], b: Sequence[float]) -> list[Point] | None:
         """What :meth:`plan` gives with nothing extra to avoid, from one search
         per goal cell kept while the map is unchanged: the grid is undirected, so

@@ -394,6 +394,10 @@ class Executor:
         if reports:
             r.reports.extend(reports)
 
+    def warm_paths(self) -> None:
+        """Have the planner ready before the first :meth:`plan_path`."""
+        self.maps.planner.warm()
+
     def plan_path(self, start: Point, goal: Point) -> np.ndarray | None:
         """Waypoints ``(k, 2)`` from ``start`` to ``goal`` round the racks and what
         was sensed, None if the way is shut (one search per goal while the map

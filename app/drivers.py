@@ -170,7 +170,8 @@ class Vda5050Drivers:
             self._prepare(sim)
 
     def _prepare(self, sim: Simulation) -> None:
-        sim.executor.warm_paths()  # the first order should not wait for it
+        # the first orders should not wait for the planner's graph and searches
+        sim.executor.warm_paths([loc.point for loc in sim.scenario.locations])
         for rid, link in self.links.items():
             sim.executor.set_external(rid)
             v = link.vehicle

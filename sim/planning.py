@@ -308,10 +308,30 @@ class Planner:
         pts = [start] + [self.warehouse.center_of(c) for c in cells] + [end]
         return self._smooth(free, pts)
 
-    def warm(self) -> None:
+    def warm(self, goals: Sequence[Sequence[float]] = ()) -> None:
         """Build the grid's graph now (the first plan would: a tenth of a second
-        on a big floor), so that no later plan waits for it."""
+        on a big floor), and :meth:`plan_to`'s search into each of ``goals``, so
+        that no later plan waits for them."""
         self._graph_for(self._free)
+        for g in goals:
+            cb = self._cell(self._free, g)
+            if cb is not None:
+                self._tree(cb)
+
+    def _tree(self, cb: int) -> tuple[int, np.ndarray, np.ndarray]:
+        """The shortest-path tree into cell ``cb`` on the map as it is now."""
+        tree = self._trees.get(cb)
+        if tree is None or tree[0] != self.version:
+            if len(self._trees) >= 256:
+                self._trees.clear()
+            dist, pred = dijkstra(
+                self._graph_for(self._free),
+                directed=False,
+                indices=cb,
+                return_predecessors=True,
+            )
+            tree = self._trees[cb] = (self.version, dist, pred)
+        return tree
 
     def plan_to(self, a: Sequence[float], b: Sequence[float]) -> list[Point] | None:
         """What :meth:`plan` gives with nothing extra to avoid, from one search
@@ -326,18 +346,7 @@ class Planner:
         end = (float(b[0]), float(b[1]))
         if ca == cb:
             return [start, end]
-        tree = self._trees.get(cb)
-        if tree is None or tree[0] != self.version:
-            if len(self._trees) >= 256:
-                self._trees.clear()
-            dist, pred = dijkstra(
-                self._graph_for(free),
-                directed=False,
-                indices=cb,
-                return_predecessors=True,
-            )
-            tree = self._trees[cb] = (self.version, dist, pred)
-        _, dist, pred = tree
+        _, dist, pred = self._tree(cb)
         if not math.isfinite(dist[ca]):
             return None
         self.plans += 1

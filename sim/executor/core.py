@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time as _time
 from collections import deque
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -394,9 +395,10 @@ class Executor:
         if reports:
             r.reports.extend(reports)
 
-    def warm_paths(self) -> None:
-        """Have the planner ready before the first :meth:`plan_path`."""
-        self.maps.planner.warm()
+    def warm_paths(self, goals: Sequence[Point] = ()) -> None:
+        """Have the planner ready before the first :meth:`plan_path`, and its
+        searches into ``goals`` done (the named places)."""
+        self.maps.planner.warm(goals)
 
     def plan_path(self, start: Point, goal: Point) -> np.ndarray | None:
         """Waypoints ``(k, 2)`` from ``start`` to ``goal`` round the racks and what

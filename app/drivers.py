@@ -113,7 +113,9 @@ class Vda5050Drivers:
         self._lock = threading.Lock()  # vehicles, while a standby follows them
         self.by_vehicle: dict[tuple[str, str], _Link] = {}
         self.clearance_m = 2.0 * scenario.robot_model.radius + 0.2
-        self._places = [(loc.name, loc.x, loc.y) for loc in scenario.locations]
+        self._places = [
+            (loc.name, loc.x, loc.y, loc.station_type) for loc in scenario.locations
+        ]
         self._legs: dict[tuple[float, ...], list[tuple[float, float]]] = {}
         for r in scenario.robots:
             if r.driver is None:
@@ -392,11 +394,12 @@ class Vda5050Drivers:
                 finally:
                     sim.on_cancel = self._cancel_requested
 
-    def _name(self, p: tuple[float, float]) -> str | None:
-        for name, x, y in self._places:
+    def _place(self, p: tuple[float, float]) -> tuple[str | None, str | None]:
+        """The name and station type of the named place at ``p``, if any."""
+        for name, x, y, station in self._places:
             if abs(x - p[0]) < 0.01 and abs(y - p[1]) < 0.01:
-                return name
-        return None
+                return name, station
+        return None, None
 
     def _start(self, sim: Simulation, link: _Link, task: str, started: float) -> None:
         ex = sim.executor
@@ -411,11 +414,11 @@ class Vda5050Drivers:
         points = list(first) + list(second[1:])
         pick = len(first) - 1
         names: list[str | None] = [None] * len(points)
-        names[pick] = self._name(job.pickup)
-        names[-1] = self._name(job.dropoff)
+        names[pick], at_pick = self._place(job.pickup)
+        names[-1], at_drop = self._place(job.dropoff)
         v = link.vehicle
         heading = float(sim.world.poses[sim.world.ids.index(link.robot), 2])
-        v.start(task, points, pick, names, heading)
+        v.start(task, points, pick, names, heading, (at_pick, at_drop))
         if self._send(v, v.order(self._base(sim, link))) and self.metrics is not None:
             self.metrics.vda5050_order_latency.observe(time.perf_counter() - started)
 

@@ -248,12 +248,15 @@ LOCATION_KINDS: tuple[str, ...] = get_args(LocationKind)
 
 class Location(_Strict):
     """A named place on the floor (docks, stations, rack faces, chargers, parking,
-    floor spots for team loads): a free, reachable point tasks may name."""
+    floor spots for team loads): a free, reachable point tasks may name.
+    ``station_type`` is what a VDA 5050 vehicle's pick or drop there is told
+    (default: the service's setting)."""
 
     name: Annotated[str, Field(min_length=1, max_length=64)]
     kind: LocationKind
     x: float
     y: float
+    station_type: Annotated[str, Field(min_length=1, max_length=64)] | None = None
 
     @property
     def point(self) -> Point:

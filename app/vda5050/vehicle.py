@@ -115,11 +115,14 @@ class Vehicle:
         pick: int,
         names: Sequence[str | None] | None = None,
         heading: float | None = None,
+        stations: tuple[str | None, str | None] = (None, None),
     ) -> OrderPlan:
         """Plan a new order for ``task`` along ``points`` (first: where the vehicle
         stands; last: the dropoff), picking at node ``pick``; :meth:`order` sends
         it. ``heading``: the vehicle's own, given as the first node's theta (a
-        vehicle checks its pose against the first node's)."""
+        vehicle checks its pose against the first node's). ``stations``: the
+        station types of the pickup and the dropoff (None: the vehicle's
+        default)."""
         order_id = f"{task}.{uuid.uuid4().hex[:8]}"
         self._pick, self._drop = f"{order_id}.pick", f"{order_id}.drop"
         self._remember(self._pick)
@@ -130,17 +133,11 @@ class Vehicle:
         for i, ((x, y), name) in enumerate(zip(points, names, strict=True)):
             acts: tuple[dict[str, Any], ...] = ()
             if i == pick:
-                acts = (
-                    load_action(
-                        "pick", self._pick, task, self.station_type, self.load_type
-                    ),
-                )
+                where = stations[0] or self.station_type
+                acts = (load_action("pick", self._pick, task, where, self.load_type),)
             elif i == last:
-                acts = (
-                    load_action(
-                        "drop", self._drop, task, self.station_type, self.load_type
-                    ),
-                )
+                where = stations[1] or self.station_type
+                acts = (load_action("drop", self._drop, task, where, self.load_type),)
             ident = node_id(x, y, name)
             theta = heading if i == 0 else None
             nodes.append(

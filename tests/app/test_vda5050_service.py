@@ -63,7 +63,13 @@ def _scenario() -> Scenario:
                 {"id": "s1", "pose": [22, 12, 0]},
             ],
             "locations": [
-                {"name": "dock-1", "kind": "dock", "x": 8.0, "y": 2.0},
+                {
+                    "name": "dock-1",
+                    "kind": "dock",
+                    "x": 8.0,
+                    "y": 2.0,
+                    "station_type": "floor-dock",
+                },
                 {"name": "station-1", "kind": "station", "x": 8.0, "y": 10.0},
             ],
         }
@@ -221,6 +227,15 @@ def test_a_task_on_a_vehicle_runs_by_its_state_to_completed(
     assert any(n["nodeId"] == "dock-1" and n["actions"] for n in nodes)
     assert nodes[-1]["nodeId"] == "station-1"
     assert nodes[-1]["actions"][0]["actionType"] == "drop"
+
+    def station(action: dict[str, Any]) -> str:
+        params = {p["key"]: p["value"] for p in action["actionParameters"]}
+        assert params["loadId"] == tid and params["loadType"] == "EPAL"
+        return str(params["stationType"])
+
+    pick_node = next(n for n in nodes if n["nodeId"] == "dock-1")
+    assert station(pick_node["actions"][0]) == "floor-dock"  # the place's own
+    assert station(nodes[-1]["actions"][0]) == "floor"  # the setting
     released = [n["released"] for n in nodes]
     assert released[0] and not released[-1]
     assert _task(c, tid)["status"] == "in_progress"

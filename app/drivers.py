@@ -245,17 +245,23 @@ class Vda5050Drivers:
         """A standby keeps each vehicle's connection, pose and charge as it says
         (on paho's thread: nothing else touches them here), so that on a takeover
         it knows which vehicles are there; it sends nothing."""
-        v = link.vehicle
         with self._lock:
-            try:
-                if sub == "connection":
-                    v.on_connection(msg)
-                elif sub == "state":
-                    v.on_state(msg)
-            except Rejected as exc:
-                self._reject(exc.reason, f"{v.serial} {sub}: {exc}")
-            except (KeyError, TypeError, ValueError) as exc:
-                self._reject("malformed", f"{v.serial} {sub}: {exc!r}")
+            self._take(link.vehicle, sub, msg)
+
+    def _take(self, v: Vehicle, sub: str, msg: dict[str, Any]) -> list[Report] | None:
+        """The vehicle takes ``msg``: what it reported, None if it was rejected
+        (logged and counted) or is not a subtopic we read."""
+        try:
+            if sub == "connection":
+                v.on_connection(msg)
+                return []
+            if sub == "state":
+                return v.on_state(msg)
+        except Rejected as exc:
+            self._reject(exc.reason, f"{v.serial} {sub}: {exc}")
+        except (KeyError, TypeError, ValueError) as exc:  # past the schema: odd types
+            self._reject("malformed", f"{v.serial} {sub}: {exc!r}")
+        return None
 
     # -- in: the runtime's thread ------------------------------------------------
 
@@ -264,19 +270,8 @@ class Vda5050Drivers:
     ) -> None:
         v = link.vehicle
         was = self._usable(v)
-        try:
-            if sub == "connection":
-                v.on_connection(msg)
-                reports: list[Report] = []
-            elif sub == "state":
-                reports = v.on_state(msg)
-            else:
-                return
-        except Rejected as exc:
-            self._reject(exc.reason, f"{v.serial} {sub}: {exc}")
-            return
-        except (KeyError, TypeError, ValueError) as exc:  # past the schema: odd types
-            self._reject("malformed", f"{v.serial} {sub}: {exc!r}")
+        reports = self._take(v, sub, msg)
+        if reports is None:
             return
         rid = link.robot
         ex = sim.executor
@@ -302,16 +297,24 @@ class Vda5050Drivers:
                 v.drop_order()
         elif rep.kind == "canceled":
             reason, link.cancel_reason = link.cancel_reason, None
-            rec = sim.records.get(rep.task or "")
-            if reason is not None and rec is not None and rec.status not in FINAL:
-                sim.on_cancel = None
-                try:
-                    sim.cancel(rec.id, reason)
-                finally:
-                    sim.on_cancel = self._cancel_requested
+            if reason is not None and rep.task is not None:
+                self._cancel_now(sim, rep.task, reason)
         elif rep.kind == "stale":
             log.info("%s: %s; canceling it", v.serial, rep.detail)
             self._send(v, v.instant("cancelOrder"))
+
+    def _cancel_now(self, sim: Simulation, task_id: str, reason: str) -> None:
+        """Cancel a task the vehicle stopped (or would not confirm), past the
+        hold :meth:`_cancel_requested` puts on it; one that ended meanwhile
+        stays as it ended."""
+        rec = sim.records.get(task_id)
+        if rec is None or rec.status in FINAL:
+            return
+        sim.on_cancel = None
+        try:
+            sim.cancel(task_id, reason)
+        finally:
+            sim.on_cancel = self._cancel_requested
 
     def _cancel_requested(self, task_id: str, reason: str) -> bool:
         """A cancel of a task on a vehicle waits for it to confirm ``cancelOrder``."""
@@ -383,16 +386,13 @@ class Vda5050Drivers:
                 and sim.time - link.cancel_at > CANCEL_WAIT_S
             ):
                 reason, link.cancel_reason = link.cancel_reason, None
-                sim.on_cancel = None
-                try:
-                    if task is not None and sim.records[task].status not in FINAL:
-                        sim.cancel(
-                            task,
-                            f"{reason} (vehicle {v.serial} did not confirm "
-                            f"cancelOrder in {CANCEL_WAIT_S:g} s)",
-                        )
-                finally:
-                    sim.on_cancel = self._cancel_requested
+                if task is not None:
+                    self._cancel_now(
+                        sim,
+                        task,
+                        f"{reason} (vehicle {v.serial} did not confirm "
+                        f"cancelOrder in {CANCEL_WAIT_S:g} s)",
+                    )
 
     def _place(self, p: tuple[float, float]) -> tuple[str | None, str | None]:
         """The name and station type of the named place at ``p``, if any."""

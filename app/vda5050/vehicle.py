@@ -94,7 +94,6 @@ class Vehicle:
         self._known: set[str] = set()
         self._errors: set[str] = set()
         self._stale_sent: str | None = None
-        self.states = 0
 
     # -- out ---------------------------------------------------------------------
 
@@ -220,7 +219,6 @@ class Vehicle:
                 raise Rejected(
                     "unknown_action", f"state: action {a['actionId']!r} was never sent"
                 )
-        self.states += 1
         pos = msg.get("agvPosition")
         if pos and pos.get("positionInitialized") and pos.get("mapId") == self.map_id:
             self.pose = (float(pos["x"]), float(pos["y"]), float(pos["theta"]))

@@ -233,6 +233,10 @@ def _allocate(
     )
 
 
+AUCTION_SHORTLIST = 8
+"""Robots a one-robot urgent auction prices in full (:meth:`Dispatcher._shortlist`)."""
+
+
 @dataclass(frozen=True)
 class DispatcherParams:
     """Knobs of the two-level dispatcher (thesis §3.2).
@@ -495,6 +499,9 @@ class Dispatcher:
         """Level 1: CNP among the online robots, ahead of their queued work; None
         when no robot (or team) has the charge for it."""
         ids = self.online()
+        objective = self.params.objective_for([task])
+        if self.energy is None and task.robots_required == 1:
+            ids = self._shortlist(ids, task, objective, now)
         robots = self._free_robots(ids, now)
         energy = None
         if self.energy is not None:
@@ -502,7 +509,6 @@ class Dispatcher:
             ends = self._queue_ends(ids, now)
             energy = self._budget(robots, [task], ends)
         problem = Problem.build(robots, [self._planned(task, now)], self.oracle, energy)
-        objective = self.params.objective_for([task])
         res = contract_net(problem, objective)
         winners = res.plan.robots_of(task.id)
         if not winners:
@@ -537,6 +543,28 @@ class Dispatcher:
         if not alone:
             return ""
         return f"; {', '.join(alone)} work alone, so no team includes them"
+
+    def _shortlist(
+        self, ids: list[str], task: Task, objective: Objective, now: float
+    ) -> list[str]:
+        """The robots that can win a one-robot auction: those whose bid key (the
+        arrival at the pickup, or for ``travel`` the drive there) is among the
+        ``AUCTION_SHORTLIST`` best, ties kept, in fleet order. CNP's bid for one
+        robot grows with that key alone, so the winner, the runner-up and the
+        objectives are what the whole fleet's auction gives; the auction's cost
+        then grows with the work, not the fleet. ``makespan`` bids also weigh
+        the queues' ends: that auction keeps every robot."""
+        if len(ids) <= AUCTION_SHORTLIST or objective is Objective.MAKESPAN:
+            return ids
+        states = [self._robots[rid] for rid in ids]
+        drive = np.asarray(
+            self.oracle.times([s.position for s in states], [task.pickup]), dtype=float
+        )[:, 0]
+        key = drive
+        if objective is not Objective.TRAVEL:
+            key = drive + np.maximum(now, [s.available_at for s in states])
+        cut = np.partition(key, AUCTION_SHORTLIST - 1)[AUCTION_SHORTLIST - 1]
+        return [rid for rid, k in zip(ids, key, strict=True) if k <= cut]
 
     def _budget(
         self,

@@ -40,6 +40,7 @@ class TravelTimes:
         self._graph = grid_graph(warehouse.free, warehouse.resolution)
         self._dist: dict[int, np.ndarray] = {}
         self._pred: dict[int, np.ndarray] = {}
+        self._cell_of_point: dict[tuple[float, ...], int] = {}
         self.searches = 0
 
     def _search(self, cells: Sequence[int]) -> None:
@@ -71,6 +72,28 @@ class TravelTimes:
                 raise
             return c
 
+    def _source_cells(self, src: np.ndarray) -> np.ndarray:
+        """:meth:`_source_cell` of each point ``(n, 2)``, remembered by point: a
+        fleet's positions as the allocator knows them change only as tasks
+        start and end, and are asked for on every auction."""
+        known = self._cell_of_point
+        keys = list(map(tuple, src.tolist()))
+        out = np.fromiter((known.get(k, -1) for k in keys), np.int64, len(keys))
+        miss = np.flatnonzero(out < 0)
+        if len(miss):
+            try:
+                found = self.warehouse.cells_of(src[miss])
+            except MapError:
+                found = np.array(
+                    [self._source_cell(p) for p in src[miss].tolist()], dtype=np.int64
+                )
+            if len(known) > 100_000:
+                known.clear()
+            for k, c in zip(miss.tolist(), found.tolist(), strict=True):
+                out[k] = c
+                known[keys[k]] = c
+        return out
+
     def distances(
         self, sources: Sequence[Sequence[float]], targets: Sequence[Sequence[float]]
     ) -> np.ndarray:
@@ -80,10 +103,7 @@ class TravelTimes:
         """
         src = np.asarray(sources, dtype=float).reshape(-1, 2)
         tgt = np.asarray(targets, dtype=float).reshape(-1, 2)
-        try:
-            sc = self.warehouse.cells_of(src)
-        except MapError:
-            sc = np.array([self._source_cell(p) for p in src.tolist()], dtype=np.int64)
+        sc = self._source_cells(src)
         tc = self.warehouse.cells_of(tgt)
         if not len(sc) or not len(tc):
             return np.zeros((len(sc), len(tc)))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from scipy.sparse import csr_matrix
@@ -113,7 +114,12 @@ class Warehouse:
         return self.nx * self.ny
 
     def cell_centers(self) -> tuple[np.ndarray, np.ndarray]:
-        """Centres of every cell as flat arrays ``(x, y)`` in cell-index order."""
+        """Centres of every cell as flat arrays ``(x, y)`` in cell-index order
+        (made once: read them, do not write)."""
+        return self._centers
+
+    @cached_property
+    def _centers(self) -> tuple[np.ndarray, np.ndarray]:
         ix = np.arange(self.nx)
         iy = np.arange(self.ny)
         gx, gy = np.meshgrid((ix + 0.5) * self.resolution, (iy + 0.5) * self.resolution)

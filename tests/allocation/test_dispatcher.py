@@ -262,3 +262,43 @@ def test_robots_waiting_on_busy_team_mates_take_a_team_task_together() -> None:
     decision = d.batch(6.0)
     assert decision is not None and "a robot stands idle" in decision.reason
     assert set(d.robots_of("x")) == {"r0", "r2"}
+
+
+@pytest.mark.parametrize("objective", ["completion", "travel", "lateness"])
+def test_an_urgent_auction_of_a_shortlist_decides_as_the_whole_fleet(
+    objective: str,
+) -> None:
+    """A one-robot urgent auction prices only the robots that can win it, yet its
+    winner, runner-up and objectives are those of CNP over every free robot,
+    whatever the robots' work ahead of it."""
+    from allocation import Problem, contract_net
+
+    rng = np.random.default_rng(3)
+    robots = [Robot(f"r{i}", tuple(rng.uniform(0, 60, 2))) for i in range(12)]
+    oracle = EuclideanOracle(1.0)
+    d = Dispatcher(robots, oracle, DispatcherParams(objective=objective))
+    now = 0.0
+    for k in range(40):
+        t = Task(
+            f"t{k}",
+            tuple(rng.uniform(0, 60, 2)),
+            tuple(rng.uniform(0, 60, 2)),
+            priority=90,
+            deadline=(now + float(rng.uniform(20, 80)))
+            if objective == "lateness"
+            else None,
+        )
+        free = d._free_robots(d.online(), now)
+        full = contract_net(
+            Problem.build(free, [t], oracle), d.params.objective_for([t])
+        )
+        dec = d.submit(t, now)
+        assert dec is not None
+        assert dec.assignments[t.id] == full.plan.robots_of(t.id)
+        assert dec.awards == full.awards
+        assert dec.objectives == full.objectives
+        winner = dec.assignments[t.id][0]
+        if d.active(winner) is None:
+            d.start(t.id, now)  # it sets off: busy until a time of its own
+        now += float(rng.uniform(0, 3))
+    assert sum(d.active(r.id) is not None for r in robots) >= 6  # busy ones bid

@@ -47,8 +47,10 @@ class TravelTimes:
         todo = sorted({int(c) for c in cells} - self._dist.keys())
         if not todo:
             return
+        # grid_graph holds both directions of every edge: searching it as
+        # directed is the same search without scipy's symmetrising copy (0.6x)
         dist, pred = dijkstra(
-            self._graph, directed=False, indices=todo, return_predecessors=True
+            self._graph, directed=True, indices=todo, return_predecessors=True
         )
         for k, c in enumerate(todo):
             self._dist[c] = dist[k].astype(np.float32)
@@ -316,8 +318,8 @@ class Planner:
         if ca == cb:
             return [start, end]
         graph = self._graph_for(free)
-        dist, pred, _ = dijkstra(
-            graph, directed=False, indices=ca, return_predecessors=True, min_only=True
+        dist, pred, _ = dijkstra(  # directed: see TravelTimes._search
+            graph, directed=True, indices=ca, return_predecessors=True, min_only=True
         )
         if not math.isfinite(dist[cb]):
             return None
@@ -344,9 +346,9 @@ class Planner:
         if tree is None or tree[0] != self.version:
             if len(self._trees) >= 256:
                 self._trees.clear()
-            dist, pred = dijkstra(
+            dist, pred = dijkstra(  # directed: see TravelTimes._search
                 self._graph_for(self._free),
-                directed=False,
+                directed=True,
                 indices=cb,
                 return_predecessors=True,
             )

@@ -214,3 +214,15 @@ def test_batched_line_checks_match_one_by_one() -> None:
         assert got.tolist() == want
         blocked += len(want) - sum(want)
     assert blocked > 100  # racks were in the way of many
+
+
+def test_the_grid_graph_holds_both_directions_of_every_edge() -> None:
+    """The searches take it as directed (no symmetrising copy): that is only the
+    same search if every edge is stored both ways, with the same weight."""
+    from sim.warehouse import grid_graph
+
+    spec = MapSpec(
+        width=12, height=8, resolution=0.5, racks=[(3.0, 2.0, 4.0, 6.0), (7, 0, 8, 5)]
+    )
+    g = grid_graph(Warehouse.from_spec(spec, 0.4).free, 0.5)
+    assert (g != g.T).nnz == 0 and g.nnz > 0

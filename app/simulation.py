@@ -130,6 +130,7 @@ class Simulation:
         self._pickup_heading: dict[str, float | None] = {}
         self._next_watch = 0.0  # when charges and deadlines are looked at next
         self._carry: dict[tuple[float, ...], float] = {}
+        self._max_need = 1  # the most robots any task handed over needs
 
     # -- the loop ----------------------------------------------------------------
 
@@ -189,6 +190,7 @@ class Simulation:
         if spec.id in self.records:
             raise InvalidInput(f"task {spec.id!r}: already submitted")
         task = replace(self.validate(spec), release_time=self.time)
+        self._max_need = max(self._max_need, task.robots_required)
         self.specs[spec.id] = spec
         self._tasks[spec.id] = task
         rec = self.records[spec.id] = TaskRecord(spec.id, deadline=spec.deadline)
@@ -370,6 +372,7 @@ class Simulation:
         return t
 
     def _submit(self, task: Task, now: float) -> None:
+        self._max_need = max(self._max_need, task.robots_required)
         rec = self.records[task.id]
         self._set(rec, TaskStatus.QUEUED, "")
         t0 = time.perf_counter()
@@ -547,9 +550,11 @@ class Simulation:
 
     def _fail_hopeless(self) -> None:
         """Tasks no online fleet can serve fail once no robot is due back."""
+        online = len(self.dispatcher.online())
+        if online >= self._max_need:  # each tick: no loop over a long pool
+            return
         if any(e.type == "online" for e in self._events):
             return
-        online = len(self.dispatcher.online())
         for tid in self.dispatcher.pool:
             need = self._tasks[tid].robots_required
             if need > online:

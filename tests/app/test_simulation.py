@@ -116,6 +116,39 @@ def test_robot_offline_on_the_way_hands_its_task_to_another() -> None:
     assert _no_collisions(res.metrics)
 
 
+def test_a_team_task_no_online_fleet_can_serve_fails_saying_why() -> None:
+    """With a robot gone for good, a three-robot task posted later fails at
+    once with the reason; a single task still completes; with the robot due back
+    the team task waits instead."""
+    robots = [("a", [2.0, 2.0, 0.0]), ("b", [6.0, 2.0, 0.0]), ("c", [10.0, 2.0, 0.0])]
+    tasks = [
+        {
+            "id": "team",
+            "pickup": [15.0, 10.0],
+            "dropoff": [25.0, 10.0],
+            "robots_required": 3,
+            "release_time": 3.0,
+        },
+        {
+            "id": "one",
+            "pickup": [5.0, 8.0],
+            "dropoff": [8.0, 12.0],
+            "release_time": 3.0,
+        },
+    ]
+    gone = [{"time": 1.0, "robot": "c", "type": "offline"}]
+    res = Simulation(_floor(robots, tasks, gone)).run(200)
+    team = res.tasks["team"]
+    assert team.status == "failed"
+    assert team.reason == "needs 3 robots but only 2 are online and none is due back"
+    assert res.tasks["one"].status == "completed"
+    back = [*gone, {"time": 60.0, "robot": "c", "type": "online"}]
+    sim = Simulation(_floor(robots, tasks, back))
+    while sim.time < 30.0:
+        sim.tick()
+    assert sim.records["team"].status == "queued"
+
+
 def test_queued_work_is_not_shuffled_between_robots_for_nothing() -> None:
     """Tasks arrive one by one while two robots work; each batch searches the
     queued work again with the new task. A queued task moves to another robot

@@ -7,6 +7,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from app.simulation import FINAL, Simulation
 
 __all__ = ["BatteryView", "RobotView", "Snapshot", "SnapshotBuilder", "TeamView"]
@@ -84,6 +86,8 @@ class SnapshotBuilder:
         self.sim = sim
         self.tally_every = tally_every
         self._tally: tuple[int, dict[str, int], tuple[OpenTask, ...]] | None = None
+        # each robot's path as last shown: (the array, its length, its tail)
+        self._paths: dict[str, tuple[np.ndarray, int, tuple[Any, ...]]] = {}
         self.drivers: dict[str, dict[str, str]] = {
             r.id: r.driver.model_dump() for r in sim.scenario.robots if r.driver
         }
@@ -117,7 +121,7 @@ class SnapshotBuilder:
             )
             path = ex.path_of(rid)
             if path is not None:
-                paths[rid] = tuple((float(p[0]), float(p[1])) for p in path)
+                paths[rid] = self._path_view(rid, path)
         teams = tuple(
             TeamView(
                 t.task,
@@ -144,6 +148,18 @@ class SnapshotBuilder:
             frozenset(ex.sensed_obstacles),
             self._allocation(),
         )
+
+    def _path_view(
+        self, robot_id: str, path: np.ndarray
+    ) -> tuple[tuple[float, float], ...]:
+        """A path as plain tuples. Paths are replaced when planned again, and only
+        their first point is moved in place (planned traffic), so the rest is
+        converted once per path, not every tick."""
+        got = self._paths.get(robot_id)
+        if got is None or got[0] is not path or got[1] != len(path):
+            rest = tuple((float(p[0]), float(p[1])) for p in path[1:])
+            got = self._paths[robot_id] = (path, len(path), rest)
+        return ((float(path[0, 0]), float(path[0, 1])), *got[2])
 
     def _battery(self, robot_id: str) -> BatteryView | None:
         ex = self.sim.executor

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 import scenarios
@@ -331,3 +332,29 @@ def test_cli_simulate_bad_scenario_names_the_field(
     code = main(["simulate", str(tmp_path / "missing.json")])
     _, err = capsys.readouterr()
     assert code == 2 and "missing.json" in err
+
+
+def test_snapshot_paths_follow_replans_and_the_first_point_moved_in_place() -> None:
+    """The snapshot's paths are the executor's: a new path replaces the old, and
+    a first point moved in place (as planned traffic does) shows at once, though
+    the rest of a path is converted once."""
+    from app.runtime.snapshot import SnapshotBuilder
+
+    sim = Simulation(
+        _floor(
+            [("a", [2.0, 2.0, 0.0])],
+            [{"id": "t", "pickup": [20.0, 3.0], "dropoff": [20.0, 15.0]}],
+        )
+    )
+    snaps = SnapshotBuilder(sim)
+    sim.tick()
+    path = sim.executor.path_of("a")
+    assert path is not None and len(path) >= 2
+    shown = snaps.build(1).paths["a"]
+    assert shown == tuple((float(x), float(y)) for x, y in path)
+    path[0] = (3.5, 2.5)
+    assert snaps.build(2).paths["a"][0] == (3.5, 2.5)
+    assert snaps.build(2).paths["a"][1:] == shown[1:]
+    new = np.array([[3.0, 2.0], [9.0, 9.0], [20.0, 3.0]])
+    sim.executor.fleet.robot("a").path = new  # planned again
+    assert snaps.build(3).paths["a"] == ((3.0, 2.0), (9.0, 9.0), (20.0, 3.0))

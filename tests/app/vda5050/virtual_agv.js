@@ -14,7 +14,7 @@ const controller = new AgvController(
         initialPosition: {
             mapId, x: Number(x), y: Number(y), theta: Number(theta), lastNodeId: "",
         },
-        vehicleSpeed: 1.0,
+        vehicleSpeed: 2.0,
     },
 );
 controller.start().then(

@@ -286,3 +286,18 @@ def test_simulate_takes_the_deadline_switches() -> None:
     assert args.replan_queued == "off"
     with pytest.raises(SystemExit):
         _parser().parse_args(["simulate", "x", "--replan-queued", "sometimes"])
+
+
+def test_agv_refuses_a_bad_serial_pose_or_broker_naming_it(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """dispatcher agv: a serial that is no topic level, a pose that is not three
+    numbers, a broker URL that is not mqtt://: one line each, exit 2."""
+    assert main(["agv", "--serial", "a/b", "--pose", "1,2,0"]) == 2
+    assert "--serial" in capsys.readouterr().err
+    assert main(["agv", "--serial", "a1", "--pose", "1,2,0", "--mqtt", "http://x"]) == 2
+    assert "--mqtt" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:
+        main(["agv", "--serial", "a1", "--pose", "1,2"])
+    assert info.value.code == 2
+    assert "x,y,theta" in capsys.readouterr().err

@@ -305,13 +305,12 @@ def create_engine_for(url: str, application_name: str | None = None) -> Engine:
         url = "postgresql+psycopg://" + url[len("postgresql://") :]
     # a session left idle inside a transaction (a process hung by SIGSTOP) is ended
     # by the server, so the locks it held cannot keep a standby from taking over
-    return create_engine(
-        url,
-        pool_pre_ping=True,
-        connect_args={
-            "options": f"-c idle_in_transaction_session_timeout={IDLE_TX_MS}"
-        },
-    )
+    args: dict[str, Any] = {
+        "options": f"-c idle_in_transaction_session_timeout={IDLE_TX_MS}"
+    }
+    if application_name:
+        args["application_name"] = application_name[:63]
+    return create_engine(url, pool_pre_ping=True, connect_args=args)
 
 
 IDLE_TX_MS = 3000

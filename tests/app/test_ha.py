@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import sqlalchemy
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
@@ -92,13 +91,13 @@ def test_racing_standbys_take_an_expired_lease_once(engine: Any) -> None:
 def test_a_holder_hung_mid_transaction_is_evicted(pg_url: str, engine: Any) -> None:
     """A lapsed holder whose open transaction holds the lease row blocks the
     compare-and-set (it times out, not hangs); ending the holder's sessions lets
-    the standby take over."""
+    the standby take over. The holder's engine is the service's own
+    (``create_engine_for``): its sessions must carry the instance's name."""
     from sqlalchemy.exc import OperationalError
 
-    hung = sqlalchemy.create_engine(
-        pg_url.replace("postgresql://", "postgresql+psycopg://", 1),
-        connect_args={"application_name": "old"},
-    )
+    from app.db import create_engine_for
+
+    hung = create_engine_for(pg_url, application_name="old")
     old = Lease(hung, "old", ttl_s=0.3)
     assert old.acquire() == 1
     conn = hung.connect()

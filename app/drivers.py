@@ -208,11 +208,11 @@ class Vda5050Drivers:
     def _broker_lost(self, sim: Simulation) -> None:
         for link in self.links.values():
             v = link.vehicle
-            if self._usable(v):
-                v.connection = "OFFLINE"
+            was = self._usable(v)
+            v.connection = "OFFLINE"
+            if was:
                 v.drop_order()
                 sim.set_online(link.robot, False, "the MQTT broker is unreachable")
-            v.connection = "OFFLINE"
 
     def _reject(self, reason: str, detail: str) -> None:
         log.warning("VDA 5050 message rejected (%s): %s", reason, detail)
@@ -310,11 +310,7 @@ class Vda5050Drivers:
         rec = sim.records.get(task_id)
         if rec is None or rec.status in FINAL:
             return
-        sim.on_cancel = None
-        try:
-            sim.cancel(task_id, reason)
-        finally:
-            sim.on_cancel = self._cancel_requested
+        sim.cancel(task_id, reason, confirmed=True)
 
     def _cancel_requested(self, task_id: str, reason: str) -> bool:
         """A cancel of a task on a vehicle waits for it to confirm ``cancelOrder``."""
@@ -407,10 +403,11 @@ class Vda5050Drivers:
         if job is None:
             return
         here = ex.position(link.robot)
-        first = self._leg(ex, here, job.pickup)
-        second = self._leg(ex, job.pickup, job.dropoff)
         if math.dist(here, job.pickup) < NODE_MIN_M:
-            first = [job.pickup]
+            first = [job.pickup]  # it stands there: the order starts at the pick
+        else:
+            first = self._leg(ex, here, job.pickup)
+        second = self._leg(ex, job.pickup, job.dropoff)
         points = list(first) + list(second[1:])
         pick = len(first) - 1
         names: list[str | None] = [None] * len(points)

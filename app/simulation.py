@@ -202,15 +202,23 @@ class Simulation:
             self._submit(task, self.time)
         return rec
 
-    def cancel(self, task_id: str, reason: str = "canceled") -> TaskRecord:
+    def cancel(
+        self, task_id: str, reason: str = "canceled", confirmed: bool = False
+    ) -> TaskRecord:
         """Stop a task in whatever state it is; a carrying team sets its load down.
-        Raises :class:`InvalidInput` for an unknown or finished task."""
+        A driver's ``on_cancel`` may hold it until its vehicle stopped (it then
+        cancels ``confirmed``). Raises :class:`InvalidInput` for an unknown or
+        finished task."""
         rec = self.records.get(task_id)
         if rec is None:
             raise InvalidInput(f"task {task_id!r}: unknown")
         if rec.status in FINAL:
             raise InvalidInput(f"task {task_id!r}: already {rec.status}")
-        if self.on_cancel is not None and self.on_cancel(task_id, reason):
+        if (
+            not confirmed
+            and self.on_cancel is not None
+            and self.on_cancel(task_id, reason)
+        ):
             return rec  # its driver stops the vehicle first, then cancels it
         ev = self.executor.abort(task_id, reason)
         robots = ev.robots if ev is not None else rec.robots

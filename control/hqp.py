@@ -13,6 +13,12 @@ first), then the level's task is solved within the relaxed bounds, and the resul
 the rows that were relaxed. A relaxation, once made, is inherited by the levels below.
 OSQP workspaces are kept across ticks per level and shape (fixed sparsity, values
 updated, warm-started); OSQP's types never leave this module.
+
+Most ticks no inequality binds: a team in open floor, wheels below their limits. A
+level's least-squares optimum within the frozen rows is then found in closed form (in
+the null space of what is frozen) and, if it satisfies every inequality of the levels so
+far, it is the QP's optimum exactly (the problem is convex), so OSQP is not called. Only
+when a row would be violated does the level go to OSQP.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import osqp
 from scipy import sparse
+from scipy.linalg import lapack
 
 from control.limits import Inequality
 from control.tasks import Equality
@@ -139,7 +146,8 @@ class Level(NamedTuple):
 @dataclass(frozen=True)
 class LevelResult:
     """How one level went: status, residual ``||A x - b||``, rank frozen before it,
-    and whether OSQP's polish refined the answer (else it is as accurate as ``eps``)."""
+    whether OSQP's polish refined the answer (else it is as accurate as ``eps``), and
+    whether no inequality bound, so the closed form gave it exactly (no OSQP call)."""
 
     name: str
     status: str
@@ -148,6 +156,7 @@ class LevelResult:
     iterations: int
     relaxed: tuple[str, ...] = ()
     polished: bool = False
+    closed_form: bool = False
 
 
 @dataclass(frozen=True)
@@ -186,6 +195,8 @@ class HQPSolver:
     up afresh every level, for comparison). ``slack_weight``: cost of a unit of
     relaxation at priority 0, times 10 per priority step. ``max_workspaces``: shapes
     kept (obstacles coming and going make new shapes; the least recently used go).
+    ``closed_form``: solve a level with no binding inequality without OSQP (False
+    sends every level to OSQP, for comparison).
     """
 
     eps: float = 1e-5
@@ -195,6 +206,7 @@ class HQPSolver:
     rank_tol: float = 1e-7
     slack_weight: float = 1.0
     reuse: bool = True
+    closed_form: bool = True
     max_workspaces: int = 64
     _cache: OrderedDict[tuple, _Workspace] = field(
         default_factory=OrderedDict, repr=False
@@ -211,6 +223,7 @@ class HQPSolver:
         N = n_vars
         E = np.zeros((0, N))
         e = np.zeros(0)
+        null = np.eye(N)  # orthonormal rows spanning what E leaves free
         inherited: list[tuple[Inequality, np.ndarray]] = []
         x = np.zeros(N)
         results = []
@@ -230,10 +243,25 @@ class HQPSolver:
                 continue
             weight = self.min_norm_weight if last else self.regularization
             constraints = level.constraints
+            relaxed: tuple[str, ...] = ()
+            free = (
+                self._free(A, b, weight, x, null, inherited, constraints)
+                if self.closed_form
+                else None
+            )
+            if free is not None:
+                x = free
+                inherited.extend((c, c.d) for c in constraints)
+                residual = float(np.linalg.norm(A @ x - b)) if len(b) else 0.0
+                results.append(
+                    LevelResult(level.name, "solved", residual, rank, 0, (), True, True)
+                )
+                if len(b) and not last:
+                    E, e, null = self._freeze(E, A, x)
+                continue
             status, x_new, it, _ = self._qp(
                 k, N, A, b, weight, E, e, inherited, constraints, soft=False
             )
-            relaxed: tuple[str, ...] = ()
             if status in ("infeasible", "max_iter", "unbounded") and any(
                 c.soft for c in constraints
             ):
@@ -277,19 +305,56 @@ class HQPSolver:
                 )
             )
             if len(b) and not last:
-                E, e = self._freeze(E, A, x)
+                E, e, null = self._freeze(E, A, x)
         return HQPResult(
             x, tuple(results), tuple(relaxed_all), time.perf_counter() - t0
         )
 
     def _freeze(
         self, E: np.ndarray, A: np.ndarray, x: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """An orthonormal basis of the rows of ``[E; A]``, its values at ``x``, and
+        the basis of what it leaves free (one SVD gives both)."""
         M = np.vstack([E, A])
-        _, s, vt = np.linalg.svd(M, full_matrices=False)
-        keep = s > self.rank_tol * max(1.0, float(s[0]) if len(s) else 1.0)
-        basis = vt[keep]
-        return basis, basis @ x
+        _, s, vt, info = lapack.dgesdd(M, compute_uv=1, full_matrices=1)
+        if info != 0:  # pragma: no cover - LAPACK's divide and conquer gave up
+            _, s, vt = np.linalg.svd(M, full_matrices=True)
+        rank = int(np.count_nonzero(s > self.rank_tol * max(1.0, float(s[0]))))
+        basis = vt[:rank]
+        return basis, basis @ x, vt[rank:]
+
+    @staticmethod
+    def _free(
+        A: np.ndarray,
+        b: np.ndarray,
+        weight: float,
+        x: np.ndarray,
+        null: np.ndarray,
+        inherited: list[tuple[Inequality, np.ndarray]],
+        new: tuple[Inequality, ...],
+    ) -> np.ndarray | None:
+        """The level's optimum with no inequality binding, or None if it violates one.
+
+        Over ``x + Z' y`` (``Z``: ``null``, so the frozen rows keep their values)
+        ``||A x - b||^2 + w ||x||^2`` is least at ``(B'B + w I) y = B'c - w Z x`` with
+        ``B = A Z'`` and ``c = b - A x``; a point of the convex problem's feasible set
+        where its objective is least without the inequalities is its optimum.
+        """
+        B = A @ null.T
+        rhs = B.T @ (b - A @ x) - weight * (null @ x)
+        H = B.T @ B
+        H.flat[:: len(H) + 1] += weight
+        _, y, info = lapack.dposv(H, rhs)
+        if info != 0:
+            return None
+        out: np.ndarray = x + null.T @ y
+        for c, d in inherited:
+            if not (c.C @ out <= d).all():
+                return None
+        for c in new:
+            if not (c.C @ out <= c.d).all():
+                return None
+        return out
 
     @staticmethod
     def _relax(

@@ -95,7 +95,8 @@ def test_infeasible_obstacle_is_relaxed_and_named(rng, husky: DiffDrive) -> None
 
 def test_kept_workspace_gives_the_fresh_answer(rng, husky: DiffDrive) -> None:
     """Warm-started, updated workspaces solve the same problems as fresh ones."""
-    kept, fresh = HQPSolver(), HQPSolver(reuse=False)
+    kept = HQPSolver(closed_form=False)
+    fresh = HQPSolver(reuse=False, closed_form=False)
     for _ in range(5):
         f, st = _team(rng, 4)
         nav = NavigationTask(f, max_speed=0.5)
@@ -132,7 +133,7 @@ def test_polish_status_is_reported(rng, husky: DiffDrive) -> None:
 def test_workspace_cache_is_bounded(rng, husky: DiffDrive) -> None:
     """Ever new constraint shapes (obstacles coming and going) do not grow the cache
     past its bound; the least recently used shape is dropped."""
-    solver = HQPSolver(max_workspaces=3)
+    solver = HQPSolver(max_workspaces=3, closed_form=False)
     f, st = _team(rng, 3)
     form = FormationTask(f).equation(st)
     for k in range(6):
@@ -140,6 +141,48 @@ def test_workspace_cache_is_bounded(rng, husky: DiffDrive) -> None:
         limits = (ObstacleLimit(1.0).inequality(st, obstacles),)
         assert solver.solve(6, [Level("formation", form, limits)]).ok
     assert len(solver._cache) == 3
+
+
+def test_a_level_no_inequality_binds_is_solved_in_closed_form(
+    rng, husky: DiffDrive
+) -> None:
+    """With the wheels below their limits both levels are solved without OSQP, to
+    OSQP's answer where the levels fix the command, and to the exact minimum-norm
+    least-squares command where they leave freedom (OSQP stops within its tolerance
+    of that objective, its command anywhere along the flat directions); a binding
+    limit still goes to OSQP."""
+    closed, solver = HQPSolver(), HQPSolver(closed_form=False)
+    for _ in range(5):
+        f = Formation.polygon(4, 2.0)
+        heading = rng.normal(0.0, 0.1, 4)
+        st = TeamState(
+            np.column_stack([f.offsets + rng.normal(0, 0.02, (4, 2)), heading]), 0.2
+        )
+        nav = NavigationTask(f, max_speed=0.3)
+        nav.set_target(3.0, 0.5, None)
+        form = FormationTask(f).equation(st)
+        limits = (WheelSpeedLimit(husky).inequality(st),)
+        levels = [
+            Level("formation", form, limits),
+            Level("navigation", nav.equation(st)),
+        ]
+        res = closed.solve(8, levels)
+        assert [lv.closed_form for lv in res.levels] == [True, True]
+        assert res.x == pytest.approx(solver.solve(8, levels).x, abs=1e-4)
+        one = closed.solve(8, levels[:1])
+        w = closed.min_norm_weight
+        exact = np.linalg.solve(form.A.T @ form.A + w * np.eye(8), form.A.T @ form.b)
+        assert one.levels[0].closed_form
+        assert one.x == pytest.approx(exact, abs=1e-8)
+    f, st = _team(rng, 4)
+    hard = Level(
+        "formation",
+        FormationTask(f, gain=50.0).equation(st),
+        (WheelSpeedLimit(husky).inequality(st),),
+    )
+    res = closed.solve(8, [hard])
+    assert not res.levels[0].closed_form and res.levels[0].iterations > 0
+    assert res.x == pytest.approx(solver.solve(8, [hard]).x, abs=1e-6)
 
 
 def test_osqp_polish_chatter_is_dropped_but_other_threads_still_print(

@@ -299,18 +299,13 @@ class FormationController:
     ) -> Inequality | None:
         pts = np.asarray(others[0], dtype=float).reshape(-1, 2)
         vel = np.asarray(others[1], dtype=float).reshape(-1, 2)
-        rows, qs, ws = [], [], []
-        for i in range(state.n):
-            d = np.hypot(*(pts - state.points[i]).T)
-            for k in np.flatnonzero(d < self.params.obstacle_range):
-                rows.append(i)
-                qs.append(pts[k])
-                ws.append(vel[k])
-        if not rows:
-            return None
-        return self.separation.inequality(
-            state, np.array(rows), np.array(qs), np.array(ws)
+        diff = state.points[:, None, :] - pts[None, :, :]
+        rows, which = np.nonzero(
+            np.hypot(diff[..., 0], diff[..., 1]) < self.params.obstacle_range
         )
+        if not len(rows):
+            return None
+        return self.separation.inequality(state, rows, pts[which], vel[which])
 
     def _stalled(self, distance: float) -> bool:
         if self.stage is not Stage.S2 or distance < self.params.goal_tolerance_m:

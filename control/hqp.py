@@ -23,6 +23,7 @@ when a row would be violated does the level go to OSQP.
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
@@ -252,7 +253,7 @@ class HQPSolver:
             if free is not None:
                 x = free
                 inherited.extend((c, c.d) for c in constraints)
-                residual = float(np.linalg.norm(A @ x - b)) if len(b) else 0.0
+                residual = _norm(A @ x - b)
                 results.append(
                     LevelResult(level.name, "solved", residual, rank, 0, (), True, True)
                 )
@@ -298,7 +299,7 @@ class HQPSolver:
             x = x_new
             inherited.extend((c, c.d) for c in constraints)
             relaxed_all.extend(relaxed)
-            residual = float(np.linalg.norm(A @ x - b)) if len(b) else 0.0
+            residual = _norm(A @ x - b)
             results.append(
                 LevelResult(
                     level.name, status, residual, rank, it, relaxed, self._polished
@@ -575,6 +576,11 @@ class HQPSolver:
                 polishing=True,
                 warm_starting=True,
             )
+
+
+def _norm(r: np.ndarray) -> float:
+    """The Euclidean norm of a vector, without np.linalg.norm's checks."""
+    return math.sqrt(float(r @ r))
 
 
 def _csc(

@@ -51,8 +51,11 @@ class DiffDrive:
 def offset_points(poses: np.ndarray, offset: float) -> np.ndarray:
     """Control points ``p_i = (x + l cos theta, y + l sin theta)`` (Eq. 2.3)."""
     poses = np.asarray(poses, dtype=float).reshape(-1, 3)
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    return np.column_stack([poses[:, 0] + offset * c, poses[:, 1] + offset * s])
+    th = poses[:, 2]
+    out = poses[:, :2].copy()
+    out[:, 0] += offset * np.cos(th)
+    out[:, 1] += offset * np.sin(th)
+    return out
 
 
 def b_matrix(theta: float, offset: float) -> np.ndarray:
@@ -78,19 +81,24 @@ def jx(poses: np.ndarray, offset: float) -> np.ndarray:
 def wheel_speeds(commands: np.ndarray, model: DiffDrive) -> np.ndarray:
     """Left and right wheel speeds (rad/s) of Eq. 2.52, ``(n, 2)``."""
     u = np.asarray(commands, dtype=float).reshape(-1, 2)
-    half = 0.5 * model.wheel_base * u[:, 1]
-    return np.column_stack([u[:, 0] - half, u[:, 0] + half]) / model.wheel_radius
+    half = (0.5 * model.wheel_base) * u[:, 1:]
+    return np.concatenate((u[:, :1] - half, u[:, :1] + half), axis=1) / (
+        model.wheel_radius
+    )
 
 
 def saturate(commands: np.ndarray, model: DiffDrive) -> np.ndarray:
     """Scale each robot's command down so neither wheel exceeds its limit."""
     u = np.asarray(commands, dtype=float).reshape(-1, 2)
-    peak = np.abs(wheel_speeds(u, model)).max(axis=1)
-    scale = np.where(
-        peak > model.max_wheel_speed,
-        model.max_wheel_speed / np.maximum(peak, 1e-12),
-        1.0,
+    # the faster wheel turns at (|v| + b/2 |omega|) / r
+    peak = (np.abs(u[:, 0]) + (0.5 * model.wheel_base) * np.abs(u[:, 1])) / (
+        model.wheel_radius
     )
+    over = peak > model.max_wheel_speed
+    if not over.any():
+        return u.copy()
+    scale = np.ones(len(u))
+    scale[over] = model.max_wheel_speed / peak[over]
     return u * scale[:, None]
 
 

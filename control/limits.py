@@ -178,11 +178,15 @@ class MemberSeparation:
         self.gain = float(gain)
         self.reach = float(reach)
         self.priority = priority
+        self._pairs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def inequality(self, state: TeamState) -> Inequality | None:
         """Rows for every pair of members within ``reach``; None if none is."""
         p = state.points
-        i, j = np.triu_indices(state.n, 1)
+        pairs = self._pairs.get(state.n)
+        if pairs is None:
+            pairs = self._pairs[state.n] = np.triu_indices(state.n, 1)
+        i, j = pairs
         diff = p[i] - p[j]
         dist = np.hypot(diff[:, 0], diff[:, 1])
         near = dist < self.reach

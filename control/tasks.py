@@ -58,10 +58,19 @@ class TeamState:
             object.__setattr__(self, "Jx", jx(poses, self.offset))
             return
         half = np.asarray(self.turn, dtype=float).reshape(-1) / 2
-        mid = poses.copy()
-        mid[:, 2] += half
-        scale = np.repeat(np.sinc(half / np.pi), 2)
-        object.__setattr__(self, "Jx", jx(mid, self.offset) * scale[None, :])
+        # J(theta + turn/2) sinc(turn/2), block by block (jx's layout, scaled)
+        th = poses[:, 2] + half
+        k = np.sinc(half / np.pi)
+        c, s = np.cos(th) * k, np.sin(th) * k
+        n = len(poses)
+        out = np.zeros((2 * n, 2 * n))
+        flat = out.reshape(-1)
+        i = np.arange(n) * (4 * n + 2)  # flat index of block i's top-left entry
+        flat[i] = c
+        flat[i + 1] = -self.offset * s
+        flat[i + 2 * n] = s
+        flat[i + 2 * n + 1] = self.offset * c
+        object.__setattr__(self, "Jx", out)
 
     @property
     def n(self) -> int:
@@ -117,18 +126,18 @@ class FormationTask:
         p = np.asarray(points, dtype=float).reshape(-1, 2)
         n = len(p)
         if self._ends is None:
-            edges = self.formation.edges
-            i = np.array([e[0] for e in edges])
-            j = np.array([e[1] for e in edges])
+            i, j = self._edge_i, self._edge_j
             diff = p[j] - p[i]
             d = np.hypot(diff[:, 0], diff[:, 1])
             unit = diff / np.maximum(d, 1e-12)[:, None]
-            J = np.zeros((len(edges), 2 * n))
-            rows = np.arange(len(edges))
-            J[rows, 2 * i] = -unit[:, 0]
-            J[rows, 2 * i + 1] = -unit[:, 1]
-            J[rows, 2 * j] = unit[:, 0]
-            J[rows, 2 * j + 1] = unit[:, 1]
+            J = np.zeros((len(i), 2 * n))
+            # row r's entries at columns 2i, 2i+1 (-unit) and 2j, 2j+1 (+unit)
+            flat = J.reshape(-1)
+            base = np.arange(len(i)) * (2 * n)
+            flat[base + 2 * i] = -unit[:, 0]
+            flat[base + 2 * i + 1] = -unit[:, 1]
+            flat[base + 2 * j] = unit[:, 0]
+            flat[base + 2 * j + 1] = unit[:, 1]
             return d, J
         a, b = self._ends
         e = p[b] - p[a]
@@ -225,24 +234,26 @@ class NavigationTask:
     def pose(self, points: np.ndarray) -> np.ndarray:
         """Centroid and load heading ``[x_c, y_c, theta]`` of the control points."""
         p = np.asarray(points, dtype=float).reshape(-1, 2)
-        X, Y = self.c @ p[:, 0], self.c @ p[:, 1]
-        centre = p.mean(axis=0)
-        return np.array(
-            [centre[0], centre[1], float(wrap_angle(math.atan2(Y, X) - self.alpha))]
-        )
+        X, Y = self.c @ p
+        cx, cy = p.sum(axis=0) / len(p)
+        a = math.atan2(Y, X) - self.alpha
+        return np.array([cx, cy, math.atan2(math.sin(a), math.cos(a))])
 
     def features(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``[x_c, y_c, theta_c]`` and the Jacobian of Eq. 2.45, ``(3, 2n)``."""
         p = np.asarray(points, dtype=float).reshape(-1, 2)
+        return self.pose(p), self._jacobian(p)
+
+    def _jacobian(self, p: np.ndarray) -> np.ndarray:
         n = len(p)
-        X, Y = self.c @ p[:, 0], self.c @ p[:, 1]
+        X, Y = self.c @ p
         q = X * X + Y * Y
         J = np.zeros((3, 2 * n))
         J[0, 0::2] = 1.0 / n
         J[1, 1::2] = 1.0 / n
         J[2, 0::2] = -Y * self.c / q
         J[2, 1::2] = X * self.c / q
-        return self.pose(p), J
+        return J
 
     def error(self, points: np.ndarray) -> np.ndarray:
         """Pose minus target, heading wrapped (0 when holding the heading)."""
@@ -255,19 +266,16 @@ class NavigationTask:
         """``J_n J_x u = sdot* - (lambda_p e_p, lambda_theta e_theta)`` (Eq. 2.47);
         the position term is capped at ``max_speed`` (m/s) and the turn at ``max_turn``
         (rad/s), so a far goal does not drive the wheels into their limits."""
-        _, J = self.features(state.points)
+        J = self._jacobian(state.points)
         e = self.error(state.points) if error is None else error
-        push = np.array(
-            [
-                -self.gain_position * e[0],
-                -self.gain_position * e[1],
-                -self.gain_heading * e[2],
-            ]
-        )
+        px = -self.gain_position * float(e[0])
+        py = -self.gain_position * float(e[1])
+        pt = -self.gain_heading * float(e[2])
         if self.max_speed is not None:
-            norm = float(np.hypot(push[0], push[1]))
+            norm = math.hypot(px, py)
             if norm > self.max_speed:
-                push[:2] *= self.max_speed / norm
+                px, py = px * self.max_speed / norm, py * self.max_speed / norm
         if self.max_turn is not None:
-            push[2] = float(np.clip(push[2], -self.max_turn, self.max_turn))
+            pt = min(max(pt, -self.max_turn), self.max_turn)
+        push = np.array([px, py, pt])
         return Equality(J @ state.Jx, self.velocity + push, "navigation")

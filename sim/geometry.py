@@ -17,6 +17,7 @@ __all__ = [
     "Box",
     "Circle",
     "Shape",
+    "Shapes",
     "closest_on_rects",
     "polyline_distance",
     "shape_of",
@@ -74,6 +75,76 @@ class Box:
 
 
 Shape = Circle | Box
+
+
+class Shapes:
+    """Many shapes packed into arrays, every point against every shape in one pass.
+
+    Each shape is a rounded box: a box of half-sizes ``half`` turned by its yaw, grown
+    by ``radius`` (a circle is a box of no size, a box has no radius), so one formula
+    serves both and the closest points are what each shape's own ``closest`` gives."""
+
+    def __init__(self, shapes: list[Shape] | tuple[Shape, ...]) -> None:
+        self.shapes = tuple(shapes)
+        k = len(self.shapes)
+        boxes = [s if isinstance(s, Box) else None for s in self.shapes]
+        self.centre = np.array([s.center for s in self.shapes], dtype=float).reshape(
+            k, 2
+        )
+        yaw = [0.0 if b is None else b.yaw for b in boxes]
+        self.cos = np.array([math.cos(a) for a in yaw])
+        self.sin = np.array([math.sin(a) for a in yaw])
+        self.hx = np.array([0.0 if b is None else b.size[0] / 2 for b in boxes])
+        self.hy = np.array([0.0 if b is None else b.size[1] / 2 for b in boxes])
+        self.radius = np.array(
+            [s.radius if isinstance(s, Circle) else 0.0 for s in self.shapes]
+        )
+        # no point farther than this from a centre is within 0 of the shape
+        self.bound = np.hypot(self.hx, self.hy) + self.radius
+
+    def __len__(self) -> int:
+        return len(self.shapes)
+
+    def _parts(
+        self, points: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The clamped box point in each shape's frame, the offset from it, and its
+        length, ``(n, k)`` each."""
+        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        dx = p[:, None, 0] - self.centre[:, 0]
+        dy = p[:, None, 1] - self.centre[:, 1]
+        c, s = self.cos, self.sin
+        lx, ly = c * dx + s * dy, c * dy - s * dx
+        qx, qy = np.clip(lx, -self.hx, self.hx), np.clip(ly, -self.hy, self.hy)
+        ex, ey = lx - qx, ly - qy
+        return qx, qy, ex, ey, np.hypot(ex, ey)
+
+    def closest(self, points: np.ndarray) -> np.ndarray:
+        """Every shape's closest boundary-or-inside point to each point,
+        ``(n, k, 2)``."""
+        qx, qy, ex, ey, dist = self._parts(points)
+        r = self.radius
+        scale = np.where(dist > r, r / np.maximum(dist, 1e-12), 1.0)
+        qx += ex * scale
+        qy += ey * scale
+        c, s = self.cos, self.sin
+        out = np.empty((*qx.shape, 2))
+        out[..., 0] = c * qx - s * qy + self.centre[:, 0]
+        out[..., 1] = s * qx + c * qy + self.centre[:, 1]
+        return out
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Distance from each point to each shape (0 inside), ``(n, k)``."""
+        return np.maximum(self._parts(points)[4] - self.radius, 0.0)
+
+    def within(self, points: np.ndarray, reach: float) -> np.ndarray:
+        """Whether each point may be within ``reach`` of each shape, ``(n, k)``: a
+        cheap test on bounding circles, true for every pair that is."""
+        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        d = np.hypot(
+            p[:, None, 0] - self.centre[:, 0], p[:, None, 1] - self.centre[:, 1]
+        )
+        return d < self.bound + reach
 
 
 def shape_of(spec: CircleObstacle | BoxObstacle) -> Shape:

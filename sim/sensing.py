@@ -7,20 +7,21 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from sim.geometry import Shape
+from sim.geometry import Shape, Shapes
 
 __all__ = ["closest_points", "sense", "share"]
 
 
 def closest_points(
-    points: np.ndarray, shapes: Sequence[Shape]
+    points: np.ndarray, shapes: Sequence[Shape] | Shapes
 ) -> tuple[np.ndarray, np.ndarray]:
     """Every shape's closest point to every point ``(n, 2)``: ``(n, k, 2)``, and
     the distances ``(n, k)`` (0 inside a shape)."""
     p = np.asarray(points, dtype=float).reshape(-1, 2)
-    if not shapes:
+    if not len(shapes):
         return np.zeros((len(p), 0, 2)), np.zeros((len(p), 0))
-    closest = np.stack([s.closest(p) for s in shapes], axis=1)
+    packed = shapes if isinstance(shapes, Shapes) else Shapes(list(shapes))
+    closest = packed.closest(p)
     dist = np.hypot(closest[..., 0] - p[:, None, 0], closest[..., 1] - p[:, None, 1])
     return closest, dist
 

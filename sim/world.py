@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from control import DiffDrive, integrate, offset_points, saturate
-from sim.geometry import Box, Shape, shape_of
+from sim.geometry import Box, Shape, Shapes, shape_of
 from sim.neighbours import RackIndex, pairs_within
 from sim.scenario import Scenario
 
@@ -70,6 +70,7 @@ class World:
         self.ids = [r.id for r in self.scenario.robots]
         self.poses = np.array([r.pose for r in self.scenario.robots], dtype=float)
         self.obstacles: list[Shape] = [shape_of(o) for o in self.scenario.obstacles]
+        self.shapes = Shapes(self.obstacles)
         self.racks = [
             Box(((x0 + x1) / 2, (y0 + y1) / 2), (x1 - x0, y1 - y0))
             for x0, y0, x1, y1 in self.scenario.map.racks
@@ -114,8 +115,9 @@ class World:
         centres = self.poses[:, :2]
         r = self.radius
         if self.obstacles:
-            d = np.column_stack([s.distance(centres) for s in self.obstacles])
-            touch = d < r
+            touch = self.shapes.within(centres, r)
+            if touch.any():
+                touch = self.shapes.distance(centres) < r
             self.collisions.robot_obstacle += int((touch & ~self._touch_obstacle).sum())
             self._touch_obstacle = touch
         n = len(centres)

@@ -39,16 +39,17 @@ class SensedMap:
         shapes = world.obstacles
         if not shapes:
             return [np.zeros((0, 2)) for _ in fleet.robots]
-        closest, dist = closest_points(true_pts, shapes)
+        if not world.shapes.within(true_pts, range_m).any():
+            return [np.zeros((0, 2)) for _ in fleet.robots]
+        closest, dist = closest_points(true_pts, world.shapes)
         near = dist < range_m
         shift = est_pts - true_pts
-        out = []
-        for k in range(len(true_pts)):
-            pts = closest[k][near[k]]
-            if len(pts):
-                pts = pts + shift[k]
-                self._draw(pts)
-            out.append(pts)
+        empty = np.zeros((0, 2))
+        out = [empty] * len(true_pts)
+        for k in np.flatnonzero(near.any(axis=1)).tolist():
+            out[k] = closest[k][near[k]] + shift[k]
+        if near.any():
+            self._draw(np.vstack([out[k] for k in np.flatnonzero(near.any(axis=1))]))
         for j in np.flatnonzero(near.any(axis=0)):
             self.obstacles.add(int(j))
         return out
@@ -57,19 +58,20 @@ class SensedMap:
         planners = [self.planner, *self._team_planners.values()]
         for pl in planners:
             res = pl.warehouse.resolution / 2
+            inflation = pl.warehouse.inflation
+            cells = (pts[:, 0] / res).astype(np.int64) * 100000 + (
+                pts[:, 1] / res
+            ).astype(np.int64)
             new = []
-            for p in pts:
-                key = (
-                    pl.warehouse.inflation,
-                    int(p[0] / res) * 100000 + int(p[1] / res),
-                )
+            for k, cell in enumerate(cells.tolist()):
+                key = (inflation, cell)
                 if key not in self._point_cells:
                     self._point_cells.add(key)
-                    new.append(p)
+                    new.append(k)
             if new:
-                pl.add_points(np.array(new))
+                pl.add_points(pts[new])
                 if pl is self.planner:
-                    self._seen_points.append(np.array(new))
+                    self._seen_points.append(pts[new])
 
     def team_planner(self, formation: Formation) -> Planner:
         """The planner for a shape's footprint (one per reach, made on first use with

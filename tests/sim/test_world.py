@@ -9,7 +9,7 @@ import pytest
 
 import scenarios
 from sim import load_scenario
-from sim.geometry import Box, Circle
+from sim.geometry import Box, Circle, Shapes
 from sim.sensing import sense, share
 from sim.world import Noise, World
 
@@ -30,6 +30,26 @@ def test_rotated_box_closest_point() -> None:
     assert b.closest(far) == pytest.approx(np.array([[math.sqrt(2.0), 0.0]]))
     assert b.distance(far)[0] == pytest.approx(5.0 - math.sqrt(2.0))
     assert b.distance(np.array([[0.3, 0.3]]))[0] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_packed_shapes_answer_as_each_shape_does() -> None:
+    """Circles and turned boxes packed together give each shape's own closest points
+    and distances, inside and out, and the bounding test misses no contact."""
+    shapes = [
+        Box((1.0, 2.0), (2.0, 0.5), 0.3),
+        Circle((-1.0, 0.0), 0.7),
+        Box((0.0, -3.0), (1.0, 1.0)),
+        Circle((4.0, 4.0), 0.2),
+    ]
+    pts = np.random.default_rng(3).uniform(-5.0, 5.0, (400, 2))
+    pts[:2] = [[1.2, 2.1], [-1.1, 0.2]]  # inside a box and a circle
+    packed = Shapes(shapes)
+    own = np.stack([s.closest(pts) for s in shapes], axis=1)
+    dist = np.column_stack([s.distance(pts) for s in shapes])
+    assert packed.closest(pts) == pytest.approx(own, abs=1e-12)
+    assert packed.distance(pts) == pytest.approx(dist, abs=1e-12)
+    assert dist[0, 0] == 0.0 and dist[1, 1] == 0.0
+    assert packed.within(pts, 0.3)[dist < 0.3].all()
 
 
 def test_sensing_range_and_sharing() -> None:

@@ -91,7 +91,8 @@ class ControllerParams:
 @dataclass(frozen=True)
 class TickReport:
     """What one tick did: stage, inter-distance errors per edge (m), heading error
-    (rad), distance to the goal (m), solve time (s), relaxed rows, stall flag."""
+    (rad), distance to the goal (m), solve time (s), relaxed rows, stall flag, and
+    the team's pose ``[x, y, heading]`` from the control points it was given."""
 
     stage: Stage
     errors: np.ndarray
@@ -101,6 +102,7 @@ class TickReport:
     relaxed: tuple[str, ...]
     stalled: bool
     levels: tuple[LevelResult, ...]
+    pose: np.ndarray | None = None
 
     @property
     def max_error(self) -> float:
@@ -219,7 +221,8 @@ class FormationController:
         elif self.stage is Stage.S2 and worst > self.params.jump_m:
             self.stage = Stage.S1
             self._s1_since = self.time
-        err = self.navigation.error(state.points)
+        pose = self.navigation.pose(state.points)
+        err = self.navigation.error_at(pose)
         result, commands = self._solve_at(state, err, obstacles, others)
         # the Jacobian was taken at the heading the last command predicted; a turn
         # that changed since drifts the shape by about v dt (d omega dt) / 2 a step,
@@ -243,6 +246,7 @@ class FormationController:
             result.relaxed,
             self._stalled(distance),
             result.levels,
+            pose,
         )
 
     def _solve_at(

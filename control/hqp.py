@@ -224,7 +224,8 @@ class HQPSolver:
         N = n_vars
         E = np.zeros((0, N))
         e = np.zeros(0)
-        null = np.eye(N)  # orthonormal rows spanning what E leaves free
+        # orthonormal rows spanning what E leaves free (None: all of it)
+        null: np.ndarray | None = None
         inherited: list[tuple[Inequality, np.ndarray]] = []
         x = np.zeros(N)
         results = []
@@ -316,7 +317,7 @@ class HQPSolver:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """An orthonormal basis of the rows of ``[E; A]``, its values at ``x``, and
         the basis of what it leaves free (one SVD gives both)."""
-        M = np.vstack([E, A])
+        M = np.vstack([E, A]) if len(E) else A
         _, s, vt, info = lapack.dgesdd(M, compute_uv=1, full_matrices=1)
         if info != 0:  # pragma: no cover - LAPACK's divide and conquer gave up
             _, s, vt = np.linalg.svd(M, full_matrices=True)
@@ -330,7 +331,7 @@ class HQPSolver:
         b: np.ndarray,
         weight: float,
         x: np.ndarray,
-        null: np.ndarray,
+        null: np.ndarray | None,
         inherited: list[tuple[Inequality, np.ndarray]],
         new: tuple[Inequality, ...],
     ) -> np.ndarray | None:
@@ -341,14 +342,18 @@ class HQPSolver:
         ``B = A Z'`` and ``c = b - A x``; a point of the convex problem's feasible set
         where its objective is least without the inequalities is its optimum.
         """
-        B = A @ null.T
-        rhs = B.T @ (b - A @ x) - weight * (null @ x)
-        H = B.T @ B
-        H.flat[:: len(H) + 1] += weight
-        _, y, info = lapack.dposv(H, rhs)
+        if null is None:  # nothing frozen yet: Z = I, so x before does not matter
+            H = A.T @ A
+            H.flat[:: len(H) + 1] += weight
+            _, out, info = lapack.dposv(H, A.T @ b)
+        else:
+            B = A @ null.T
+            H = B.T @ B
+            H.flat[:: len(H) + 1] += weight
+            _, y, info = lapack.dposv(H, B.T @ (b - A @ x) - weight * (null @ x))
+            out = x + null.T @ y
         if info != 0:
             return None
-        out: np.ndarray = x + null.T @ y
         for c, d in inherited:
             if not (c.C @ out <= d).all():
                 return None

@@ -8,7 +8,7 @@ Safety distances are measured from the control points.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import NamedTuple, overload
 
 import numpy as np
 
@@ -35,7 +35,34 @@ class Inequality(NamedTuple):
     soft: bool
     priority: int
     mask: np.ndarray | None = None
-    row_names: tuple[str, ...] = ()
+    row_names: Sequence[str] = ()
+
+
+class RowNames(Sequence[str]):
+    """Names of rows about robots, ``"{prefix} r{a}"`` or ``"{prefix} r{a}-r{b}"``,
+    made only when read: the solver names rows only when it relaxes them."""
+
+    def __init__(
+        self, prefix: str, first: np.ndarray, second: np.ndarray | None = None
+    ) -> None:
+        self._prefix, self._first, self._second = prefix, first, second
+
+    def __len__(self) -> int:
+        return len(self._first)
+
+    @overload
+    def __getitem__(self, k: int) -> str: ...
+
+    @overload
+    def __getitem__(self, k: slice) -> Sequence[str]: ...
+
+    def __getitem__(self, k: int | slice) -> str | Sequence[str]:
+        if isinstance(k, slice):
+            return [self[i] for i in range(len(self))[k]]
+        a = int(self._first[k])
+        if self._second is None:
+            return f"{self._prefix} r{a}"
+        return f"{self._prefix} r{a}-r{int(self._second[k])}"
 
 
 def _robot_mask(robots: np.ndarray, n: int) -> np.ndarray:
@@ -161,7 +188,7 @@ def _point_rows(
     C[r, 2 * robots] = -gv
     C[r, 2 * robots + 1] = -gw
     d = gain * (dist - safety) - np.einsum("ij,ij->i", unit, vel)
-    names = tuple(f"{name} r{int(i)}" for i in robots)
+    names = RowNames(name, robots)
     return Inequality(C, d, name, True, priority, _robot_mask(robots, n), names)
 
 
@@ -204,7 +231,7 @@ class MemberSeparation:
         mask = np.zeros((len(i), n2), dtype=bool)
         for a in (2 * i, 2 * i + 1, 2 * j, 2 * j + 1):
             mask[rows, a] = True
-        names = tuple(f"member separation r{a}-r{b}" for a, b in zip(i, j, strict=True))
+        names = RowNames("member separation", i, j)
         return Inequality(
             -vi,
             self.gain * (dist - self.safety),

@@ -257,8 +257,11 @@ class NavigationTask:
 
     def error(self, points: np.ndarray) -> np.ndarray:
         """Pose minus target, heading wrapped (0 when holding the heading)."""
-        s = self.pose(points)
-        e = s - self.target
+        return self.error_at(self.pose(points))
+
+    def error_at(self, pose: np.ndarray) -> np.ndarray:
+        """:meth:`error` for a pose already found by :meth:`pose`."""
+        e = pose - self.target
         e[2] = 0.0 if self.hold_heading else float(wrap_angle(e[2]))
         return e
 

@@ -213,6 +213,9 @@ class TeamRun:
     errand: np.ndarray | None = None  # idle, sent to stay at this point (a charger)
     intruded_since: float = math.inf  # forming with another robot inside the shape
     made_way: int = 0  # times the members stepped back to let one out
+    # lengths to go from each point of ``path`` (m), made once for that path; its
+    # first point may move in place (planned traffic), and only those past it are read
+    path_togo: tuple[np.ndarray, list[float]] | None = None
 
     @property
     def reach(self) -> float:

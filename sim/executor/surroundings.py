@@ -50,8 +50,9 @@ class Surroundings:
     ) -> np.ndarray:
         """Robots not in ``rows`` whose centre is closer than ``radius`` to one of
         ``pts`` ``(m, 2)`` (a team's control points), ascending."""
-        found: set[int] = set()
-        for q in np.asarray(pts, dtype=float).reshape(-1, 2):
-            found.update(within(self.centres, q, radius).tolist())
-        found.difference_update(rows)
-        return np.array(sorted(found), dtype=int)
+        q = np.asarray(pts, dtype=float).reshape(-1, 2)
+        c = self.centres
+        d = np.hypot(c[:, None, 0] - q[:, 0], c[:, None, 1] - q[:, 1])
+        hit = (d < radius).any(axis=1)
+        hit[rows] = False
+        return np.flatnonzero(hit)

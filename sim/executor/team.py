@@ -9,7 +9,7 @@ import math
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from control import FormationController, Stage, TickReport
+from control import FormationController, Stage, TickReport, offset_points
 from sim.drive import lookahead_point
 from sim.executor.context import Context
 from sim.executor.endings import finish
@@ -215,8 +215,8 @@ def command(
     ctl = team.controller
     assert ctl is not None and team.path is not None
     poses = fleet.estimate[t.members]
-    pts = fleet.points_of(t.members)
-    centre = pts.mean(axis=0)
+    pts = offset_points(poses, fleet.model.offset)
+    centre = pts.sum(axis=0) / len(pts)
     if _intruded(ctx, t, near):
         commands[t.members] = 0.0
         if fleet.time - team.intruded_since >= params.make_way_after_s:
@@ -238,10 +238,13 @@ def command(
             ctl.set_goal(*t.job.dropoff, t.job.dropoff_heading)
         else:
             ctl.navigation.set_target(float(target[0]), float(target[1]), None)
-    obstacles = []
     reach = params.controller.obstacle_range
+    # the team shares what any member senses (Eq. 2.30): one pool, member by member
+    parts = []
     for m in t.members:
-        obstacles.append(np.vstack([seen[m], near.racks_of(m, reach)]))
+        parts.append(seen[m])
+        parts.append(near.racks_of(m, reach))
+    obstacles = [np.concatenate(parts)]
     others = None
     idx = near.robots_near(pts, reach, t.members)
     if len(idx):
@@ -261,14 +264,16 @@ def command(
         ctx.log.task("phase", t, Phase.CARRYING.value)
     if t.lifted:
         # the load is on: every tick counts toward the carry figures (true poses)
-        err = ctl.formation_task.errors(fleet.world.points[t.members])
+        true = offset_points(fleet.world.poses[t.members], fleet.model.offset)
+        err = ctl.formation_task.errors(true)
         worst = float(err.max()) if len(err) else 0.0
         rec.carry_max_interdistance_error_m = max(
             rec.carry_max_interdistance_error_m, worst
         )
-        rec.carry_sq_sum += float((err**2).mean()) if len(err) else 0.0
+        rec.carry_sq_sum += float(err @ err) / len(err) if len(err) else 0.0
         rec.carry_samples += 1
-        team.load_heading = float(ctl.navigation.pose(pts)[2])
+        assert rep.pose is not None
+        team.load_heading = float(rep.pose[2])
         _watch(ctx, t, centre, rep)
 
 
@@ -321,9 +326,8 @@ def _watch(ctx: Context, t: TaskRun, centre: np.ndarray, rep: TickReport) -> Non
     fleet, params, team = ctx.fleet, ctx.params, t.team
     assert team is not None and team.path is not None
     rest = team.path[team.seg + 1 :]
-    rem = float(np.hypot(*(centre - rest[0]))) if len(rest) else 0.0
-    if len(rest) > 1:
-        rem += float(np.hypot(*np.diff(rest, axis=0).T).sum())
+    rem = math.hypot(*(centre - rest[0])) if len(rest) else 0.0
+    rem += _length_after(team, team.seg + 1)
     if team.final:
         rem = rep.goal_distance + abs(rep.heading_error)
     if team.held:
@@ -347,6 +351,19 @@ def _watch(ctx: Context, t: TaskRun, centre: np.ndarray, rep: TickReport) -> Non
         team.last_replan = fleet.time
         fleet.counts.replans += 1
         plan_team(ctx, t)
+
+
+def _length_after(team: TeamRun, k: int) -> float:
+    """Length of the team's path from its point ``k`` on (m), from a table of
+    lengths to go made once per path."""
+    path = team.path
+    assert path is not None
+    if team.path_togo is None or team.path_togo[0] is not path:
+        seg = np.hypot(*np.diff(path, axis=0).T) if len(path) > 1 else np.zeros(0)
+        togo = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
+        team.path_togo = (path, togo.tolist())
+    togo = team.path_togo[1]
+    return float(togo[k]) if k < len(togo) else 0.0
 
 
 def progress(ctx: Context, t: TaskRun) -> None:
@@ -374,11 +391,11 @@ def progress(ctx: Context, t: TaskRun) -> None:
             team.record.completed = True
             finish(ctx, t, "completed", "")
             return
-    c = fleet.points_of(t.members).mean(axis=0)
     if (
         team.stall_since is not None
         and fleet.time - team.stall_since > params.give_up_s
     ):
+        c = fleet.points_of(t.members).mean(axis=0)
         finish(
             ctx,
             t,
@@ -393,6 +410,7 @@ def progress(ctx: Context, t: TaskRun) -> None:
         and team.record.assembled_at is not None
         and fleet.time - team.record.assembled_at > params.give_up_s
     ):
+        c = fleet.points_of(t.members).mean(axis=0)
         finish(
             ctx,
             t,

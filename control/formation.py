@@ -288,14 +288,17 @@ class FormationController:
     ) -> Inequality | None:
         if not obstacles:
             return None
-        pts = [np.asarray(o, dtype=float).reshape(-1, 2) for o in obstacles]
-        pool = np.vstack(pts) if pts else np.zeros((0, 2))
+        if len(obstacles) == 1:
+            pool = np.asarray(obstacles[0], dtype=float).reshape(-1, 2)
+        else:
+            pool = np.concatenate(
+                [np.asarray(o, dtype=float).reshape(-1, 2) for o in obstacles]
+            )
         if not len(pool):
             return None
-        diff = state.points[:, None, :] - pool[None, :, :]
-        robots, which = np.nonzero(
-            np.hypot(diff[..., 0], diff[..., 1]) < self.params.obstacle_range
-        )
+        p = state.points
+        dist = np.hypot(p[:, 0:1] - pool[:, 0], p[:, 1:2] - pool[:, 1])
+        robots, which = np.nonzero(dist < self.params.obstacle_range)
         return self.obstacles.rows(state, robots, pool[which])
 
     def _separation(

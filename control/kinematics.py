@@ -20,7 +20,9 @@ __all__ = [
     "commands_for_point_velocities",
     "integrate",
     "jx",
+    "jx_blocks",
     "offset_points",
+    "points_at",
     "saturate",
     "wheel_speeds",
 ]
@@ -51,10 +53,16 @@ class DiffDrive:
 def offset_points(poses: np.ndarray, offset: float) -> np.ndarray:
     """Control points ``p_i = (x + l cos theta, y + l sin theta)`` (Eq. 2.3)."""
     poses = np.asarray(poses, dtype=float).reshape(-1, 3)
-    th = poses[:, 2]
-    out = poses[:, :2].copy()
-    out[:, 0] += offset * np.cos(th)
-    out[:, 1] += offset * np.sin(th)
+    return points_at(poses, np.cos(poses[:, 2]), np.sin(poses[:, 2]), offset)
+
+
+def points_at(
+    poses: np.ndarray, c: np.ndarray, s: np.ndarray, offset: float
+) -> np.ndarray:
+    """:func:`offset_points` for headings whose ``cos`` and ``sin`` are known."""
+    out = np.empty((len(poses), 2))
+    out[:, 0] = poses[:, 0] + offset * c
+    out[:, 1] = poses[:, 1] + offset * s
     return out
 
 
@@ -67,15 +75,34 @@ def b_matrix(theta: float, offset: float) -> np.ndarray:
 def jx(poses: np.ndarray, offset: float) -> np.ndarray:
     """Block-diagonal ``J_x`` of Eq. 2.5, ``(2n, 2n)``: ``v = J_x u``."""
     poses = np.asarray(poses, dtype=float).reshape(-1, 3)
-    n = len(poses)
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    return jx_blocks(np.cos(poses[:, 2]), np.sin(poses[:, 2]), offset)
+
+
+def jx_blocks(c: np.ndarray, s: np.ndarray, offset: float) -> np.ndarray:
+    """``J_x`` from each robot's ``cos`` and ``sin`` (scaled, for a mid-step
+    heading): the 2x2 blocks ``B(theta_i)`` on the diagonal."""
+    n = len(c)
     out = np.zeros((2 * n, 2 * n))
-    idx = np.arange(n)
-    out[2 * idx, 2 * idx] = c
-    out[2 * idx, 2 * idx + 1] = -offset * s
-    out[2 * idx + 1, 2 * idx] = s
-    out[2 * idx + 1, 2 * idx + 1] = offset * c
+    flat = out.reshape(-1)
+    a, b, cc, d = _diagonal_blocks(n)
+    flat[a] = c
+    flat[b] = -offset * s
+    flat[cc] = s
+    flat[d] = offset * c
     return out
+
+
+_BLOCKS: dict[int, tuple[np.ndarray, ...]] = {}
+
+
+def _diagonal_blocks(n: int) -> tuple[np.ndarray, ...]:
+    """Flat indices, robot by robot, of the entries (2i, 2i), (2i, 2i+1),
+    (2i+1, 2i) and (2i+1, 2i+1) of a ``(2n, 2n)`` matrix."""
+    idx = _BLOCKS.get(n)
+    if idx is None:
+        top = np.arange(n) * (4 * n + 2)
+        idx = _BLOCKS[n] = (top, top + 1, top + 2 * n, top + 2 * n + 1)
+    return idx
 
 
 def wheel_speeds(commands: np.ndarray, model: DiffDrive) -> np.ndarray:

@@ -124,7 +124,7 @@ class ObstacleLimit:
             state,
             robots,
             points,
-            np.zeros((len(points), 2)),
+            None,
             self.safety,
             self.gain,
             "obstacle",
@@ -167,29 +167,35 @@ def _point_rows(
     state: TeamState,
     robots: np.ndarray,
     pts: np.ndarray,
-    vel: np.ndarray,
+    vel: np.ndarray | None,
     safety: float,
     gain: float,
     name: str,
     priority: int,
 ) -> Inequality:
-    n = state.n
-    diff = state.points[robots] - pts
-    dist = np.hypot(diff[:, 0], diff[:, 1])
-    unit = diff / np.maximum(dist, 1e-9)[:, None]
-    th = state.poses[robots, 2]
-    c, s, l_off = np.cos(th), np.sin(th), state.offset
-    # n^T B(theta): [n_x c + n_y s, l (-n_x s + n_y c)]
-    gv = unit[:, 0] * c + unit[:, 1] * s
-    gw = state.offset * (-unit[:, 0] * s + unit[:, 1] * c)
-    del l_off
-    C = np.zeros((len(robots), 2 * n))
-    r = np.arange(len(robots))
-    C[r, 2 * robots] = -gv
-    C[r, 2 * robots + 1] = -gw
-    d = gain * (dist - safety) - np.einsum("ij,ij->i", unit, vel)
-    names = RowNames(name, robots)
-    return Inequality(C, d, name, True, priority, _robot_mask(robots, n), names)
+    n2 = 2 * state.n
+    m = len(robots)
+    p = state.points
+    dx = p[robots, 0] - pts[:, 0]
+    dy = p[robots, 1] - pts[:, 1]
+    dist = np.hypot(dx, dy)
+    inv = 1.0 / np.maximum(dist, 1e-9)
+    ux, uy = dx * inv, dy * inv
+    c, s = state.cos[robots], state.sin[robots]
+    # n^T B(theta): [n_x c + n_y s, l (-n_x s + n_y c)], at robot k's two columns
+    at = np.arange(m) * n2 + 2 * robots
+    C = np.zeros((m, n2))
+    flat = C.reshape(-1)
+    flat[at] = -(ux * c + uy * s)
+    flat[at + 1] = state.offset * (ux * s - uy * c)
+    mask = np.zeros((m, n2), dtype=bool)
+    bits = mask.reshape(-1)
+    bits[at] = True
+    bits[at + 1] = True
+    d = gain * (dist - safety)
+    if vel is not None:
+        d -= ux * vel[:, 0] + uy * vel[:, 1]
+    return Inequality(C, d, name, True, priority, mask, RowNames(name, robots))
 
 
 class MemberSeparation:

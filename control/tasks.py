@@ -15,7 +15,7 @@ import numpy as np
 
 from control.errors import ControlError
 from control.graphs import Formation
-from control.kinematics import jx, offset_points
+from control.kinematics import jx_blocks, points_at
 
 __all__ = ["Equality", "FormationTask", "NavigationTask", "TeamState", "wrap_angle"]
 
@@ -49,28 +49,27 @@ class TeamState:
     turn: np.ndarray | None = None
     points: np.ndarray = field(init=False)
     Jx: np.ndarray = field(init=False)
+    cos: np.ndarray = field(init=False)  # of each heading
+    sin: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         poses = np.asarray(self.poses, dtype=float).reshape(-1, 3)
         object.__setattr__(self, "poses", poses)
-        object.__setattr__(self, "points", offset_points(poses, self.offset))
+        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        object.__setattr__(self, "cos", c)
+        object.__setattr__(self, "sin", s)
+        object.__setattr__(self, "points", points_at(poses, c, s, self.offset))
         if self.turn is None:
-            object.__setattr__(self, "Jx", jx(poses, self.offset))
+            object.__setattr__(self, "Jx", jx_blocks(c, s, self.offset))
             return
-        half = np.asarray(self.turn, dtype=float).reshape(-1) / 2
-        # J(theta + turn/2) sinc(turn/2), block by block (jx's layout, scaled)
-        th = poses[:, 2] + half
-        k = np.sinc(half / np.pi)
-        c, s = np.cos(th) * k, np.sin(th) * k
-        n = len(poses)
-        out = np.zeros((2 * n, 2 * n))
-        flat = out.reshape(-1)
-        i = np.arange(n) * (4 * n + 2)  # flat index of block i's top-left entry
-        flat[i] = c
-        flat[i + 1] = -self.offset * s
-        flat[i + 2 * n] = s
-        flat[i + 2 * n + 1] = self.offset * c
-        object.__setattr__(self, "Jx", out)
+        half = 0.5 * np.asarray(self.turn, dtype=float).reshape(-1)
+        # J(theta + turn/2) sinc(turn/2); sin(h)/h is 1 in doubles below 1e-8
+        small = np.abs(half) < 1e-8
+        k = np.sin(half) / np.where(small, 1.0, half)
+        k[small] = 1.0
+        mid = poses[:, 2] + half
+        jx_mid = jx_blocks(np.cos(mid) * k, np.sin(mid) * k, self.offset)
+        object.__setattr__(self, "Jx", jx_mid)
 
     @property
     def n(self) -> int:
@@ -97,6 +96,8 @@ class FormationTask:
         self._edge_j = np.array([e[1] for e in f.edges], dtype=np.int64)
         self._ends: tuple[int, int] | None = None
         self._middle: list[int] = []
+        self._entries_n = -1
+        self._entry_idx: tuple[np.ndarray, ...] = ()
         if f.line and f.n > 2:
             axis = f.offsets[np.argmax(np.hypot(*f.offsets.T))] - f.offsets.mean(axis=0)
             axis = axis / np.hypot(*axis)
@@ -127,17 +128,18 @@ class FormationTask:
         n = len(p)
         if self._ends is None:
             i, j = self._edge_i, self._edge_j
-            diff = p[j] - p[i]
-            d = np.hypot(diff[:, 0], diff[:, 1])
-            unit = diff / np.maximum(d, 1e-12)[:, None]
+            dx, dy = p[j, 0] - p[i, 0], p[j, 1] - p[i, 1]
+            d = np.hypot(dx, dy)
+            inv = 1.0 / np.maximum(d, 1e-12)
+            ux, uy = dx * inv, dy * inv
             J = np.zeros((len(i), 2 * n))
             # row r's entries at columns 2i, 2i+1 (-unit) and 2j, 2j+1 (+unit)
             flat = J.reshape(-1)
-            base = np.arange(len(i)) * (2 * n)
-            flat[base + 2 * i] = -unit[:, 0]
-            flat[base + 2 * i + 1] = -unit[:, 1]
-            flat[base + 2 * j] = unit[:, 0]
-            flat[base + 2 * j + 1] = unit[:, 1]
+            ix, iy, jx_, jy = self._entries(n)
+            flat[ix] = -ux
+            flat[iy] = -uy
+            flat[jx_] = ux
+            flat[jy] = uy
             return d, J
         a, b = self._ends
         e = p[b] - p[a]
@@ -166,6 +168,21 @@ class FormationTask:
             J[1 + m + r, 2 * a : 2 * a + 2] = -perp_e - dh_de
             J[1 + m + r, 2 * b : 2 * b + 2] = dh_de
         return s, J
+
+    def _entries(self, n: int) -> tuple[np.ndarray, ...]:
+        """Flat indices in the ``(edges, 2n)`` Jacobian of each edge's entries at
+        columns 2i, 2i+1, 2j and 2j+1."""
+        if self._entries_n != n:
+            i, j = self._edge_i, self._edge_j
+            base = np.arange(len(i)) * (2 * n)
+            self._entry_idx = (
+                base + 2 * i,
+                base + 2 * i + 1,
+                base + 2 * j,
+                base + 2 * j + 1,
+            )
+            self._entries_n = n
+        return self._entry_idx
 
     def errors(self, points: np.ndarray) -> np.ndarray:
         """``|d_ij - d*_ij|`` over the graph's edges (m), whatever the features are."""
@@ -217,6 +234,7 @@ class NavigationTask:
         self.target = np.zeros(3)
         self.velocity = np.zeros(3)
         self.hold_heading = True
+        self._centroid_rows: np.ndarray | None = None
 
     def set_target(
         self,
@@ -246,13 +264,17 @@ class NavigationTask:
 
     def _jacobian(self, p: np.ndarray) -> np.ndarray:
         n = len(p)
-        X, Y = self.c @ p
+        X, Y = (self.c @ p).tolist()
         q = X * X + Y * Y
-        J = np.zeros((3, 2 * n))
-        J[0, 0::2] = 1.0 / n
-        J[1, 1::2] = 1.0 / n
-        J[2, 0::2] = -Y * self.c / q
-        J[2, 1::2] = X * self.c / q
+        if self._centroid_rows is None or len(self._centroid_rows[0]) != 2 * n:
+            rows = np.zeros((2, 2 * n))
+            rows[0, 0::2] = 1.0 / n
+            rows[1, 1::2] = 1.0 / n
+            self._centroid_rows = rows
+        J = np.empty((3, 2 * n))
+        J[:2] = self._centroid_rows
+        J[2, 0::2] = (-Y / q) * self.c
+        J[2, 1::2] = (X / q) * self.c
         return J
 
     def error(self, points: np.ndarray) -> np.ndarray:
@@ -271,14 +293,15 @@ class NavigationTask:
         (rad/s), so a far goal does not drive the wheels into their limits."""
         J = self._jacobian(state.points)
         e = self.error(state.points) if error is None else error
-        px = -self.gain_position * float(e[0])
-        py = -self.gain_position * float(e[1])
-        pt = -self.gain_heading * float(e[2])
+        ex, ey, et = e.tolist()
+        px, py = -self.gain_position * ex, -self.gain_position * ey
+        pt = -self.gain_heading * et
         if self.max_speed is not None:
             norm = math.hypot(px, py)
             if norm > self.max_speed:
                 px, py = px * self.max_speed / norm, py * self.max_speed / norm
         if self.max_turn is not None:
             pt = min(max(pt, -self.max_turn), self.max_turn)
-        push = np.array([px, py, pt])
-        return Equality(J @ state.Jx, self.velocity + push, "navigation")
+        vx, vy, vt = self.velocity.tolist()
+        b = np.array([vx + px, vy + py, vt + pt])
+        return Equality(J @ state.Jx, b, "navigation")

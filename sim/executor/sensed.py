@@ -27,31 +27,29 @@ class SensedMap:
         self.planner = Planner(warehouse)
         self.obstacles: set[int] = set()
         self._team_planners: dict[float, Planner] = {}
-        self._point_cells: set[tuple[float, int]] = set()
+        self._point_cells: dict[float, set[int]] = {}  # by inflation, cells drawn
         self._seen_points: list[np.ndarray] = []
 
     def sense(self, fleet: Fleet, range_m: float) -> list[np.ndarray]:
         """Closest obstacle points per robot within ``range_m``, in the robot's own
         (estimated) frame; what is new is drawn into every planner."""
         world = fleet.world
+        out = [np.zeros((0, 2))] * len(fleet.robots)
+        if not world.obstacles:
+            return out
         true_pts = world.points
-        est_pts = offset_points(fleet.estimate, fleet.model.offset)
-        shapes = world.obstacles
-        if not shapes:
-            return [np.zeros((0, 2)) for _ in fleet.robots]
         if not world.shapes.within(true_pts, range_m).any():
-            return [np.zeros((0, 2)) for _ in fleet.robots]
+            return out
         closest, dist = closest_points(true_pts, world.shapes)
         near = dist < range_m
-        shift = est_pts - true_pts
-        empty = np.zeros((0, 2))
-        out = [empty] * len(true_pts)
-        for k in np.flatnonzero(near.any(axis=1)).tolist():
+        seeing = np.flatnonzero(near.any(axis=1)).tolist()
+        if not seeing:
+            return out
+        shift = offset_points(fleet.estimate, fleet.model.offset) - true_pts
+        for k in seeing:
             out[k] = closest[k][near[k]] + shift[k]
-        if near.any():
-            self._draw(np.vstack([out[k] for k in np.flatnonzero(near.any(axis=1))]))
-        for j in np.flatnonzero(near.any(axis=0)):
-            self.obstacles.add(int(j))
+        self._draw(np.vstack([out[k] for k in seeing]))
+        self.obstacles.update(np.flatnonzero(near.any(axis=0)).tolist())
         return out
 
     def _draw(self, pts: np.ndarray) -> None:
@@ -59,14 +57,17 @@ class SensedMap:
         for pl in planners:
             res = pl.warehouse.resolution / 2
             inflation = pl.warehouse.inflation
-            cells = (pts[:, 0] / res).astype(np.int64) * 100000 + (
-                pts[:, 1] / res
-            ).astype(np.int64)
+            cells = (
+                (pts[:, 0] / res).astype(np.int64) * 100000
+                + (pts[:, 1] / res).astype(np.int64)
+            ).tolist()
+            drawn = self._point_cells.setdefault(inflation, set())
+            if drawn.issuperset(cells):
+                continue  # the usual tick: robots see what they saw
             new = []
-            for k, cell in enumerate(cells.tolist()):
-                key = (inflation, cell)
-                if key not in self._point_cells:
-                    self._point_cells.add(key)
+            for k, cell in enumerate(cells):
+                if cell not in drawn:
+                    drawn.add(cell)
                     new.append(k)
             if new:
                 pl.add_points(pts[new])

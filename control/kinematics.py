@@ -142,25 +142,21 @@ def commands_for_point_velocities(
 
 
 def integrate(poses: np.ndarray, commands: np.ndarray, dt: float) -> np.ndarray:
-    """Exact unicycle motion (Eq. 2.2) over ``dt`` seconds at constant commands."""
+    """Exact unicycle motion (Eq. 2.2) over ``dt`` seconds at constant commands.
+
+    The arc's chord: a robot turning at ``omega`` moves ``v dt sinc(omega dt / 2)``
+    along its mid-step heading (the same as ``v / omega (sin th' - sin th)``, ...,
+    and well defined at ``omega = 0``)."""
     p = np.asarray(poses, dtype=float).reshape(-1, 3)
     u = np.asarray(commands, dtype=float).reshape(-1, 2)
-    v, w = u[:, 0], u[:, 1]
-    th = p[:, 2]
-    th2 = th + w * dt
-    small = np.abs(w * dt) < 1e-9
-    safe_w = np.where(small, 1.0, w)
-    dx = np.where(
-        small,
-        v * dt * np.cos(th + 0.5 * w * dt),
-        v / safe_w * (np.sin(th2) - np.sin(th)),
-    )
-    dy = np.where(
-        small,
-        v * dt * np.sin(th + 0.5 * w * dt),
-        -v / safe_w * (np.cos(th2) - np.cos(th)),
-    )
-    out = np.column_stack(
-        [p[:, 0] + dx, p[:, 1] + dy, np.arctan2(np.sin(th2), np.cos(th2))]
-    )
+    half = (0.5 * dt) * u[:, 1]
+    small = np.abs(half) < 1e-9
+    chord = (dt * u[:, 0]) * np.sin(half) / np.where(small, 1.0, half)
+    chord[small] = dt * u[small, 0]
+    mid = p[:, 2] + half
+    end = mid + half
+    out = np.empty((len(p), 3))
+    out[:, 0] = p[:, 0] + chord * np.cos(mid)
+    out[:, 1] = p[:, 1] + chord * np.sin(mid)
+    out[:, 2] = np.arctan2(np.sin(end), np.cos(end))
     return out

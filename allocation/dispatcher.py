@@ -42,6 +42,9 @@ from allocation.tabu_search import SearchResult, default_stop, tabu_search
 
 _PROBE_ITERATIONS = 10  # the short search whose gain predicts the rest's (Eq. 3.8)
 _BOUND_MAX_TASKS = 400  # above this the lower bound costs more than a batch should
+# regret is weighed among this many of the new tasks at a time when the queued work
+# is priced in place (all 200 of a floor's tasks at once took 6 s, regret over all)
+_KEPT_WINDOW = 8
 
 __all__ = [
     "AllocationResult",
@@ -810,12 +813,14 @@ class Dispatcher:
             sched = Schedule(problem, old_only, partial=True)
         except (InvalidPlan, KeyError):
             return planned
-        new = [
+        new = sorted(  # in the batch's order: most urgent, then oldest
             index[t]
             for t in dict.fromkeys(t for q in planned.values() for t in q)
             if t not in before
-        ]
-        if new and not Recreate(problem, objective).insert(sched, new):
+        )
+        if new and not Recreate(problem, objective).insert(
+            sched, new, window=_KEPT_WINDOW
+        ):
             return planned
         kept = sched.objectives.of(objective)
         if res.objectives.of(objective) < kept * (1.0 - self.params.queue_move_gain):

@@ -148,14 +148,21 @@ class Recreate:
                 out.append((float(total[k]), place))
         return out
 
-    def insert(self, sched: Schedule, tasks: Sequence[int]) -> bool:
+    def insert(
+        self, sched: Schedule, tasks: Sequence[int], window: int | None = None
+    ) -> bool:
         """Insert ``tasks`` into ``sched`` (which lacks them), team tasks first, then
-        by regret; False (``sched`` part-filled) if one finds no feasible place."""
+        by regret; False (``sched`` part-filled) if one finds no feasible place.
+        ``window``: weigh regret among the next that many tasks in ``tasks``' order
+        only, so inserting many tasks costs in proportion to their number, not its
+        square (None: among all left)."""
         left = list(tasks)
         while left:
             slots = self._slots(sched)
             teams = [t for t in left if self.req[t] > 1]
             pool = teams or left
+            if window is not None:
+                pool = pool[:window]
             best_t, best_opts = -1, None
             best_key: tuple[int, float] = (0, -np.inf)
             for t in pool:

@@ -1,8 +1,11 @@
 """Scale benchmark: the figures of the 500-robot issue, this tree beside a baseline
-(today's main by default), measured in the same run, one process each, one at a time.
+(the round-2 start, 9b4657d, by default), measured in the same run, one process each,
+one at a time.
 
 For 50, 100, 200 and 500 robots on generated layouts with cross aisles (a block of
-racks per 125 robots, at least two), planned traffic on, it runs ``dispatcher
+racks per 125 robots, at least two; made by this tree's generator and given to every
+tree as the same scenario file), planned traffic on where the tree has it (9b4657d
+has only the reactive rules), it runs ``dispatcher
 simulate`` as the product runs it (the Simulation, its metrics JSON) for a stretch
 of simulated time and prints the real-time factor,
 the executor tick (median, p99) and the time shares (control, planning, allocation,
@@ -12,10 +15,12 @@ median of thesis-sim1 and thesis-sim2 as their simulate JSON reports it.
 
     python bench/scale.py [--sizes 50 100 200 500] [--base REF] [--quick]
 
-``--base`` is a git ref checked out into a temporary worktree (default ``main``'s
-state before the scale work, 5899fab); ``--base none`` skips it.
-The issue's targets: RTF >= 40 at 50 robots, >= 10 at 200, >= 2 at 500; tick median
-<= 0.3 ms in thesis-sim1 and <= 0.6 ms in thesis-sim2.
+``--base`` is a git ref checked out into a temporary worktree (default 9b4657d);
+``--base none`` skips it. The issue's targets: RTF >= 40 at 50 robots, >= 10 at 200,
+>= 2 at 500; tick median <= 0.3 ms in thesis-sim1 and <= 0.6 ms in thesis-sim2, on a
+machine where 9b4657d made RTF 8 / 1.4 / 0.3 and ticks 0.84 / 0.98 ms; elsewhere
+as ratios to 9b4657d in the same run (printed): RTF at least 5x, 7x and 6.7x, ticks
+at most 0.36x and 0.61x.
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-BASE = "5899fab"
+BASE = "9b4657d"
 # simulated seconds measured: flow long enough for its robots to be busy
 SIM_S = {
     "flow": {50: 300.0, 100: 240.0, 200: 180.0, 500: 90.0},
@@ -38,28 +43,60 @@ SIM_S = {
 }
 TARGET_RTF = {50: 40.0, 200: 10.0, 500: 2.0}
 TARGET_TICK = {"thesis-sim1": 0.3, "thesis-sim2": 0.6}
+RATIO_RTF = {50: 5.0, 200: 7.0, 500: 6.7}  # this / 9b4657d, at least
+RATIO_TICK = {"thesis-sim1": 0.36, "thesis-sim2": 0.61}  # this / 9b4657d, at most
 
 WORKER = r"""
-import json, sys, time
+import inspect, json, sys, time
 from app.simulation import Simulation
-from sim import generate_scenario, load_scenario
-from sim.executor import ExecutorParams
+from sim import load_scenario
+import sim.executor as executor
 import scenarios
 kind, arg, sim_s = sys.argv[1], sys.argv[2], float(sys.argv[3])
 if kind == "thesis":
     sim = Simulation(load_scenario(scenarios.path(arg)))
+    traffic = "default"
 else:
-    n = int(arg)
-    span = 540.0 if kind == "flow" else 0.0
-    sc = generate_scenario(n, 4 * n, 0.1, seed=0, release_span_s=span,
-                           cross_aisle_m=3.5, team_spacing_m=5.0,
-                           blocks=max(2, -(-n // 125)))
-    sim = Simulation(sc, seed=0, executor=ExecutorParams(traffic="planned"))
+    # the layout comes from this tree's generator, as a scenario file every tree reads
+    params = {}
+    if "traffic" in inspect.signature(executor.ExecutorParams).parameters:
+        params["traffic"] = "planned"
+    traffic = params.get("traffic", "reactive (the tree has no planned traffic)")
+    sim = Simulation(
+        load_scenario(arg), seed=0, executor=executor.ExecutorParams(**params)
+    )
 m = sim.run(sim_s).metrics
-print(json.dumps({k: m[k] for k in ("real_time_factor", "controller", "time_share",
-                  "tasks_completed", "tasks_total", "sim_time_s", "wall_time_s",
-                  "collisions", "formation")}))
+out = {k: m[k] for k in ("real_time_factor", "controller", "time_share",
+       "tasks_completed", "tasks_total", "sim_time_s", "wall_time_s",
+       "collisions", "formation")}
+out["traffic"] = traffic
+print(json.dumps(out))
 """
+
+GENERATE = r"""
+import json, sys
+from sim import generate_scenario
+kind, n, path = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+span = 540.0 if kind == "flow" else 0.0
+sc = generate_scenario(n, 4 * n, 0.1, seed=0, release_span_s=span,
+                       cross_aisle_m=3.5, team_spacing_m=5.0,
+                       blocks=max(2, -(-n // 125)))
+data = sc.model_dump(mode="json", by_alias=True, exclude_defaults=True)
+with open(path, "w") as f:
+    json.dump(data, f)
+"""
+
+
+def generate(kind: str, n: int, folder: Path) -> Path:
+    """The workload's scenario file, made by this tree's generator."""
+    path = folder / f"{kind}-{n}.json"
+    subprocess.run(
+        [sys.executable, "-c", GENERATE, kind, str(n), str(path)],
+        cwd=ROOT,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+        check=True,
+    )
+    return path
 
 
 def run(tree: Path, kind: str, arg: str, sim_s: float) -> dict[str, Any]:
@@ -96,6 +133,7 @@ def _line(label: str, m: dict[str, Any]) -> str:
         f"{s['allocation']:.2f} world {s['world']:.2f}  done "
         f"{m['tasks_completed']}/{m['tasks_total']} in {m['sim_time_s']} s  "
         f"collisions {sum(m['collisions'].values())}  carry max {_carry_mm(m)} mm"
+        f"  traffic {m.get('traffic', '?')}"
     )
 
 
@@ -116,29 +154,47 @@ def main() -> None:
             check=True,
             capture_output=True,
         )
-        trees.append(("main", Path(tmp)))
+        trees.append(("base", Path(tmp)))
     scale = 3.0 if args.quick else 1.0
+    files = tempfile.mkdtemp(prefix="scale-scenarios-")
     try:
         print("== thesis scenarios: executor tick median (simulate JSON) ==")
         for name, target in TARGET_TICK.items():
+            ticks = []
             for label, tree in trees:
                 m = run(tree, "thesis", name, 600.0)
                 tick = m.get("controller", {}).get("tick_median_ms")
+                ticks.append(tick)
                 print(
                     f"  {name} {label:<14} tick median {tick} ms (target <= "
                     f"{target} ms)  carry max {_carry_mm(m)} mm"
+                )
+            if len(ticks) == 2 and all(ticks):
+                print(
+                    f"  {name} this / base: {ticks[0] / ticks[1]:.2f}x "
+                    f"(goal <= {RATIO_TICK[name]}x of 9b4657d)"
                 )
         for work in args.workloads:
             for n in args.sizes:
                 sim_s = SIM_S[work].get(n, 60.0) / scale
                 goal = TARGET_RTF.get(n)
                 print(
-                    f"== {n} robots, {work}, planned traffic, {sim_s:g} s simulated"
+                    f"== {n} robots, {work}, {sim_s:g} s simulated"
                     + (f" (target RTF >= {goal:g})" if goal else "")
                     + " =="
                 )
+                path = generate(work, n, Path(files))
+                rtf = []
                 for label, tree in trees:
-                    print(_line(label[:6], run(tree, work, str(n), sim_s)), flush=True)
+                    m = run(tree, work, str(path), sim_s)
+                    rtf.append(m.get("real_time_factor"))
+                    print(_line(label[:6], m), flush=True)
+                if len(rtf) == 2 and all(rtf):
+                    goal_x = RATIO_RTF.get(n)
+                    print(
+                        f"  RTF this / base: {rtf[0] / rtf[1]:.2f}x"
+                        + (f" (goal >= {goal_x}x of 9b4657d)" if goal_x else "")
+                    )
     finally:
         if tmp is not None:
             subprocess.run(

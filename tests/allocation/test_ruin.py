@@ -44,6 +44,29 @@ def test_every_ruined_task_goes_back_on_distinct_robots(
         sched = fresh
 
 
+def test_regret_within_a_window_places_every_task_and_a_full_window_is_regret(
+    rng: np.random.Generator,
+) -> None:
+    """Inserting many tasks with regret weighed among a few at a time still places
+    every task on distinct robots; a window as long as the tasks is plain regret."""
+    p = random_problem(rng, 6, 40, team_share=0.2)
+    rec = Recreate(p, Objective.COMPLETION)
+    empty = [[] for _ in p.robots]
+    tasks = list(range(len(p.tasks)))
+    plain = Schedule(p, empty, partial=True)
+    assert rec.insert(plain, tasks)
+    full = Schedule(p, empty, partial=True)
+    assert rec.insert(full, tasks, window=len(tasks))
+    assert full.queues == plain.queues
+    for window in (1, 4):
+        part = Schedule(p, empty, partial=True)
+        assert rec.insert(part, tasks, window=window)
+        fresh = Schedule(p, part.queues)  # InvalidPlan if a task is held wrongly
+        assert sorted(t for q in fresh.queues for t in q) == sorted(
+            t for t in tasks for _ in range(int(rec.req[t]))
+        )
+
+
 @pytest.mark.parametrize("objective", [Objective.TRAVEL, Objective.COMPLETION])
 def test_a_team_task_goes_to_the_cheapest_team(objective: Objective) -> None:
     """Into a plan with one queued task per robot, a two-robot task goes to the pair

@@ -283,10 +283,26 @@ class TaskService:
         digest: str,
         batch: bool,
     ) -> tuple[list[TaskOut], bool]:
-        if key is not None:
-            existing = self._replay(key, digest)
-            if existing is not None:
-                return existing, True
+        """Create the tasks, or answer with those an earlier request with the same
+        key made. Keys are nearly always new, so the key is not looked up first:
+        storing it fails if it was seen (unique), and only then, or when the body
+        is refused now (the map or the backlog changed since), is it replayed."""
+        try:
+            return self._create(bodies, key, digest, batch), False
+        except (IntegrityError, InvalidField, Overloaded):
+            if key is not None:
+                existing = self._replay(key, digest)
+                if existing is not None:
+                    return existing, True
+            raise
+
+    def _create(
+        self,
+        bodies: Sequence[TaskIn],
+        key: str | None,
+        digest: str,
+        batch: bool,
+    ) -> list[TaskOut]:
         specs = [
             self.spec(
                 "t-" + uuid.uuid4().hex[:16],
@@ -308,14 +324,6 @@ class TaskService:
         ]
         try:
             self._store(rows, bodies, key, digest, at)
-        except IntegrityError:
-            self.runtime.release(n)
-            # the same key raced us: answer with the tasks the other request made
-            if key is not None:
-                existing = self._replay(key, digest)
-                if existing is not None:
-                    return existing, True
-            raise
         except BaseException:
             self.runtime.release(n)
             raise
@@ -326,7 +334,7 @@ class TaskService:
             for spec, body in zip(specs, bodies, strict=True)
         ]
         self.runtime.post(lambda sim: self._admit(sim, jobs))
-        return [task_out(TaskRow(**values)) for values in rows], False
+        return [task_out(TaskRow(**values)) for values in rows]
 
     def _store(
         self,

@@ -214,6 +214,24 @@ def test_a_full_backlog_answers_503_and_stores_nothing(db_url: str) -> None:
         assert "dispatcher_admission_refused_total 2.0" in metrics
 
 
+def test_a_repeated_key_is_answered_even_when_the_backlog_is_full(
+    db_url: str,
+) -> None:
+    """A client that retries a POST it already made gets its task back (201,
+    replayed) with the backlog full; a new key gets 503; nothing is stored twice."""
+    settings = make_settings(db_url, max_open_tasks=1)
+    with TestClient(create_app(settings, threaded=False)) as c:
+        key = {**AUTH, "Idempotency-Key": "retry-1"}
+        first = c.post("/v1/tasks", json=SINGLE, headers=key)
+        again = c.post("/v1/tasks", json=SINGLE, headers=key)
+        assert first.status_code == again.status_code == 201
+        assert again.json()["id"] == first.json()["id"]
+        assert again.headers.get("Idempotent-Replayed") == "true"
+        other = {**AUTH, "Idempotency-Key": "retry-2"}
+        assert c.post("/v1/tasks", json=SINGLE, headers=other).status_code == 503
+        assert len(c.get("/v1/tasks", headers=READ).json()["items"]) == 1
+
+
 def test_open_tasks_are_counted_again_after_a_restart(db_url: str) -> None:
     """A restarted service counts the tasks it requeued against the limit."""
     settings = make_settings(db_url, max_open_tasks=1)

@@ -21,6 +21,11 @@ from sim.warehouse import Warehouse, grid_graph
 
 __all__ = ["Planner", "TravelTimes", "team_warehouse"]
 
+# a path search first looks no farther than this times the straight distance plus
+# this many metres; only a longer way round is searched for over the whole floor
+_DETOUR = 2.0
+_DETOUR_M = 10.0
+
 Point = tuple[float, float]
 
 
@@ -41,6 +46,7 @@ class TravelTimes:
         self._dist: dict[int, np.ndarray] = {}
         self._pred: dict[int, np.ndarray] = {}
         self._cell_of_point: dict[tuple[float, ...], int] = {}
+        self._last_sources: tuple[bytes, np.ndarray] = (b"", np.zeros(0, np.int64))
         self.searches = 0
 
     def _search(self, cells: Sequence[int]) -> None:
@@ -78,6 +84,9 @@ class TravelTimes:
         """:meth:`_source_cell` of each point ``(n, 2)``, remembered by point: a
         fleet's positions as the allocator knows them change only as tasks
         start and end, and are asked for on every auction."""
+        raw = src.tobytes()
+        if raw == self._last_sources[0]:  # the fleet as the last auction saw it
+            return self._last_sources[1]
         known = self._cell_of_point
         keys = list(map(tuple, src.tolist()))
         out = np.fromiter((known.get(k, -1) for k in keys), np.int64, len(keys))
@@ -94,6 +103,8 @@ class TravelTimes:
             for k, c in zip(miss.tolist(), found.tolist(), strict=True):
                 out[k] = c
                 known[keys[k]] = c
+        out.flags.writeable = False  # shared with the next call that asks the same
+        self._last_sources = (raw, out)
         return out
 
     def distances(
@@ -318,9 +329,22 @@ class Planner:
         if ca == cb:
             return [start, end]
         graph = self._graph_for(free)
+        # search no farther than a detour of this much would take: most trips
+        # are short, and Dijkstra settles cells in order of distance, so what it
+        # finds within the limit is what the whole search finds
+        limit = _DETOUR * math.hypot(b[0] - a[0], b[1] - a[1]) + _DETOUR_M
         dist, pred, _ = dijkstra(  # directed: see TravelTimes._search
-            graph, directed=True, indices=ca, return_predecessors=True, min_only=True
+            graph,
+            directed=True,
+            indices=ca,
+            return_predecessors=True,
+            min_only=True,
+            limit=limit,
         )
+        if not math.isfinite(dist[cb]):
+            dist, pred, _ = dijkstra(
+                graph, directed=True, indices=ca, return_predecessors=True, min_only=True
+            )
         if not math.isfinite(dist[cb]):
             return None
         cells = [cb]

@@ -343,7 +343,11 @@ class Planner:
         )
         if not math.isfinite(dist[cb]):
             dist, pred, _ = dijkstra(
-                graph, directed=True, indices=ca, return_predecessors=True, min_only=True
+                graph,
+                directed=True,
+                indices=ca,
+                return_predecessors=True,
+                min_only=True,
             )
         if not math.isfinite(dist[cb]):
             return None

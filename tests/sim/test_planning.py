@@ -226,3 +226,26 @@ def test_the_grid_graph_holds_both_directions_of_every_edge() -> None:
     )
     g = grid_graph(Warehouse.from_spec(spec, 0.4).free, 0.5)
     assert (g != g.T).nnz == 0 and g.nnz > 0
+
+
+def test_a_long_way_round_is_found_past_the_first_search_limit() -> None:
+    """Two points 1 m apart either side of a long rack row: the way round (about
+    50 m) is beyond the first, bounded search, and the whole-floor search finds it,
+    the same path a search without the bound gives."""
+    import sim.planning as planning
+
+    spec = MapSpec(width=30, height=10, resolution=0.25, racks=[(0.0, 4.5, 26.0, 5.5)])
+    planner = Planner(Warehouse.from_spec(spec, 0.5))
+    a, b = (2.0, 3.5), (2.0, 6.5)
+    path = planner.plan(a, b)
+    assert path is not None and max(x for x, _ in path) > 26.0
+    length = float(np.hypot(*np.diff(np.array(path), axis=0).T).sum())
+    assert length > planning._DETOUR * 3.0 + planning._DETOUR_M
+    near = planner.plan((2.0, 3.5), (6.0, 3.0))
+    bound, margin = planning._DETOUR, planning._DETOUR_M
+    try:
+        planning._DETOUR = planning._DETOUR_M = 1e9  # no bound
+        assert planner.plan(a, b) == path
+        assert planner.plan((2.0, 3.5), (6.0, 3.0)) == near
+    finally:
+        planning._DETOUR, planning._DETOUR_M = bound, margin

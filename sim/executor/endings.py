@@ -16,6 +16,13 @@ def finish(
     """End ``t`` as ``kind`` (``completed`` or ``failed``) and free its robots; a
     retry starts from where the load is now."""
     where = load_at(ctx, t)
+    if kind == "completed":
+        # a robot blocked on its way that got there after all is not blocked now
+        for m in t.members:
+            r = ctx.fleet.robots[m]
+            if r.deadlock_open:
+                r.deadlock_open = False
+                ctx.fleet.counts.deadlocks_resolved += 1
     _free_members(ctx, t)
     ev = ctx.log.task(kind, t, detail)
     if retry:

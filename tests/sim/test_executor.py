@@ -63,6 +63,26 @@ def test_single_robot_picks_and_drops() -> None:
     }
 
 
+def test_a_blocked_robot_that_completes_its_task_ends_its_deadlock() -> None:
+    """A robot counted as blocked that gets to its dropoff after all: the task
+    completes and the deadlock counts as resolved, not left open."""
+    world = World(_scenario([("a", [2.0, 2.0, 0.0])]))
+    ex = Executor(world)
+    ex.assign(Job("t", ("a",), (10.0, 2.0), (10.0, 12.0)))
+    robot = ex.fleet.robots[0]
+    events: list[ExecEvent] = []
+    while np.hypot(*(world.points[0] - (10.0, 12.0))) > 0.6 and ex.time < 120:
+        events += ex.step()
+    # as the stuck check marks a robot blocked by another, its window just begun
+    robot.deadlock_open = True
+    robot.progress.clear()
+    ex.fleet.counts.deadlocks += 1
+    events += _run(ex, 120, until="completed")
+    assert events[-1].kind == "completed"
+    assert ex.deadlocks == ex.deadlocks_resolved == 1
+    assert not robot.deadlock_open
+
+
 def test_single_robot_goes_around_a_box_it_senses() -> None:
     """A box on the straight line: sensed on the way, drawn in, the path replanned."""
     box = {"type": "box", "center": [12.0, 5.0], "size": [2.0, 2.0], "yaw": 0.3}

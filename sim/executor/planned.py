@@ -25,11 +25,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from sim.executor.context import Context
 from sim.executor.routing import route
 from sim.executor.state import Fleet, Phase, RobotRun, TaskRun
 from sim.executor.traffic_state import AgentPlan, TrafficState
+from sim.neighbours import SMALL
 from sim.planning import Planner
 from sim.traffic import (
     Agent,
@@ -235,6 +237,14 @@ def _cell_near(g: FloorGraph, pt: np.ndarray) -> int | None:
 def _cover(g: FloorGraph, pts: np.ndarray, reach_m: float) -> frozenset[int]:
     """Cells whose centre lies within ``reach_m`` of a point of ``pts`` (one
     ``(2,)`` or several ``(k, 2)``): bodies there keep robots out of them."""
+    return frozenset(_covered(g, pts, reach_m)[0])
+
+
+def _covered(
+    g: FloorGraph, pts: np.ndarray, reach_m: float
+) -> tuple[list[int], list[float]]:
+    """:func:`_cover`'s cells, ascending, and each one's distance to the nearest of
+    ``pts`` (m)."""
     pts = np.asarray(pts, dtype=float).reshape(-1, 2)
     res = g.resolution
     lo = np.maximum(((pts.min(axis=0) - reach_m) / res).astype(int), 0)
@@ -242,12 +252,16 @@ def _cover(g: FloorGraph, pts: np.ndarray, reach_m: float) -> frozenset[int]:
     jx = np.arange(lo[0], min(g.nx, hi[0] + 1))
     jy = np.arange(lo[1], min(g.ny, hi[1] + 1))
     if not len(jx) or not len(jy):
-        return frozenset()
-    gx, gy = np.meshgrid(jx, jy)
-    cx, cy = (gx.ravel() + 0.5) * res, (gy.ravel() + 0.5) * res
-    d = np.hypot(pts[:, 0, None] - cx[None], pts[:, 1, None] - cy[None]).min(axis=0)
-    near = d <= reach_m
-    return frozenset((gy.ravel()[near] * g.nx + gx.ravel()[near]).tolist())
+        return [], []
+    cx, cy = (jx + 0.5) * res, (jy + 0.5) * res
+    # (k, ny, nx): every point against the window's cell centres, row by row
+    d = np.hypot(
+        pts[:, 0, None, None] - cx[None, None, :],
+        pts[:, 1, None, None] - cy[None, :, None],
+    ).min(axis=0)
+    iy, ix = np.nonzero(d <= reach_m)
+    cells = ((jy[iy] * g.nx) + jx[ix]).tolist()
+    return cells, d[iy, ix].tolist()
 
 
 def _shape(rel: np.ndarray, cell: float, reach_m: float) -> tuple[tuple[int, int], ...]:
@@ -285,10 +299,7 @@ def _own(
     never overlap."""
     claims: dict[int, tuple[int, float, str]] = {}
     for bid, pt, reach_m, rank in bodies:
-        pts = pt.reshape(-1, 2)
-        for c in _cover(g, pts, reach_m):
-            cx, cy = g.center(c)
-            d = float(np.hypot(pts[:, 0] - cx, pts[:, 1] - cy).min())
+        for c, d in zip(*_covered(g, pt, reach_m), strict=True):
             key = (rank, d, bid)
             if c not in claims or key < claims[c]:
                 claims[c] = key
@@ -790,22 +801,39 @@ def _gates_blocked(
         return set()
     adg, g = st.adg, st.graph
     owner: list[int] = []
-    targets: list[np.ndarray] = []
+    targets: list[tuple[float, float]] = []
     for k, a in enumerate(agents):
         plan = st.plans[a]
         assert plan.ahead is not None
-        c = np.array(g.center(adg.moves[a][plan.ahead[0]].dst))
+        cx, cy = g.center(adg.moves[a][plan.ahead[0]].dst)
         if len(plan.rows) > 1:
             members = pts[plan.rows]
-            targets.append(members + (c - members.mean(axis=0)))
+            mx, my = members.mean(axis=0).tolist()
+            targets.extend(
+                zip(
+                    (members[:, 0] + (cx - mx)).tolist(),
+                    (members[:, 1] + (cy - my)).tolist(),
+                    strict=True,
+                )
+            )
             owner.extend([k] * len(plan.rows))
         else:
-            targets.append(c[None, :])
+            targets.append((cx, cy))
             owner.append(k)
-    at = np.vstack(targets)
-    d = np.hypot(pts[None, :, 0] - at[:, None, 0], pts[None, :, 1] - at[:, None, 1])
+    at = np.array(targets)
+    if len(pts) <= SMALL:
+        d = np.hypot(pts[None, :, 0] - at[:, None, 0], pts[None, :, 1] - at[:, None, 1])
+        ks, js = np.nonzero(d < gate)
+    else:  # a fleet: only the few robots near a target, from a k-d tree
+        near = cKDTree(pts).query_ball_point(at, gate)
+        ks = np.repeat(np.arange(len(at)), [len(n) for n in near])
+        js = np.array([j for n in near for j in n], dtype=np.int64)
+        if len(js):
+            keep = np.hypot(*(pts[js] - at[ks]).T) < gate  # the tree's test is <=
+            ks, js = ks[keep], js[keep]
+        order = np.lexsort((js, ks))  # as np.nonzero orders them
+        ks, js = ks[order], js[order]
     out = set()
-    ks, js = np.nonzero(d < gate)
     robots = fleet.robots
     for i, j in zip(ks.tolist(), js.tolist(), strict=True):
         aid = agents[owner[i]]

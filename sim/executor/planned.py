@@ -789,6 +789,25 @@ def _drive_path(
     return np.vstack([here[None, :], way])
 
 
+def _pairs_near(
+    at: np.ndarray, pts: np.ndarray, gate: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair ``(k, j)`` with ``pts[j]`` closer than ``gate`` to ``at[k]``, in
+    the order ``np.nonzero`` gives them; a k-d tree past a few robots."""
+    if len(pts) <= SMALL:
+        d = np.hypot(pts[None, :, 0] - at[:, None, 0], pts[None, :, 1] - at[:, None, 1])
+        ks, js = np.nonzero(d < gate)
+        return ks, js
+    near = cKDTree(pts).query_ball_point(at, gate)
+    ks = np.repeat(np.arange(len(at)), [len(n) for n in near])
+    js = np.array([j for n in near for j in n], dtype=np.int64)
+    if len(js):
+        keep = np.hypot(*(pts[js] - at[ks]).T) < gate  # the tree's test is <=
+        ks, js = ks[keep], js[keep]
+    order = np.lexsort((js, ks))
+    return ks[order], js[order]
+
+
 def _gates_blocked(
     fleet: Fleet, st: TrafficState, agents: list[str], pts: np.ndarray, gate: float
 ) -> set[str]:
@@ -820,19 +839,7 @@ def _gates_blocked(
         else:
             targets.append((cx, cy))
             owner.append(k)
-    at = np.array(targets)
-    if len(pts) <= SMALL:
-        d = np.hypot(pts[None, :, 0] - at[:, None, 0], pts[None, :, 1] - at[:, None, 1])
-        ks, js = np.nonzero(d < gate)
-    else:  # a fleet: only the few robots near a target, from a k-d tree
-        near = cKDTree(pts).query_ball_point(at, gate)
-        ks = np.repeat(np.arange(len(at)), [len(n) for n in near])
-        js = np.array([j for n in near for j in n], dtype=np.int64)
-        if len(js):
-            keep = np.hypot(*(pts[js] - at[ks]).T) < gate  # the tree's test is <=
-            ks, js = ks[keep], js[keep]
-        order = np.lexsort((js, ks))  # as np.nonzero orders them
-        ks, js = ks[order], js[order]
+    ks, js = _pairs_near(np.array(targets), pts, gate)
     out = set()
     robots = fleet.robots
     for i, j in zip(ks.tolist(), js.tolist(), strict=True):

@@ -313,3 +313,21 @@ def test_one_way_lanes_are_validated(lane: dict[str, Any], message: str) -> None
                 "robots": [{"id": "a", "pose": [1.0, 1.0, 0.0]}],
             }
         )
+
+
+def test_gate_pairs_from_the_tree_are_the_dense_pairs() -> None:
+    """The gate check's pairs from a k-d tree (a fleet) are those the dense
+    distance matrix gives, in its order, the test strict at the gate."""
+    from sim.executor.planned import _pairs_near
+    from sim.neighbours import SMALL
+
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(0, 30, (200, 2))
+    on_gate = pts[:5] + np.array([0.6, 0.0])
+    at = np.vstack([rng.uniform(0, 30, (150, 2)), on_gate])
+    gate = 0.6  # the last five targets sit on the gate of a robot
+    ks, js = _pairs_near(at, pts, gate)
+    d = np.hypot(pts[None, :, 0] - at[:, None, 0], pts[None, :, 1] - at[:, None, 1])
+    dk, dj = np.nonzero(d < gate)
+    assert len(pts) > SMALL and len(ks) > 0
+    assert ks.tolist() == dk.tolist() and js.tolist() == dj.tolist()

@@ -388,7 +388,8 @@ class HQPSolver:
             part = slack[offset : offset + len(c.d)]
             offset += len(c.d)
             rows = c.row_names or tuple(c.name for _ in part)
-            names.extend(sorted({rows[i] for i in np.flatnonzero(part > 1e-6)}))
+            hit = np.flatnonzero(part > 1e-6).tolist()
+            names.extend(sorted({rows[i] for i in hit}))
         return tuple(names)
 
     def _qp(

@@ -360,8 +360,8 @@ def _length_after(team: TeamRun, k: int) -> float:
     assert path is not None
     if team.path_togo is None or team.path_togo[0] is not path:
         seg = np.hypot(*np.diff(path, axis=0).T) if len(path) > 1 else np.zeros(0)
-        togo = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
-        team.path_togo = (path, togo.tolist())
+        table = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
+        team.path_togo = (path, table.tolist())
     togo = team.path_togo[1]
     return float(togo[k]) if k < len(togo) else 0.0
 

@@ -24,6 +24,7 @@ __all__ = [
     "offset_points",
     "points_at",
     "saturate",
+    "sinc",
     "wheel_speeds",
 ]
 
@@ -141,6 +142,14 @@ def commands_for_point_velocities(
     return np.column_stack([v, w])
 
 
+def sinc(h: np.ndarray) -> np.ndarray:
+    """``sin(h) / h`` of each angle, 1 at 0 (and below 1e-8, where doubles give 1)."""
+    small = np.abs(h) < 1e-8
+    out: np.ndarray = np.sin(h) / np.where(small, 1.0, h)
+    out[small] = 1.0
+    return out
+
+
 def integrate(poses: np.ndarray, commands: np.ndarray, dt: float) -> np.ndarray:
     """Exact unicycle motion (Eq. 2.2) over ``dt`` seconds at constant commands.
 
@@ -150,9 +159,7 @@ def integrate(poses: np.ndarray, commands: np.ndarray, dt: float) -> np.ndarray:
     p = np.asarray(poses, dtype=float).reshape(-1, 3)
     u = np.asarray(commands, dtype=float).reshape(-1, 2)
     half = (0.5 * dt) * u[:, 1]
-    small = np.abs(half) < 1e-9
-    chord = (dt * u[:, 0]) * np.sin(half) / np.where(small, 1.0, half)
-    chord[small] = dt * u[small, 0]
+    chord = (dt * u[:, 0]) * sinc(half)
     mid = p[:, 2] + half
     end = mid + half
     out = np.empty((len(p), 3))

@@ -15,7 +15,7 @@ import numpy as np
 
 from control.errors import ControlError
 from control.graphs import Formation
-from control.kinematics import jx_blocks, points_at
+from control.kinematics import jx_blocks, points_at, sinc
 
 __all__ = ["Equality", "FormationTask", "NavigationTask", "TeamState", "wrap_angle"]
 
@@ -63,10 +63,7 @@ class TeamState:
             object.__setattr__(self, "Jx", jx_blocks(c, s, self.offset))
             return
         half = 0.5 * np.asarray(self.turn, dtype=float).reshape(-1)
-        # J(theta + turn/2) sinc(turn/2); sin(h)/h is 1 in doubles below 1e-8
-        small = np.abs(half) < 1e-8
-        k = np.sin(half) / np.where(small, 1.0, half)
-        k[small] = 1.0
+        k = sinc(half)  # J(theta + turn/2) sinc(turn/2)
         mid = poses[:, 2] + half
         jx_mid = jx_blocks(np.cos(mid) * k, np.sin(mid) * k, self.offset)
         object.__setattr__(self, "Jx", jx_mid)

@@ -80,9 +80,10 @@ Shape = Circle | Box
 class Shapes:
     """Many shapes packed into arrays, every point against every shape in one pass.
 
-    Each shape is a rounded box: a box of half-sizes ``half`` turned by its yaw, grown
-    by ``radius`` (a circle is a box of no size, a box has no radius), so one formula
-    serves both and the closest points are what each shape's own ``closest`` gives."""
+    Each shape is a rounded box: a box of half-sizes ``hx``, ``hy`` turned by its yaw,
+    grown by ``radius`` (a circle is a box of no size, a box has no radius), so one
+    formula serves both and the closest points are what each shape's own ``closest``
+    gives."""
 
     def __init__(self, shapes: list[Shape] | tuple[Shape, ...]) -> None:
         self.shapes = tuple(shapes)

@@ -332,24 +332,19 @@ class Planner:
         # search no farther than a detour of this much would take: most trips
         # are short, and Dijkstra settles cells in order of distance, so what it
         # finds within the limit is what the whole search finds
-        limit = _DETOUR * math.hypot(b[0] - a[0], b[1] - a[1]) + _DETOUR_M
-        dist, pred, _ = dijkstra(  # directed: see TravelTimes._search
-            graph,
-            directed=True,
-            indices=ca,
-            return_predecessors=True,
-            min_only=True,
-            limit=limit,
-        )
-        if not math.isfinite(dist[cb]):
-            dist, pred, _ = dijkstra(
+        bounded = _DETOUR * math.hypot(b[0] - a[0], b[1] - a[1]) + _DETOUR_M
+        for limit in (bounded, math.inf):
+            dist, pred, _ = dijkstra(  # directed: see TravelTimes._search
                 graph,
                 directed=True,
                 indices=ca,
                 return_predecessors=True,
                 min_only=True,
+                limit=limit,
             )
-        if not math.isfinite(dist[cb]):
+            if math.isfinite(dist[cb]):
+                break
+        else:
             return None
         cells = [cb]
         while cells[-1] != ca:

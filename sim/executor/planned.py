@@ -690,16 +690,14 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
     if adg is None:
         return
     g = st.graph
-    stamp = (id(adg), adg.version)
-    fresh = stamp != st.applied
-    st.applied = stamp
+    touched = adg.take_touched()
     listed = pts.tolist()
     stand = 0.5 * p.arrive_m + 0.1
     here_of = _points(st, pts)
     # the last guard, for every agent whose next move waits on nobody, at once
     gated: list[str] = []
     for aid, plan in st.plans.items():
-        if fresh or plan.ahead is None:
+        if plan.ahead is None or aid in touched:
             plan.ahead = _lookahead(adg, aid, plan)
         if plan.ahead[2]:
             gated.append(aid)

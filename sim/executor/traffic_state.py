@@ -57,7 +57,6 @@ class TrafficState:
     key: tuple[object, ...] = ()
     home: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     snapped: dict[tuple[float, float], np.ndarray] = field(default_factory=dict)
-    applied: tuple[int, int] = (-1, -1)  # the dependency graph's (id, version) seen
     step_s: float = 0.0  # wall time in PIBT steps (the fleet's, all plans)
     steps: int = 0
     guidance: Guidance | None = None  # PIBT's move costs on ``graph``

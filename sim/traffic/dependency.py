@@ -52,6 +52,10 @@ class DependencyGraph:
         self.moves: dict[str, list[Move]] = {}
         self._next: dict[str, int] = {}
         self.version = 0  # moves completed so far: what follows from them changes
+        # agents whose moves may have become ready since :meth:`take_touched`
+        self._touched: set[str] = set(paths)
+        # per move: the other agents with a move that waits for it
+        self._waiting: dict[tuple[str, int], set[str]] = {}
         # per cell: (step, kind, agent, move index); kind 0 = leaves, 1 = enters
         passages: dict[int, list[tuple[float, int, str, int | None]]] = {}
         for agent, path in paths.items():
@@ -91,6 +95,9 @@ class DependencyGraph:
                         self.moves[agent][index].after.append((left_by, move))
                     holder = None
         for moves in self.moves.values():
+            for m in moves:
+                for dep in m.after:
+                    self._waiting.setdefault(dep, set()).add(m.agent)
             for m in moves[1:]:
                 m.after.append((m.agent, m.index - 1))
 
@@ -116,7 +123,15 @@ class DependencyGraph:
         m.done = True
         self._next[agent] += 1
         self.version += 1
+        self._touched.add(agent)
+        self._touched.update(self._waiting.get((agent, m.index), ()))
         return m
+
+    def take_touched(self) -> set[str]:
+        """The agents whose next moves, or what they wait for, changed since the last
+        call (every agent at the first): only these can have new moves ready."""
+        out, self._touched = self._touched, set()
+        return out
 
     def finished(self) -> bool:
         """Every agent's plan is done."""

@@ -233,6 +233,50 @@ def test_executing_the_graph_under_delays_never_collides() -> None:
             assert _dedupe(got) == _dedupe(order), cell
 
 
+def _free_moves(adg: DependencyGraph, agent: str) -> int:
+    """How many of the agent's next moves wait on nobody else (the executor's
+    look-ahead)."""
+    moves = adg.moves[agent]
+    m = adg.next_move(agent)
+    k = len(moves) if m is None else m.index
+    n = 0
+    for mv in moves[k:]:
+        if not all(adg.moves[a][i].done for a, i in mv.after if a != agent):
+            break
+        n += 1
+    return n
+
+
+def test_only_touched_agents_have_new_moves_ready() -> None:
+    """After moves complete, every agent whose free moves changed is among those
+    the graph names as touched: the executor re-reads only those."""
+    g = _open(9, 9)
+    agents = [
+        Agent("team", _cell(g, 1, 4), _cell(g, 7, 4), radius=1),
+        Agent("r1", _cell(g, 4, 0), _cell(g, 4, 8)),
+        Agent("r2", _cell(g, 5, 8), _cell(g, 5, 0)),
+        Agent("r3", _cell(g, 0, 0), _cell(g, 8, 8)),
+        Agent("r4", _cell(g, 8, 0), _cell(g, 0, 8)),
+    ]
+    paths, _ = plan_fleet(g, agents)
+    for seed in range(10):
+        rng = random.Random(seed)
+        adg = DependencyGraph(g, paths, {"team": 1})
+        assert adg.take_touched() == set(paths)
+        seen = {a: (adg.next_move(a), _free_moves(adg, a)) for a in paths}
+        changed_any = False
+        while not adg.finished():
+            for a in rng.sample(list(paths), 2):
+                if adg.ready(a):
+                    adg.complete(a)
+            now = {a: (adg.next_move(a), _free_moves(adg, a)) for a in paths}
+            changed = {a for a in paths if now[a] != seen[a]}
+            changed_any |= bool(changed - {a for a in paths if now[a][0] != seen[a][0]})
+            assert changed <= adg.take_touched()
+            seen = now
+        assert changed_any  # some agent was freed by another's move
+
+
 def test_a_delayed_robot_holds_its_successors_back(one_lane: FloorGraph) -> None:
     """The robot planned first through the aisle stalls where it starts: the other
     goes as far as the plan lets it, then waits, naming the one it waits for, and

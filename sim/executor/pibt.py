@@ -26,7 +26,7 @@ from dataclasses import replace
 import numpy as np
 
 from sim.executor.context import Context
-from sim.executor.planned import Survey, _cover, plan_reserved
+from sim.executor.planned import Survey, _at_goal, plan_reserved
 from sim.executor.state import Phase
 from sim.executor.traffic_state import TrafficState
 from sim.traffic import (
@@ -333,7 +333,7 @@ def _goal_holds(
     out: dict[str, frozenset[int]] = {}
     for goal, (d, aid, pt) in nearest.items():
         if d <= 0.0:
-            out[aid] = _cover(st.graph, pt, reach) | {goal}
+            out[aid] = _at_goal(st, pt, reach)[1] | {goal}
     return out
 
 

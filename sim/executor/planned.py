@@ -48,6 +48,8 @@ from sim.traffic import (
 
 __all__ = ["build", "update"]
 
+_GOALS_KEPT = 4096  # goal points whose cells are kept (the cache starts over past it)
+
 
 def build(ctx: Context) -> TrafficState:
     """The traffic layer for the executor's floor: the cell graph and its timing."""
@@ -162,6 +164,7 @@ def _sensed(ctx: Context, st: TrafficState) -> None:
     free = _free_cells(ctx.maps.planner, wh.width, wh.height, st.cell_m)
     st.graph = _graph(ctx, free, st.cell_m)
     st.snapped.clear()
+    st.goals.clear()
     st.team_graphs.clear()
     st.dirty = True
     ctx.fleet.counts.replans += 1
@@ -215,6 +218,21 @@ def _snap(st: TrafficState, pt: np.ndarray) -> np.ndarray:
 
 
 # -- the plan ---------------------------------------------------------------------
+
+
+def _at_goal(
+    st: TrafficState, pt: np.ndarray, reach_m: float
+) -> tuple[int | None, frozenset[int]]:
+    """The free cell nearest a goal point and the cells within ``reach_m`` of it
+    (:func:`_cover`), kept until the graph changes: goals are a floor's places and
+    team slots, met again and again."""
+    key = (float(pt[0]), float(pt[1]), reach_m)
+    got = st.goals.get(key)
+    if got is None:
+        if len(st.goals) >= _GOALS_KEPT:
+            st.goals.clear()
+        got = st.goals[key] = (_cell_near(st.graph, pt), _cover(st.graph, pt, reach_m))
+    return got
 
 
 def _cell_near(g: FloorGraph, pt: np.ndarray) -> int | None:
@@ -295,18 +313,62 @@ def _own(
     g: FloorGraph, bodies: list[tuple[str, np.ndarray, float, int]]
 ) -> dict[str, frozenset[int]]:
     """The cells each body holds where it stands: those within its reach of its
-    points, each cell to the nearest claimant (a team before a robot), so holds
-    never overlap."""
-    claims: dict[int, tuple[int, float, str]] = {}
-    for bid, pt, reach_m, rank in bodies:
-        for c, d in zip(*_covered(g, pt, reach_m), strict=True):
-            key = (rank, d, bid)
-            if c not in claims or key < claims[c]:
-                claims[c] = key
+    points, each cell to the nearest claimant (a team before a robot; ties to the
+    lesser id), so holds never overlap. Bodies of one point are covered together."""
+    cells: list[np.ndarray] = []
+    dist: list[np.ndarray] = []
+    who: list[np.ndarray] = []
+    single: dict[float, list[int]] = {}
+    for k, (_, pt, reach_m, _) in enumerate(bodies):
+        if np.ndim(pt) == 1:
+            single.setdefault(reach_m, []).append(k)
+        else:
+            cs, ds = _covered(g, pt, reach_m)
+            cells.append(np.array(cs, dtype=np.int64))
+            dist.append(np.array(ds, dtype=float))
+            who.append(np.full(len(cs), k, dtype=np.int64))
+    for reach_m, ks in single.items():
+        c, d, w = _covered_each(g, np.array([bodies[k][1] for k in ks]), reach_m)
+        cells.append(c)
+        dist.append(d)
+        who.append(np.array(ks, dtype=np.int64)[w])
     out: dict[str, set[int]] = {bid: set() for bid, _, _, _ in bodies}
-    for c, (_, _, bid) in claims.items():
-        out[bid].add(c)
-    return {bid: frozenset(cells) for bid, cells in out.items()}
+    if not cells:
+        return {bid: frozenset() for bid in out}
+    cell, near, body = (np.concatenate(a) for a in (cells, dist, who))
+    rank = np.array([b[3] for b in bodies])[body]
+    by_id = np.argsort(np.argsort(np.array([b[0] for b in bodies], dtype=object)))
+    order = np.lexsort((by_id[body], near, rank, cell))
+    cell, body = cell[order], body[order]
+    first = np.ones(len(cell), dtype=bool)
+    first[1:] = cell[1:] != cell[:-1]
+    for c, j in zip(cell[first].tolist(), body[first].tolist(), strict=True):
+        out[bodies[j][0]].add(c)
+    return {bid: frozenset(cs) for bid, cs in out.items()}
+
+
+def _covered_each(
+    g: FloorGraph, pts: np.ndarray, reach_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_covered` of each point of ``pts`` ``(n, 2)`` at once: the cells, their
+    distances and the index of the point that covers them."""
+    res = g.resolution
+    m = int(reach_m / res) + 2
+    off = np.arange(-m, m + 1)
+    jx = np.floor(pts[:, 0] / res).astype(np.int64)[:, None] + off  # (n, w)
+    jy = np.floor(pts[:, 1] / res).astype(np.int64)[:, None] + off
+    cx, cy = (jx + 0.5) * res, (jy + 0.5) * res
+    # (n, w, w): each point against its window's cell centres, row by row
+    d = np.hypot(
+        pts[:, 0, None, None] - cx[:, None, :], pts[:, 1, None, None] - cy[:, :, None]
+    )
+    inside = (
+        (d <= reach_m)
+        & ((jx >= 0) & (jx < g.nx))[:, None, :]
+        & ((jy >= 0) & (jy < g.ny))[:, :, None]
+    )
+    k, iy, ix = np.nonzero(inside)
+    return jy[k, iy] * g.nx + jx[k, ix], d[k, iy, ix], k
 
 
 def _start(g: FloorGraph, pt: np.ndarray, own: frozenset[int]) -> int | None:
@@ -463,7 +525,7 @@ def survey(ctx: Context, st: TrafficState, pts: np.ndarray) -> Survey:
             rank = 4
         else:
             goal_pt = r.goal.copy()
-            goal = _cell_near(g, goal_pt)
+            goal, near = _at_goal(st, goal_pt, hold_m)
             if goal is None or math.isinf(g.distances_to(goal)[start]):
                 # off the cells' graph (an aisle narrower than its cells line
                 # up with): the reactive rules drive it, the plan steers round it
@@ -473,7 +535,8 @@ def survey(ctx: Context, st: TrafficState, pts: np.ndarray) -> Survey:
                 continue
             # a member's slot lies in its team's floor, which keeps others out;
             # its team-mates' slots are closer than a hold's reach
-            near = frozenset() if r.id in shares else _cover(g, goal_pt, hold_m)
+            if r.id in shares:
+                near = frozenset()
             hold = Hold(mine, near, goal)
             agent = Agent(r.id, start, goal, 0, hold)
             rank = 4 if run is None else (1 if run.phase is Phase.CARRYING else 2)

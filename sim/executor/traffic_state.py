@@ -57,6 +57,10 @@ class TrafficState:
     key: tuple[object, ...] = ()
     home: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     snapped: dict[tuple[float, float], np.ndarray] = field(default_factory=dict)
+    # goal point and reach: its cell and the cells within reach (planned.py)
+    goals: dict[tuple[float, float, float], tuple[int | None, frozenset[int]]] = field(
+        default_factory=dict
+    )
     step_s: float = 0.0  # wall time in PIBT steps (the fleet's, all plans)
     steps: int = 0
     guidance: Guidance | None = None  # PIBT's move costs on ``graph``

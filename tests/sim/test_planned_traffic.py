@@ -331,3 +331,33 @@ def test_gate_pairs_from_the_tree_are_the_dense_pairs() -> None:
     dk, dj = np.nonzero(d < gate)
     assert len(pts) > SMALL and len(ks) > 0
     assert ks.tolist() == dk.tolist() and js.tolist() == dj.tolist()
+
+
+def test_holds_taken_together_are_those_claimed_body_by_body() -> None:
+    """The survey's holds, covered for every robot at once, are the cells each body
+    wins claimed one body at a time: nearest claimant, a team before a robot, ties
+    to the lesser id; robots at the floor's edge and on a cell's corners included."""
+    from sim.executor.planned import _covered, _own
+
+    rng = np.random.default_rng(3)
+    g = FloorGraph(np.ones((14, 20), dtype=bool), 0.8)
+    for trial in range(20):
+        pts = rng.uniform(-0.3, [16.3, 11.5], (40, 2))
+        pts[:4] = np.round(pts[:4] / 0.4) * 0.4  # on cell edges: distance ties
+        pts[4] = pts[5]  # two robots on one point: the lesser id wins
+        bodies: list[tuple[str, Any, float, int]] = [
+            (f"r{k:02d}" if k % 3 else f"q{k}", pts[k], 1.2, 1) for k in range(40)
+        ]
+        bodies.append(("team:t", rng.uniform(2, [14, 9], (3, 2)), 1.2, 0))
+        bodies.append(("r-far", pts[7], 0.5 + trial * 0.05, 1))
+        claims: dict[int, tuple[int, float, str]] = {}
+        for bid, pt, reach, rank in bodies:
+            for c, d in zip(*_covered(g, pt, reach), strict=True):
+                if c not in claims or (rank, d, bid) < claims[c]:
+                    claims[c] = (rank, d, bid)
+        want: dict[str, set[int]] = {b[0]: set() for b in bodies}
+        for c, (_, _, bid) in claims.items():
+            want[bid].add(c)
+        got = _own(g, bodies)
+        assert {b: set(cs) for b, cs in got.items()} == want
+        assert sum(len(cs) for cs in got.values()) == len(claims) > 0

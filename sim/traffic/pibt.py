@@ -25,6 +25,7 @@ Pure of the executor: it reads cells, goals, priorities and what is closed.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -88,6 +89,40 @@ def _turn(heading: int, direction: int) -> int:
     return min(k, 8 - k)
 
 
+def _tables(
+    adjacent: Sequence[Sequence[int]], nx: int
+) -> tuple[list[list[int]], list[list[tuple[int, ...]]]]:
+    """Per cell, each move's direction index and the corner cells a diagonal passes
+    (kept for the last few floor graphs: they are the same at every step)."""
+    key = (id(adjacent), nx)
+    got = _TABLES.get(key)
+    if got is None or got[0] is not adjacent:
+        if len(_TABLES) >= 8:
+            _TABLES.clear()
+        dirs = [[_direction(u, v, nx) for v in vs] for u, vs in enumerate(adjacent)]
+        sides = [[corner_cells(u, v, nx) for v in vs] for u, vs in enumerate(adjacent)]
+        got = _TABLES[key] = (adjacent, dirs, sides)
+    return got[1], got[2]
+
+
+_TABLES: dict[
+    tuple[int, int], tuple[object, list[list[int]], list[list[tuple[int, ...]]]]
+] = {}
+
+
+def _turn_costs(turn_penalty: float) -> list[list[float]]:
+    """``out[heading][direction]``: what turning from one to the other adds to a
+    move; index -1 (the last) stands for no heading or no direction, which adds
+    nothing."""
+    out = [[0.0] * 9 for _ in range(9)]
+    for h in range(8):
+        for d in range(8):
+            t = _turn(h, d)
+            if t:
+                out[h][d] = min(turn_penalty * t / 2.0, 0.9)
+    return out
+
+
 def pibt_step(
     adjacent: Sequence[Sequence[int]],
     move_cost: Sequence[Sequence[float]],
@@ -110,33 +145,40 @@ def pibt_step(
     taken: dict[int, int] = {}
     brushed: set[int] = set()  # corners of this step's diagonal moves
     out = [-1] * n
+    dirs, sides = _tables(adjacent, nx)
+    turns = _turn_costs(turn_penalty)
+    inf = math.inf
+    nothing: tuple[int, ...] = ()
 
-    def candidates(i: int) -> list[int]:
+    def candidates(i: int) -> list[tuple[float, int, tuple[int, ...]]]:
+        """The agent's moves, cheapest first: (cost, cell, corners it passes)."""
         a = agents[i]
         u = a.cell
-        dist = a.exit if a.exit is not None else a.dist
-        closed = a.closed
-        scored: list[tuple[float, int]] = []
-        hd = a.heading
+        escaping = a.exit is not None
+        dist = a.exit if escaping else a.dist
+        closed = nothing if escaping else a.closed
+        turn = turns[a.heading]
         salt = (i * 2654435761 + tie * 40503) & 0xFFFF
+        costs, ds, side = move_cost[u], dirs[u], sides[u]
+        scored: list[tuple[float, int, tuple[int, ...]]] = []
         for k, v in enumerate(adjacent[u]):
-            if v in closed_next or (v in closed and a.exit is None):
+            if v in closed_next or v in closed:
                 continue
-            base = dist[v] if dist is not None else 0.0
-            if base == float("inf"):
-                continue
-            cost = move_cost[u][k] + base
-            t = _turn(hd, _direction(u, v, nx))
-            if t:
-                cost += min(turn_penalty * t / 2.0, 0.9)
-            scored.append((cost + ((salt ^ (v * 40503)) & 0xFF) * 1e-6, v))
-        if u not in closed_next and a.exit is None:
+            if dist is None:
+                base = 0.0
+            else:
+                base = dist[v]
+                if base == inf:
+                    continue
+            cost = costs[k] + base + turn[ds[k]]
+            scored.append((cost + ((salt ^ (v * 40503)) & 0xFF) * 1e-6, v, side[k]))
+        if u not in closed_next and not escaping:
             stay = (dist[u] if dist is not None else 0.0) + 1.0
             if dist is None:
                 stay -= 0.5  # nothing to do: standing beats wandering
-            scored.append((stay, u))
+            scored.append((stay, u, nothing))
         scored.sort()
-        return [v for _, v in scored]
+        return scored
 
     def closes_ring(i: int, j: int) -> bool:
         """Whether following the agents moving on from ``j`` (each into the next
@@ -152,25 +194,26 @@ def pibt_step(
                 return True
         return False
 
-    def blocks_corner(i: int, c: int) -> bool:
-        """Whether cell ``c`` beside a diagonal move of ``i`` is not clear: someone
-        stands on it, enters it or passes it this step, or it is closed to ``i``."""
-        return (
-            c in occupied
-            or c in taken
-            or c in brushed
-            or c in closed_next
-            or c in agents[i].closed
-        )
-
     def choose(i: int, parent: int) -> bool:
         u = here[i]
-        for v in candidates(i):
+        closed = agents[i].closed
+        for _, v, side in candidates(i):
             if v in taken or v in brushed:
                 continue
-            side = corner_cells(u, v, nx)
-            if side and (v in occupied or any(blocks_corner(i, c) for c in side)):
-                continue  # a diagonal only past clear corners, into a free cell
+            # a diagonal only past clear corners (nobody stands on, enters or
+            # passes them this step, nor are they closed to it), into a free cell
+            if side and (
+                v in occupied
+                or any(
+                    c in occupied
+                    or c in taken
+                    or c in brushed
+                    or c in closed_next
+                    or c in closed
+                    for c in side
+                )
+            ):
+                continue
             j = occupied.get(v, -1)
             if j >= 0 and j != i and out[j] == u:
                 continue  # no swap

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -336,3 +337,21 @@ def test_a_forming_team_steps_back_to_let_a_robot_out_of_its_shape() -> None:
     assert world.collisions.robot_robot == 0
     rec = ex.records[0]
     assert rec.completed and rec.carry_max_interdistance_error_m < 0.005
+
+
+def test_a_second_team_load_waits_for_the_first_to_leave_its_spot() -> None:
+    """Two loads cannot lie on one spot: a team job whose pickup lies within both
+    shapes' reach of a team gathering there is not free to start, one far off or of
+    a small shape is, and the spot frees once the first team has carried off."""
+    world = _team_world()
+    ex = Executor(world)
+    ex.assign(Job("first", ("a", "b", "c"), (4.0, 9.5), (26.0, 10.0), 0.0))
+    again = Job("second", ("d", "e", "f"), (4.5, 9.5), (20.0, 5.0))
+    assert not ex.spot_free(again)
+    assert ex.spot_free(replace(again, pickup=(15.0, 9.5)))
+    assert ex.spot_free(replace(again, robots=("d",)))  # one robot carries no shape
+    near_small = replace(again, pickup=(6.5, 9.5), spacing=0.5)
+    near_wide = replace(again, pickup=(6.5, 9.5), spacing=3.0)
+    assert ex.spot_free(near_small) and not ex.spot_free(near_wide)
+    _run(ex, 300, until="completed")
+    assert ex.spot_free(again)

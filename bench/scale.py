@@ -4,16 +4,17 @@ one at a time.
 
 For 50, 100, 200 and 500 robots on generated layouts with cross aisles (a block of
 racks per 125 robots, at least two; made by this tree's generator and given to every
-tree as the same scenario file), planned traffic on where the tree has it (9b4657d
-has only the reactive rules), it runs ``dispatcher
-simulate`` as the product runs it (the Simulation, its metrics JSON) for a stretch
-of simulated time and prints the real-time factor,
+tree as the same scenario file), under guided PIBT where the tree has it (``--traffic``;
+9b4657d has only the reactive rules), it runs ``dispatcher simulate`` as the product
+runs it (the Simulation, its metrics JSON) for a stretch of simulated time and prints
+the real-time factor (simulated over wall seconds, to three places),
 the executor tick (median, p99) and the time shares (control, planning, allocation,
 world). Two workloads: ``flow`` (4 tasks a robot, posted over 540 s, as a WMS
 would) and ``busy`` (every task posted at t=0, so every robot works). Then the tick
 median of thesis-sim1 and thesis-sim2 as their simulate JSON reports it.
 
     python bench/scale.py [--sizes 50 100 200 500] [--base REF] [--quick]
+                          [--traffic pibt|planned|reactive]
 
 ``--base`` is a git ref checked out into a temporary worktree (default 9b4657d);
 ``--base none`` skips it. The issue's targets: RTF >= 40 at 50 robots, >= 10 at 200,
@@ -52,7 +53,7 @@ from app.simulation import Simulation
 from sim import load_scenario
 import sim.executor as executor
 import scenarios
-kind, arg, sim_s = sys.argv[1], sys.argv[2], float(sys.argv[3])
+kind, arg, sim_s, mode = sys.argv[1], sys.argv[2], float(sys.argv[3]), sys.argv[4]
 if kind == "thesis":
     sim = Simulation(load_scenario(scenarios.path(arg)))
     traffic = "default"
@@ -60,8 +61,8 @@ else:
     # the layout comes from this tree's generator, as a scenario file every tree reads
     params = {}
     if "traffic" in inspect.signature(executor.ExecutorParams).parameters:
-        params["traffic"] = "planned"
-    traffic = params.get("traffic", "reactive (the tree has no planned traffic)")
+        params["traffic"] = mode
+    traffic = params.get("traffic", "reactive (the tree has no other traffic)")
     sim = Simulation(
         load_scenario(arg), seed=0, executor=executor.ExecutorParams(**params)
     )
@@ -99,11 +100,13 @@ def generate(kind: str, n: int, folder: Path) -> Path:
     return path
 
 
-def run(tree: Path, kind: str, arg: str, sim_s: float) -> dict[str, Any]:
+def run(
+    tree: Path, kind: str, arg: str, sim_s: float, traffic: str = "pibt"
+) -> dict[str, Any]:
     """One measurement in a fresh process importing from ``tree``."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     out = subprocess.run(
-        [sys.executable, "-c", WORKER, kind, arg, str(sim_s)],
+        [sys.executable, "-c", WORKER, kind, arg, str(sim_s), traffic],
         cwd=tree,
         env=env,
         capture_output=True,
@@ -113,6 +116,10 @@ def run(tree: Path, kind: str, arg: str, sim_s: float) -> dict[str, Any]:
     if out.returncode:
         return {"error": out.stderr.strip().splitlines()[-1:]}
     result: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
+    if result.get("wall_time_s"):  # the JSON rounds it to a tenth: below 1 too coarse
+        result["real_time_factor"] = round(
+            result["sim_time_s"] / result["wall_time_s"], 3
+        )
     return result
 
 
@@ -143,6 +150,12 @@ def main() -> None:
     ap.add_argument("--workloads", nargs="+", default=["flow", "busy"])
     ap.add_argument("--base", default=BASE, help="git ref, or 'none'")
     ap.add_argument("--quick", action="store_true", help="a third of the time")
+    ap.add_argument(
+        "--traffic",
+        default="pibt",
+        help="traffic of the generated runs where a tree has it (pibt, planned, "
+        "reactive)",
+    )
     args = ap.parse_args()
     trees: list[tuple[str, Path]] = [("this", ROOT)]
     tmp = None
@@ -186,7 +199,7 @@ def main() -> None:
                 path = generate(work, n, Path(files))
                 rtf = []
                 for label, tree in trees:
-                    m = run(tree, work, str(path), sim_s)
+                    m = run(tree, work, str(path), sim_s, args.traffic)
                     rtf.append(m.get("real_time_factor"))
                     print(_line(label[:6], m), flush=True)
                 if len(rtf) == 2 and all(rtf):

@@ -48,6 +48,7 @@ from sim.traffic import (
 
 __all__ = ["build", "update"]
 
+_GATE_K = 12  # robots the gate check asks the tree for near each target (more: all)
 _GOALS_KEPT = 4096  # goal points whose cells are kept (the cache starts over past it)
 
 
@@ -859,12 +860,21 @@ def _pairs_near(
         d = np.hypot(pts[None, :, 0] - at[:, None, 0], pts[None, :, 1] - at[:, None, 1])
         ks, js = np.nonzero(d < gate)
         return ks, js
-    near = cKDTree(pts).query_ball_point(at, gate)
-    ks = np.repeat(np.arange(len(at)), [len(n) for n in near])
-    js = np.array([j for n in near for j in n], dtype=np.int64)
-    if len(js):
-        keep = np.hypot(*(pts[js] - at[ks]).T) < gate  # the tree's test is <=
-        ks, js = ks[keep], js[keep]
+    tree = cKDTree(pts)
+    k = min(_GATE_K, len(pts))
+    d, j = tree.query(at, k=k, distance_upper_bound=gate)
+    d, j = d.reshape(len(at), k), j.reshape(len(at), k)
+    ks, cols = np.nonzero(d < gate)
+    js = j[ks, cols]
+    full = np.flatnonzero(np.isfinite(d[:, -1])) if k < len(pts) else ()
+    if len(full):  # more robots near than asked for: every one of them
+        near = tree.query_ball_point(at[full], gate)
+        more = np.repeat(full, [len(n) for n in near])
+        extra = np.array([i for n in near for i in n], dtype=np.int64)
+        keep = ~np.isin(ks, full)
+        ks, js = np.concatenate([ks[keep], more]), np.concatenate([js[keep], extra])
+    keep = np.hypot(*(pts[js] - at[ks]).T) < gate  # the tree's test is <=
+    ks, js = ks[keep], js[keep]
     order = np.lexsort((js, ks))
     return ks[order], js[order]
 

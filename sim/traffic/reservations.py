@@ -52,6 +52,8 @@ def footprints(
     follows, a robot off its cell's centre drives onto it; with ``hold.keep``, until
     its first move), and ``hold.goal_cells`` too from when it reaches ``hold.goal``
     for good (at the last step, for one that starts on it)."""
+    if radius == 0 and not hold.start and not hold.goal_cells:
+        return [frozenset((cell,)) for cell in path]  # a robot planned cell by cell
     n = len(path)
     arrive = n - 1
     while arrive > 0 and path[arrive - 1] == path[-1]:

@@ -331,6 +331,14 @@ def test_gate_pairs_from_the_tree_are_the_dense_pairs() -> None:
     dk, dj = np.nonzero(d < gate)
     assert len(pts) > SMALL and len(ks) > 0
     assert ks.tolist() == dk.tolist() and js.tolist() == dj.tolist()
+    # a crowd round one target: more robots within the gate than the tree is
+    # first asked for, all of them found
+    crowd = np.vstack([pts, at[3] + rng.uniform(-0.4, 0.4, (30, 2))])
+    ks, js = _pairs_near(at, crowd, gate)
+    d = np.hypot(crowd[None, :, 0] - at[:, None, 0], crowd[None, :, 1] - at[:, None, 1])
+    dk, dj = np.nonzero(d < gate)
+    assert int((dk == 3).sum()) > 20
+    assert ks.tolist() == dk.tolist() and js.tolist() == dj.tolist()
 
 
 def test_holds_taken_together_are_those_claimed_body_by_body() -> None:

@@ -13,11 +13,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from operator import itemgetter
 
-from sim.traffic.graph import FloorGraph, Footprint
+from sim.traffic.graph import FloorGraph, Footprint, corner_cells
 from sim.traffic.reservations import NO_HOLD, Hold, footprints
 
 __all__ = ["DependencyGraph", "Move"]
+
+_WHEN = itemgetter(0, 1)  # a passage's step and kind: the order of passage
 
 
 @dataclass
@@ -59,31 +62,17 @@ class DependencyGraph:
         # per cell: (step, kind, agent, move index); kind 0 = leaves, 1 = enters
         passages: dict[int, list[tuple[float, int, str, int | None]]] = {}
         for agent, path in paths.items():
-            cover = footprints(
-                graph, path, radii.get(agent, 0), holds.get(agent, NO_HOLD)
-            )
-            moves: list[Move] = []
-            for k in range(1, len(path)):
-                if path[k] != path[k - 1]:
-                    m = Move(agent, len(moves), path[k - 1], path[k], t0 + k - 1)
-                    moves.append(m)
-                    for c in cover[k - 1] - cover[k]:
-                        passages.setdefault(c, []).append((m.t, 0, agent, m.index))
-                    for c in cover[k] - cover[k - 1]:
-                        passages.setdefault(c, []).append((m.t, 1, agent, m.index))
-                    for c in set(graph.corners(m.src, m.dst)) - cover[k - 1] - cover[k]:
-                        # passed beside on a diagonal: entered and left in the move
-                        passages.setdefault(c, []).append((m.t, 1, agent, m.index))
-                        passages.setdefault(c, []).append(
-                            (m.t + 0.5, 0, agent, m.index)
-                        )
+            radius, hold = radii.get(agent, 0), holds.get(agent, NO_HOLD)
+            if radius == 0 and not hold.start and not hold.goal_cells:
+                moves = self._cell_by_cell(graph, agent, path, t0, passages)
+            else:
+                moves = self._by_footprint(
+                    graph, agent, path, t0, radius, hold, passages
+                )
             self.moves[agent] = moves
             self._next[agent] = 0
-            if path:
-                for c in cover[0]:
-                    passages.setdefault(c, []).append((t0 - 1, 1, agent, None))
         for events in passages.values():
-            events.sort(key=lambda e: (e[0], e[1]))  # a cell is left before entered
+            events.sort(key=_WHEN)  # a cell is left before entered
             holder: tuple[str, int | None] | None = None  # who last left, by which move
             for _, kind, agent, index in events:
                 if kind == 0:
@@ -100,6 +89,66 @@ class DependencyGraph:
                     self._waiting.setdefault(dep, set()).add(m.agent)
             for m in moves[1:]:
                 m.after.append((m.agent, m.index - 1))
+
+    @staticmethod
+    def _by_footprint(
+        graph: FloorGraph,
+        agent: str,
+        path: Sequence[int],
+        t0: int,
+        radius: Footprint,
+        hold: Hold,
+        passages: dict[int, list[tuple[float, int, str, int | None]]],
+    ) -> list[Move]:
+        """The agent's moves, and its passages of every cell its footprint covers
+        (kind 0 leaves, 1 enters) added to ``passages``."""
+        cover = footprints(graph, path, radius, hold)
+        moves: list[Move] = []
+        for k in range(1, len(path)):
+            if path[k] != path[k - 1]:
+                m = Move(agent, len(moves), path[k - 1], path[k], t0 + k - 1)
+                moves.append(m)
+                for c in cover[k - 1] - cover[k]:
+                    passages.setdefault(c, []).append((m.t, 0, agent, m.index))
+                for c in cover[k] - cover[k - 1]:
+                    passages.setdefault(c, []).append((m.t, 1, agent, m.index))
+                for c in set(graph.corners(m.src, m.dst)) - cover[k - 1] - cover[k]:
+                    # passed beside on a diagonal: entered and left in the move
+                    passages.setdefault(c, []).append((m.t, 1, agent, m.index))
+                    passages.setdefault(c, []).append((m.t + 0.5, 0, agent, m.index))
+        if path:
+            for c in cover[0]:
+                passages.setdefault(c, []).append((t0 - 1, 1, agent, None))
+        return moves
+
+    @staticmethod
+    def _cell_by_cell(
+        graph: FloorGraph,
+        agent: str,
+        path: Sequence[int],
+        t0: int,
+        passages: dict[int, list[tuple[float, int, str, int | None]]],
+    ) -> list[Move]:
+        """:meth:`_by_footprint` for an agent that covers one cell at a time: each
+        move leaves its source, enters its destination and passes its corners."""
+        moves: list[Move] = []
+        nx = graph.nx
+        prev = path[0] if path else -1
+        for k in range(1, len(path)):
+            cell = path[k]
+            if cell != prev:
+                i = len(moves)
+                t = t0 + k - 1
+                moves.append(Move(agent, i, prev, cell, t))
+                passages.setdefault(prev, []).append((t, 0, agent, i))
+                passages.setdefault(cell, []).append((t, 1, agent, i))
+                for c in corner_cells(prev, cell, nx):
+                    passages.setdefault(c, []).append((t, 1, agent, i))
+                    passages.setdefault(c, []).append((t + 0.5, 0, agent, i))
+                prev = cell
+        if path:
+            passages.setdefault(path[0], []).append((t0 - 1, 1, agent, None))
+        return moves
 
     def next_move(self, agent: str) -> Move | None:
         """The agent's next move, None once its plan is done."""

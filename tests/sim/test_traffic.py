@@ -324,6 +324,38 @@ def test_the_graph_never_has_a_cycle_on_random_plans() -> None:
         assert not DependencyGraph(g, paths).has_cycle()
 
 
+def test_robots_planned_cell_by_cell_get_the_graph_their_footprints_give() -> None:
+    """The dependency graph's shortcut for one-cell agents orders every passage,
+    corners of diagonal moves and waits included, as the general footprint path
+    does (an agent whose footprint is the one offset (0, 0))."""
+    g = _open(8, 8)
+    rng = random.Random(4)
+    steps = [(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)]
+    for _ in range(20):
+        paths: dict[str, list[int]] = {}
+        for k in range(6):
+            x, y = rng.randrange(8), rng.randrange(8)
+            path = [y * 8 + x]
+            for _ in range(10):
+                dx, dy = rng.choice(steps)
+                x, y = min(7, max(0, x + dx)), min(7, max(0, y + dy))
+                path.append(y * 8 + x)
+            paths[f"a{k}"] = path
+        fast = DependencyGraph(g, paths)
+        slow = DependencyGraph(g, paths, {a: ((0, 0),) for a in paths})
+        # what each move waits for (the order it is listed in means nothing)
+        assert {
+            a: [(m.src, m.dst, m.t, sorted(m.after)) for m in ms]
+            for a, ms in fast.moves.items()
+        } == {
+            a: [(m.src, m.dst, m.t, sorted(m.after)) for m in ms]
+            for a, ms in slow.moves.items()
+        }
+        assert any(
+            len(m.after) > 1 for ms in fast.moves.values() for m in ms
+        )  # agents wait for each other
+
+
 def _order_at_cells(
     g: FloorGraph, paths: dict[str, list[int]], radii: dict[str, int]
 ) -> dict[int, list[str]]:

@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 from sim.executor.context import Context
 from sim.executor.routing import route
 from sim.executor.state import Fleet, Phase, RobotRun, TaskRun
-from sim.executor.traffic_state import AgentPlan, TrafficState
+from sim.executor.traffic_state import AgentPlan, MoveWatch, TrafficState
 from sim.neighbours import SMALL
 from sim.planning import Planner
 from sim.traffic import (
@@ -692,19 +692,17 @@ def _complete_moves(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
         return
     near = ctx.params.traffic_reach * st.cell_m
     g = st.graph
-    todo: list[tuple[str, AgentPlan]] = []
-    dst: list[tuple[float, float]] = []
-    for aid, plan in st.plans.items():
-        m = adg.next_move(aid)
-        if m is not None:
-            todo.append((aid, plan))
-            dst.append(g.center(m.dst))
-    if not todo:
+    w = st.watch
+    if w is None or w.adg is not adg:
+        w = st.watch = _watch(adg, st.plans, g)
+    if not w.ids:
         return
-    here = np.array([_point(plan, pts) for _, plan in todo]).reshape(-1, 2)
-    d = np.hypot(*(here - np.array(dst)).T)
+    here = pts[w.rows]
+    for k, rows in w.teams:
+        here[k] = pts[rows].mean(axis=0)
+    d = np.hypot(here[:, 0] - w.dst[:, 0], here[:, 1] - w.dst[:, 1])
     for k in np.flatnonzero(d <= near).tolist():
-        aid, plan = todo[k]
+        aid = w.ids[k]
         hx, hy = here[k]
         while True:
             m = adg.next_move(aid)
@@ -714,6 +712,25 @@ def _complete_moves(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
             if math.hypot(hx - cx, hy - cy) > near:
                 break
             adg.complete(aid)
+        m = adg.next_move(aid)
+        w.dst[k] = g.center(m.dst) if m is not None else (math.nan, math.nan)
+
+
+def _watch(
+    adg: DependencyGraph, plans: dict[str, AgentPlan], g: FloorGraph
+) -> MoveWatch:
+    """The plan's agents as :class:`MoveWatch` arrays, next moves as they stand."""
+    ids = list(plans)
+    dst = np.full((len(ids), 2), math.nan)
+    teams = []
+    for k, aid in enumerate(ids):
+        m = adg.next_move(aid)
+        if m is not None:
+            dst[k] = g.center(m.dst)
+        if len(plans[aid].rows) > 1:
+            teams.append((k, plans[aid].rows))
+    rows = np.array([plans[aid].rows[0] for aid in ids], dtype=np.int64)
+    return MoveWatch(adg, ids, rows, teams, dst)
 
 
 def _lookahead(

@@ -12,7 +12,21 @@ import numpy as np
 
 from sim.traffic import DependencyGraph, FloorGraph, Guidance
 
-__all__ = ["AgentPlan", "TrafficState"]
+__all__ = ["AgentPlan", "MoveWatch", "TrafficState"]
+
+
+@dataclass(eq=False)
+class MoveWatch:
+    """The plan in force's agents as arrays, for the test every tick of who has
+    reached the cell its next move goes to: ``ids[k]``'s robot row ``rows[k]`` (a
+    team's first member; ``teams`` lists each team's index and rows) and the centre
+    ``dst[k]`` of its next move's cell (NaN once its plan is done)."""
+
+    adg: DependencyGraph
+    ids: list[str]
+    rows: np.ndarray
+    teams: list[tuple[int, list[int]]]
+    dst: np.ndarray
 
 
 @dataclass(eq=False)
@@ -47,6 +61,8 @@ class TrafficState:
     team_graphs: dict[float, FloorGraph] = field(default_factory=dict)
     plans: dict[str, AgentPlan] = field(default_factory=dict)
     adg: DependencyGraph | None = None
+    # the agents of ``adg`` in one order, their robot rows and next moves' centres
+    watch: MoveWatch | None = None
     planned_at: float = -math.inf
     dirty: bool = True
     map_version: int = 0

@@ -14,7 +14,7 @@ would) and ``busy`` (every task posted at t=0, so every robot works). Then the t
 median of thesis-sim1 and thesis-sim2 as their simulate JSON reports it.
 
     python bench/scale.py [--sizes 50 100 200 500] [--base REF] [--quick]
-                          [--traffic pibt|planned|reactive]
+                          [--traffic pibt|planned|reactive] [--time-budget S]
 
 ``--base`` is a git ref checked out into a temporary worktree (default 9b4657d);
 ``--base none`` skips it. The issue's targets: RTF >= 40 at 50 robots, >= 10 at 200,
@@ -54,6 +54,7 @@ from sim import load_scenario
 import sim.executor as executor
 import scenarios
 kind, arg, sim_s, mode = sys.argv[1], sys.argv[2], float(sys.argv[3]), sys.argv[4]
+budget = float(sys.argv[5]) if sys.argv[5] != "default" else None
 if kind == "thesis":
     sim = Simulation(load_scenario(scenarios.path(arg)))
     traffic = "default"
@@ -63,8 +64,11 @@ else:
     if "traffic" in inspect.signature(executor.ExecutorParams).parameters:
         params["traffic"] = mode
     traffic = params.get("traffic", "reactive (the tree has no other traffic)")
+    from allocation import DispatcherParams
+    dispatcher = None if budget is None else DispatcherParams(time_budget_s=budget)
     sim = Simulation(
-        load_scenario(arg), seed=0, executor=executor.ExecutorParams(**params)
+        load_scenario(arg), seed=0, executor=executor.ExecutorParams(**params),
+        dispatcher=dispatcher,
     )
 m = sim.run(sim_s).metrics
 out = {k: m[k] for k in ("real_time_factor", "controller", "time_share",
@@ -101,12 +105,18 @@ def generate(kind: str, n: int, folder: Path) -> Path:
 
 
 def run(
-    tree: Path, kind: str, arg: str, sim_s: float, traffic: str = "pibt"
+    tree: Path,
+    kind: str,
+    arg: str,
+    sim_s: float,
+    traffic: str = "pibt",
+    budget: float | None = None,
 ) -> dict[str, Any]:
     """One measurement in a fresh process importing from ``tree``."""
     env = dict(os.environ, PYTHONPATH=str(tree))
+    spend = "default" if budget is None else str(budget)
     out = subprocess.run(
-        [sys.executable, "-c", WORKER, kind, arg, str(sim_s), traffic],
+        [sys.executable, "-c", WORKER, kind, arg, str(sim_s), traffic, spend],
         cwd=tree,
         env=env,
         capture_output=True,
@@ -156,6 +166,15 @@ def main() -> None:
         help="traffic of the generated runs where a tree has it (pibt, planned, "
         "reactive)",
     )
+    ap.add_argument(
+        "--time-budget",
+        type=float,
+        default=None,
+        metavar="S",
+        help="the batch search's wall-clock budget in the generated runs (default: "
+        "the dispatcher's, 0.2 s per 5 s batch, which alone caps the real-time "
+        "factor at 25; 0 gives every tree CNP's plans)",
+    )
     args = ap.parse_args()
     trees: list[tuple[str, Path]] = [("this", ROOT)]
     tmp = None
@@ -199,7 +218,9 @@ def main() -> None:
                 path = generate(work, n, Path(files))
                 rtf = []
                 for label, tree in trees:
-                    m = run(tree, work, str(path), sim_s, args.traffic)
+                    m = run(
+                        tree, work, str(path), sim_s, args.traffic, args.time_budget
+                    )
                     rtf.append(m.get("real_time_factor"))
                     print(_line(label[:6], m), flush=True)
                 if len(rtf) == 2 and all(rtf):

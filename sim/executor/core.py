@@ -458,6 +458,7 @@ class Executor:
         (at their slots, or while the shape forms)."""
         fleet = self.fleet
         n = driving = team = 0
+        stands = still.tolist()  # a task's few rows: plain lookups beat numpy's
         for t in fleet.tasks.values():
             if t.phase is Phase.FORMING:
                 team += len(t.members)
@@ -467,7 +468,7 @@ class Executor:
                 team += len(t.members) - len(rows)
             else:
                 rows = t.members
-            k = int(still[rows].sum())
+            k = sum(stands[m] for m in rows)
             n += k
             driving += len(rows) - k
         dt = self.world.dt

@@ -210,16 +210,22 @@ def _execute(
     return adg, entered
 
 
-def test_executing_the_graph_under_delays_never_collides() -> None:
-    """Random stalls change who is early, never who goes first through a shared
-    cell: executing by the graph keeps footprints apart and finishes."""
-    g = _open(9, 9)
-    agents = [
+def _crossing(g: FloorGraph) -> list[Agent]:
+    """A team of radius 1 across the middle of a 9 x 9 floor, and three robots
+    across its way and each other's."""
+    return [
         Agent("team", _cell(g, 1, 4), _cell(g, 7, 4), radius=1),
         Agent("r1", _cell(g, 4, 0), _cell(g, 4, 8)),
         Agent("r2", _cell(g, 5, 8), _cell(g, 5, 0)),
         Agent("r3", _cell(g, 0, 0), _cell(g, 8, 8)),
     ]
+
+
+def test_executing_the_graph_under_delays_never_collides() -> None:
+    """Random stalls change who is early, never who goes first through a shared
+    cell: executing by the graph keeps footprints apart and finishes."""
+    g = _open(9, 9)
+    agents = _crossing(g)
     paths, _ = plan_fleet(g, agents)
     radii = {"team": 1}
     adg = DependencyGraph(g, paths, radii)
@@ -251,13 +257,7 @@ def test_only_touched_agents_have_new_moves_ready() -> None:
     """After moves complete, every agent whose free moves changed is among those
     the graph names as touched: the executor re-reads only those."""
     g = _open(9, 9)
-    agents = [
-        Agent("team", _cell(g, 1, 4), _cell(g, 7, 4), radius=1),
-        Agent("r1", _cell(g, 4, 0), _cell(g, 4, 8)),
-        Agent("r2", _cell(g, 5, 8), _cell(g, 5, 0)),
-        Agent("r3", _cell(g, 0, 0), _cell(g, 8, 8)),
-        Agent("r4", _cell(g, 8, 0), _cell(g, 0, 8)),
-    ]
+    agents = [*_crossing(g), Agent("r4", _cell(g, 8, 0), _cell(g, 0, 8))]
     paths, _ = plan_fleet(g, agents)
     for seed in range(10):
         rng = random.Random(seed)

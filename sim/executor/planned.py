@@ -671,19 +671,6 @@ def _hold_zones(
 # -- execution --------------------------------------------------------------------
 
 
-def _point(plan: AgentPlan, pts: np.ndarray) -> np.ndarray:
-    """Where an agent is: its robot's control point, or its team's centre."""
-    return pts[plan.rows].mean(axis=0) if len(plan.rows) > 1 else pts[plan.rows[0]]
-
-
-def _points(st: TrafficState, pts: np.ndarray) -> dict[str, np.ndarray]:
-    """Every agent's point (:func:`_point`), teams' worked out once."""
-    return {
-        aid: pts[plan.rows[0]] if len(plan.rows) == 1 else _point(plan, pts)
-        for aid, plan in st.plans.items()
-    }
-
-
 def _complete_moves(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
     """Every agent's moves it has made: its point is close to the cell moved to
     (tested for the whole fleet at once; the chain of moves only where one is)."""
@@ -692,14 +679,10 @@ def _complete_moves(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
         return
     near = ctx.params.traffic_reach * st.cell_m
     g = st.graph
-    w = st.watch
-    if w is None or w.adg is not adg:
-        w = st.watch = _watch(adg, st.plans, g)
+    w = _watched(st, adg)
     if not w.ids:
         return
-    here = pts[w.rows]
-    for k, rows in w.teams:
-        here[k] = pts[rows].mean(axis=0)
+    here = _here(w, pts)
     d = np.hypot(here[:, 0] - w.dst[:, 0], here[:, 1] - w.dst[:, 1])
     for k in np.flatnonzero(d <= near).tolist():
         aid = w.ids[k]
@@ -714,6 +697,23 @@ def _complete_moves(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
             adg.complete(aid)
         m = adg.next_move(aid)
         w.dst[k] = g.center(m.dst) if m is not None else (math.nan, math.nan)
+
+
+def _here(w: MoveWatch, pts: np.ndarray) -> np.ndarray:
+    """Where each agent of the plan is ``(n, 2)``, in its order: its robot's control
+    point, or its team's centre."""
+    here = pts[w.rows]
+    for k, rows in w.teams:
+        here[k] = pts[rows].mean(axis=0)
+    return here
+
+
+def _watched(st: TrafficState, adg: DependencyGraph) -> MoveWatch:
+    """The plan in force's :class:`MoveWatch`, made when the plan is new."""
+    w = st.watch
+    if w is None or w.adg is not adg:
+        w = st.watch = _watch(adg, st.plans, st.graph)
+    return w
 
 
 def _watch(
@@ -774,7 +774,7 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
     touched = adg.take_touched()
     listed = pts.tolist()
     stand = 0.5 * p.arrive_m + 0.1
-    here_of = _points(st, pts)
+    here_of = _here(_watched(st, adg), pts)  # in the order of st.plans
     # the last guard, for every agent whose next move waits on nobody, at once
     gated: list[str] = []
     for aid, plan in st.plans.items():
@@ -783,7 +783,7 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
         if plan.ahead[2]:
             gated.append(aid)
     blocked = _gates_blocked(fleet, st, gated, pts, p.traffic_gate_m)
-    for aid, plan in st.plans.items():
+    for i, (aid, plan) in enumerate(st.plans.items()):
         assert plan.ahead is not None
         k0, n, ok, full = plan.ahead
         moves = adg.moves[aid]
@@ -810,7 +810,7 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
         if allowed == n and full:
             allowed += 1
         held = allowed == 0 and n > 0
-        here = here_of[aid]
+        here = here_of[i]
         sig = (k0, n, allowed, full)
         if single:
             if (

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import StrEnum
+from functools import lru_cache
 
 import numpy as np
 
@@ -80,9 +81,28 @@ class Job:
 
     def formation(self) -> Formation:
         """The team's shape (thesis Eq. 2.10 graphs)."""
-        if self.offsets is not None:
-            return Formation.from_offsets(np.array(self.offsets), self.graph)
-        return Formation.polygon(len(self.robots), self.spacing, self.graph)
+        return _formation(len(self.robots), self.spacing, self.offsets, self.graph)
+
+    def reach(self) -> float:
+        """The reach of its shape (:func:`reach`), kept per shape: a team task
+        waiting for its spot asks at every tick."""
+        return _shape_reach(len(self.robots), self.spacing, self.offsets, self.graph)
+
+
+def _formation(
+    n: int, spacing: float, offsets: tuple[Point, ...] | None, graph: GraphKind
+) -> Formation:
+    """A job's shape: its mounting points, else a regular polygon of ``n`` sides."""
+    if offsets is not None:
+        return Formation.from_offsets(np.array(offsets), graph)
+    return Formation.polygon(n, spacing, graph)
+
+
+@lru_cache(maxsize=256)
+def _shape_reach(
+    n: int, spacing: float, offsets: tuple[Point, ...] | None, graph: GraphKind
+) -> float:
+    return reach(_formation(n, spacing, offsets, graph))
 
 
 @dataclass

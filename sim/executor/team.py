@@ -5,8 +5,6 @@ error), and set it down (thesis Table 2.2, :class:`control.FormationController`)
 from __future__ import annotations
 
 import math
-from dataclasses import replace
-from functools import lru_cache
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -18,7 +16,6 @@ from sim.executor.endings import finish
 from sim.executor.recovery import stuck_check
 from sim.executor.routing import arrived, plan_team, route
 from sim.executor.state import FormationRecord, Job, Phase, RobotRun, TaskRun, TeamRun
-from sim.executor.state import reach as reach_of
 from sim.executor.surroundings import Surroundings
 
 __all__ = [
@@ -36,18 +33,7 @@ def spot_free(ctx: Context, job: Job) -> bool:
     if len(job.robots) < 2:
         return True
     fleet = ctx.fleet
-    nowhere = (0.0, 0.0)
-    mine = _reach(
-        replace(
-            job,
-            task="",
-            robots=("",) * len(job.robots),
-            pickup=nowhere,
-            dropoff=nowhere,
-            dropoff_heading=None,
-            pickup_heading=None,
-        )
-    )
+    mine = job.reach()
     for t in fleet.tasks.values():
         team = t.team
         if team is None:
@@ -60,13 +46,6 @@ def spot_free(ctx: Context, job: Job) -> bool:
         if gap < mine + team.reach + ctx.maps.warehouse.inflation:
             return False
     return True
-
-
-@lru_cache(maxsize=256)
-def _reach(shape: Job) -> float:
-    """The reach of a job's shape (:func:`reach_of`), kept per shape: a team task
-    waiting for its spot asks at every tick."""
-    return reach_of(shape.formation())
 
 
 def start(ctx: Context, job: Job, members: list[int]) -> TaskRun:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from operator import itemgetter
 
 from sim.traffic.graph import FloorGraph, Footprint, corner_cells
-from sim.traffic.reservations import NO_HOLD, Hold, footprints
+from sim.traffic.reservations import NO_HOLD, Hold, footprints, one_cell
 
 __all__ = ["DependencyGraph", "Move"]
 
@@ -63,7 +63,7 @@ class DependencyGraph:
         passages: dict[int, list[tuple[float, int, str, int | None]]] = {}
         for agent, path in paths.items():
             radius, hold = radii.get(agent, 0), holds.get(agent, NO_HOLD)
-            if radius == 0 and not hold.start and not hold.goal_cells:
+            if one_cell(radius, hold):
                 moves = self._cell_by_cell(graph, agent, path, t0, passages)
             else:
                 moves = self._by_footprint(

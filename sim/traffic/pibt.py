@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 from sim.traffic.graph import corner_cells
 
@@ -89,6 +90,12 @@ def _turn(heading: int, direction: int) -> int:
     return min(k, 8 - k)
 
 
+# per floor graph (its adjacency's id, width): the graph and its tables
+_TABLES: dict[
+    tuple[int, int], tuple[object, list[list[int]], list[list[tuple[int, ...]]]]
+] = {}
+
+
 def _tables(
     adjacent: Sequence[Sequence[int]], nx: int
 ) -> tuple[list[list[int]], list[list[tuple[int, ...]]]]:
@@ -105,11 +112,7 @@ def _tables(
     return got[1], got[2]
 
 
-_TABLES: dict[
-    tuple[int, int], tuple[object, list[list[int]], list[list[tuple[int, ...]]]]
-] = {}
-
-
+@lru_cache(maxsize=8)
 def _turn_costs(turn_penalty: float) -> list[list[float]]:
     """``out[heading][direction]``: what turning from one to the other adds to a
     move; index -1 (the last) stands for no heading or no direction, which adds

@@ -44,6 +44,12 @@ class Hold:
 NO_HOLD = Hold()
 
 
+def one_cell(radius: Footprint, hold: Hold) -> bool:
+    """Whether an agent covers just the cell it is on at every step (a robot planned
+    cell by cell): no footprint beyond it, no held start or goal cells."""
+    return radius == 0 and not hold.start and not hold.goal_cells
+
+
 def footprints(
     graph: FloorGraph, path: Sequence[int], radius: Footprint = 0, hold: Hold = NO_HOLD
 ) -> list[frozenset[int]]:
@@ -52,8 +58,8 @@ def footprints(
     follows, a robot off its cell's centre drives onto it; with ``hold.keep``, until
     its first move), and ``hold.goal_cells`` too from when it reaches ``hold.goal``
     for good (at the last step, for one that starts on it)."""
-    if radius == 0 and not hold.start and not hold.goal_cells:
-        return [frozenset((cell,)) for cell in path]  # a robot planned cell by cell
+    if one_cell(radius, hold):
+        return [frozenset((cell,)) for cell in path]
     n = len(path)
     arrive = n - 1
     while arrive > 0 and path[arrive - 1] == path[-1]:

@@ -434,7 +434,7 @@ class Simulation:
             task = self.dispatcher.task(tid)
             job = self._job(tid, tuple(holders), task)
             if not self.executor.spot_free(job):
-                continue  # another team's load is on the spot: wait for it to go
+                continue  # another team's load is on the spot, or bound for its drop
             positions = {h: self.executor.position(h) for h in holders}
             self.dispatcher.start(tid, now, positions)
             rec = self.records[tid]

@@ -240,8 +240,8 @@ class Executor:
         ]
 
     def spot_free(self, job: Job) -> bool:
-        """Whether a team job's pickup is clear of every other team's load: two
-        loads cannot lie on one spot, so a second team waits for the first."""
+        """Whether a team job may start: its pickup clear of other teams' loads,
+        its drop not where another team's load is going (see :func:`team.spot_free`)."""
         return team.spot_free(self._ctx, job)
 
     # -- what the runtime asks ---------------------------------------------------

@@ -28,8 +28,10 @@ __all__ = [
 
 
 def spot_free(ctx: Context, job: Job) -> bool:
-    """Whether a team job's pickup is clear of every other team's load: two loads
-    cannot lie on one spot, so a second team waits for the first."""
+    """Whether a team job may start: its pickup is clear of every other team's
+    load (two loads cannot lie on one spot), and no other team's load is on its
+    way to the same drop. Teams that share a drop go one at a time: five carrying
+    to one spot of dense-80 circled it, each in the others' way, for 1000 s."""
     if len(job.robots) < 2:
         return True
     fleet = ctx.fleet
@@ -42,8 +44,11 @@ def spot_free(ctx: Context, job: Job) -> bool:
             where = team.slots.mean(axis=0)
         else:
             where = fleet.estimate[t.members, :2].mean(axis=0)
-        gap = float(np.hypot(where[0] - job.pickup[0], where[1] - job.pickup[1]))
-        if gap < mine + team.reach + ctx.maps.warehouse.inflation:
+        room = mine + team.reach + ctx.maps.warehouse.inflation
+        drop = t.job.dropoff
+        on_spot = np.hypot(where[0] - job.pickup[0], where[1] - job.pickup[1]) < room
+        bound = np.hypot(drop[0] - job.dropoff[0], drop[1] - job.dropoff[1]) < room
+        if on_spot or bound:
             return False
     return True
 

@@ -355,3 +355,19 @@ def test_a_second_team_load_waits_for_the_first_to_leave_its_spot() -> None:
     assert ex.spot_free(near_small) and not ex.spot_free(near_wide)
     _run(ex, 300, until="completed")
     assert ex.spot_free(again)
+
+
+def test_teams_bound_for_one_drop_go_one_at_a_time() -> None:
+    """A team job whose drop lies within both shapes' reach of the drop another
+    team is carrying (or gathering) to waits until that team has set down, one to
+    a drop elsewhere does not: on dense-80 five teams bound for one spot circled
+    it in each other's way for 1000 s."""
+    world = _team_world()
+    ex = Executor(world)
+    ex.assign(Job("first", ("a", "b", "c"), (4.0, 9.5), (26.0, 10.0), 0.0))
+    same = Job("second", ("d", "e", "f"), (15.0, 9.5), (26.5, 10.0))
+    assert not ex.spot_free(same)
+    assert ex.spot_free(replace(same, dropoff=(26.0, 3.0)))
+    assert ex.spot_free(replace(same, robots=("d",)))  # one robot carries no shape
+    _run(ex, 300, until="completed")
+    assert ex.spot_free(same)

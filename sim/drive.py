@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from control import DiffDrive
+from sim import drive_kernel
 
 __all__ = [
     "OBSTACLE",
@@ -338,6 +339,7 @@ def drive_commands(
     points: np.ndarray,
     kind: np.ndarray,
     turning: np.ndarray | None = None,
+    reference: bool = False,
 ) -> np.ndarray:
     """:func:`drive_command` for every robot in one vectorised pass: ``[v, omega]``
     ``(n, 2)`` (``turning``: each robot's last turn rate, ``(n,)``).
@@ -346,12 +348,30 @@ def drive_commands(
     with ``params[which[i]]``. The points to keep clear of are one flat list:
     ``points[m]`` belongs to robot ``owner[m]`` and is an obstacle, rack or robot
     centre by ``kind[m]`` (:data:`OBSTACLE`, :data:`RACK`, :data:`ROBOT`).
+    Compiled (:mod:`sim.drive_kernel`) where numba is there; this numpy pass is
+    the reference.
     """
     poses = np.asarray(poses, dtype=float).reshape(-1, 3)
     n = len(poses)
     if not n:
         return np.zeros((0, 2))
     tab = _param_table(params)[np.asarray(which, dtype=int)]
+    run = None if reference else drive_kernel.kernel()
+    if run is not None:
+        return run(
+            poses,
+            np.asarray(targets, dtype=float).reshape(-1, 2),
+            np.asarray(final, dtype=bool),
+            tab,
+            float(model.offset),
+            model.wheel_base / 2,
+            model.wheel_radius * model.max_wheel_speed,
+            np.asarray(owner, dtype=np.int64),
+            np.asarray(points, dtype=float).reshape(-1, 2),
+            np.asarray(kind, dtype=np.int64),
+            np.zeros(n) if turning is None else np.asarray(turning, dtype=float),
+            turning is not None,
+        )
     cruise, turn, stop, avoid, keep = (tab[:, c] for c in range(5))
     theta = poses[:, 2]
     c, s = np.cos(theta), np.sin(theta)

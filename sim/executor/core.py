@@ -10,6 +10,7 @@ from typing import NamedTuple
 import numpy as np
 
 from control import Formation, TickReport, integrate, offset_points
+from sim import drive_kernel
 from sim.energy import Batteries
 from sim.executor import aside, single, team, traffic
 from sim.executor.context import Context
@@ -63,6 +64,7 @@ class Executor:
         params: ExecutorParams | None = None,
         localisation_sigma_m: float = 0.0,
     ) -> None:
+        drive_kernel.warm()  # compiled before the first tick, not in it
         self.world = world
         params = params or ExecutorParams()
         if localisation_sigma_m > 0:

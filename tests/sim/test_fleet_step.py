@@ -10,7 +10,7 @@ import pytest
 
 from app.simulation import Simulation
 from control import DiffDrive, offset_points
-from sim import generate_scenario
+from sim import drive_kernel, generate_scenario
 from sim.drive import (
     OBSTACLE,
     RACK,
@@ -84,6 +84,26 @@ def test_fleet_drive_matches_the_per_robot_drive(seed: int) -> None:
                 poses[i], t, bool(final[i]), MODEL, PARAMS[which[i]], *per[i]
             )
             np.testing.assert_allclose(got[i], want, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_compiled_drive_gives_the_numpy_drive_commands(seed: int) -> None:
+    """The compiled drive is there (numba is a dependency) and gives the numpy
+    reference's commands on random crowds, with and without last turn rates, in
+    the usual case and the rare ones (inside margins, every pair tried)."""
+    assert drive_kernel.kernel() is not None
+    rng = np.random.default_rng(100 + seed)
+    moved = 0
+    for _ in range(60):
+        poses, targets, final, which, per = _case(rng)
+        flat = _flat(per)
+        turning = rng.normal(0, 1, len(poses)) if rng.random() < 0.5 else None
+        args = (poses, targets, final, MODEL, PARAMS, which, *flat, turning)
+        got = drive_commands(*args)
+        want = drive_commands(*args, reference=True)
+        np.testing.assert_allclose(got, want, atol=1e-12)
+        moved += int((np.abs(want).sum(axis=1) > 1e-9).sum())
+    assert moved > 100  # the crowds drove, not only stood
 
 
 def test_batched_qp_matches_the_single_qp_feasible_or_not() -> None:

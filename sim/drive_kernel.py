@@ -1,0 +1,262 @@
+"""The fleet drive (:func:`sim.drive.drive_commands`) compiled with numba: robot by
+robot in one loop, where the numpy pass pays a fixed cost per array operation (0.3 ms
+a tick at 50 robots, 0.8 ms at 200). The numpy pass stays the reference; a test
+holds the two to the same commands. Without numba, :func:`kernel` is None and
+the reference runs."""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+
+import numpy as np
+
+__all__ = ["kernel", "warm"]
+
+_BEHIND = 0.8 * math.pi  # sim.drive.BEHIND
+_ROBOT = 2  # sim.drive.ROBOT
+
+
+def _closest(
+    x0: float,
+    x1: float,
+    ax: np.ndarray,
+    ay: np.ndarray,
+    b: np.ndarray,
+    m: int,
+    out: np.ndarray,
+) -> bool:
+    """The velocity nearest ``(x0, x1)`` meeting rows ``ax v0 + ay v1 >= b`` (the
+    first ``m``): as :func:`sim.drive.closest_velocities`, the wanted velocity if
+    it is feasible, else the nearest feasible projection onto a violated row, else
+    the nearest feasible projection or meeting point of two rows. False: none."""
+    feasible = True
+    for r in range(m):
+        if ax[r] * x0 + ay[r] * x1 < b[r] - 1e-12:
+            feasible = False
+            break
+    if feasible:
+        out[0], out[1] = x0, x1
+        return True
+    best = math.inf
+    bx = by = 0.0
+    # one violated row: its projection, if it meets every row
+    for r in range(m):
+        n2 = ax[r] * ax[r] + ay[r] * ay[r]
+        if n2 <= 0.0:
+            continue
+        lhs = ax[r] * x0 + ay[r] * x1
+        if not lhs < b[r] - 1e-12:
+            continue
+        step = (b[r] - lhs) / n2
+        px, py = x0 + step * ax[r], x1 + step * ay[r]
+        if _meets(px, py, ax, ay, b, m):
+            d = math.hypot(px - x0, py - x1)
+            if d < best:
+                best, bx, by = d, px, py
+    if best < math.inf:
+        out[0], out[1] = bx, by
+        return True
+    # every projection, then every meeting point of two rows
+    for r in range(m):
+        n2 = ax[r] * ax[r] + ay[r] * ay[r]
+        if n2 <= 0.0:
+            continue
+        step = (b[r] - (ax[r] * x0 + ay[r] * x1)) / n2
+        px, py = x0 + step * ax[r], x1 + step * ay[r]
+        if _meets(px, py, ax, ay, b, m):
+            d = math.hypot(px - x0, py - x1)
+            if d < best:
+                best, bx, by = d, px, py
+    for i in range(m):
+        for j in range(i + 1, m):
+            det = ax[i] * ay[j] - ay[i] * ax[j]
+            if not abs(det) > 1e-12:
+                continue
+            px = (b[i] * ay[j] - b[j] * ay[i]) / det
+            py = (ax[i] * b[j] - ax[j] * b[i]) / det
+            if _meets(px, py, ax, ay, b, m):
+                d = math.hypot(px - x0, py - x1)
+                if d < best:
+                    best, bx, by = d, px, py
+    if best < math.inf:
+        out[0], out[1] = bx, by
+        return True
+    return False
+
+
+def _meets(
+    px: float, py: float, ax: np.ndarray, ay: np.ndarray, b: np.ndarray, m: int
+) -> bool:
+    """Whether ``(px, py)`` meets the first ``m`` rows (to 1e-9)."""
+    for r in range(m):  # noqa: SIM110 - numba compiles no generator for all()
+        if not ax[r] * px + ay[r] * py >= b[r] - 1e-9:
+            return False
+    return True
+
+
+def _drive(
+    poses: np.ndarray,
+    targets: np.ndarray,
+    final: np.ndarray,
+    tab: np.ndarray,
+    offset: float,
+    half_base: float,
+    limit: float,
+    owner: np.ndarray,
+    pts: np.ndarray,
+    kind: np.ndarray,
+    turning: np.ndarray,
+    has_turning: bool,
+) -> np.ndarray:
+    """:func:`sim.drive.drive_commands` robot by robot; ``tab`` ``(n, 8)`` each
+    robot's row of the parameter table."""
+    n = poses.shape[0]
+    out = np.zeros((n, 2))
+    # each robot's points, in their order in the flat list
+    counts = np.zeros(n + 1, np.int64)
+    for q in range(owner.shape[0]):
+        counts[owner[q] + 1] += 1
+    start = np.cumsum(counts)
+    fill = start[:-1].copy()
+    mine = np.empty(owner.shape[0], np.int64)
+    for q in range(owner.shape[0]):
+        mine[fill[owner[q]]] = q
+        fill[owner[q]] += 1
+    width = int(counts.max()) + 4
+    ax = np.empty(width)
+    ay = np.empty(width)
+    b = np.empty(width)
+    sol = np.empty(2)
+    has = np.empty(n, np.bool_)
+    for i in range(n):
+        has[i] = not math.isnan(targets[i, 0])
+    for i in range(n):
+        cruise, turn, stop, avoid, keep = (
+            tab[i, 0],
+            tab[i, 1],
+            tab[i, 2],
+            tab[i, 3],
+            tab[i, 4],
+        )
+        theta = poses[i, 2]
+        c, s = math.cos(theta), math.sin(theta)
+        p0 = poses[i, 0] + offset * c
+        p1 = poses[i, 1] + offset * s
+        d0 = d1 = 0.0
+        if has[i]:
+            d0, d1 = targets[i, 0] - p0, targets[i, 1] - p1
+        dist = math.hypot(d0, d1)
+        alpha = math.atan2(d1, d0) - theta
+        alpha = math.atan2(math.sin(alpha), math.cos(alpha))
+        if has_turning and abs(alpha) > _BEHIND and turning[i] * alpha < 0:
+            alpha = math.copysign(abs(alpha), turning[i])
+        speed = min(cruise, stop * dist) if final[i] else cruise
+        v = speed * max(0.0, math.cos(alpha))
+        omega = turn * alpha
+        w0 = v * c - offset * omega * s
+        w1 = v * s + offset * omega * c
+        if final[i] and dist < 0.3:
+            g = min(1.0, stop)
+            w0, w1 = d0 * g, d1 * g
+        if not (has[i] and dist > 1e-6):
+            w0 = w1 = 0.0
+        lo, hi = start[i], start[i + 1]
+        if has[i] and keep > 0:
+            # traffic rule: pass robots ahead on their left (see drive_command)
+            push = 0.0
+            for q in range(lo, hi):
+                e = mine[q]
+                if kind[e] != _ROBOT:
+                    continue
+                r0, r1 = pts[e, 0] - p0, pts[e, 1] - p1
+                ahead = r0 * c + r1 * s
+                lateral = r0 * s - r1 * c
+                rd = math.hypot(r0, r1)
+                if ahead > 0 and abs(lateral) < 1.5 and rd < 3.0:
+                    push = max(push, 1.0 - rd / 3.0)
+            w0 += keep * push * s
+            w1 += keep * push * -c
+        m = 0
+        for q in range(lo, hi):
+            e = mine[q]
+            g0, g1 = p0 - pts[e, 0], p1 - pts[e, 1]
+            dd = math.hypot(g0, g1)
+            scale = max(dd, 1e-9)
+            ax[m], ay[m] = g0 / scale, g1 / scale
+            b[m] = -avoid * (dd - tab[i, 5 + kind[e]])
+            m += 1
+        k = m
+        vr0, vr1 = c, s
+        wr0, wr1 = -s / offset, c / offset
+        for sign in (1.0, -1.0):
+            e0, e1 = vr0 + sign * half_base * wr0, vr1 + sign * half_base * wr1
+            ax[m], ay[m], b[m] = -e0, -e1, -limit
+            ax[m + 1], ay[m + 1], b[m + 1] = e0, e1, -limit
+            m += 2
+        if not _closest(w0, w1, ax, ay, b, m, sol):
+            # inside some margins already: ask only not to go deeper
+            for r in range(k):
+                b[r] = min(b[r], 0.0)
+            if not _closest(w0, w1, ax, ay, b, m, sol):
+                sol[0] = sol[1] = 0.0
+        out[i, 0] = c * sol[0] + s * sol[1]
+        out[i, 1] = (-s * sol[0] + c * sol[1]) / offset
+    return out
+
+
+_kernel: Callable[..., np.ndarray] | None = None
+_loaded = False
+_warm = False
+
+
+def kernel() -> Callable[..., np.ndarray] | None:
+    """The compiled drive, or None without numba or with ``DISPATCHER_NO_KERNEL``
+    set (the numpy reference then runs). Compiled on first use, once per machine:
+    numba keeps it in its cache, and later processes load it in about 0.2 s."""
+    global _kernel, _loaded
+    if not _loaded:
+        _loaded = True
+        _kernel = _compile()
+    return _kernel
+
+
+def warm() -> None:
+    """Compile (or load) the drive now, on one robot, so a service's first tick does
+    not wait for it (once per process)."""
+    global _warm
+    run = kernel()
+    if run is not None and not _warm:
+        _warm = True
+        one = np.zeros((1, 2))
+        tab = np.ones((1, 8))
+        empty = np.zeros(0, np.int64)
+        run(
+            np.zeros((1, 3)),
+            one,
+            np.zeros(1, np.bool_),
+            tab,
+            0.1,
+            0.2,
+            1.0,
+            empty,
+            np.zeros((0, 2)),
+            empty,
+            np.zeros(1),
+            False,
+        )
+
+
+def _compile() -> Callable[..., np.ndarray] | None:
+    if os.environ.get("DISPATCHER_NO_KERNEL"):
+        return None
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return None
+    jit = numba.njit(cache=True, nogil=True)
+    g = globals()
+    for name in ("_meets", "_closest"):  # the callees first: _drive calls them by name
+        g[name] = jit(g[name])
+    return jit(_drive)

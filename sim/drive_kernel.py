@@ -39,36 +39,13 @@ def _closest(
     if feasible:
         out[0], out[1] = x0, x1
         return True
-    best = math.inf
-    bx = by = 0.0
     # one violated row: its projection, if it meets every row
-    for r in range(m):
-        n2 = ax[r] * ax[r] + ay[r] * ay[r]
-        if n2 <= 0.0:
-            continue
-        lhs = ax[r] * x0 + ay[r] * x1
-        if not lhs < b[r] - 1e-12:
-            continue
-        step = (b[r] - lhs) / n2
-        px, py = x0 + step * ax[r], x1 + step * ay[r]
-        if _meets(px, py, ax, ay, b, m):
-            d = math.hypot(px - x0, py - x1)
-            if d < best:
-                best, bx, by = d, px, py
+    best, bx, by = _projection(x0, x1, ax, ay, b, m, True)
     if best < math.inf:
         out[0], out[1] = bx, by
         return True
     # every projection, then every meeting point of two rows
-    for r in range(m):
-        n2 = ax[r] * ax[r] + ay[r] * ay[r]
-        if n2 <= 0.0:
-            continue
-        step = (b[r] - (ax[r] * x0 + ay[r] * x1)) / n2
-        px, py = x0 + step * ax[r], x1 + step * ay[r]
-        if _meets(px, py, ax, ay, b, m):
-            d = math.hypot(px - x0, py - x1)
-            if d < best:
-                best, bx, by = d, px, py
+    best, bx, by = _projection(x0, x1, ax, ay, b, m, False)
     for i in range(m):
         for j in range(i + 1, m):
             det = ax[i] * ay[j] - ay[i] * ax[j]
@@ -84,6 +61,35 @@ def _closest(
         out[0], out[1] = bx, by
         return True
     return False
+
+
+def _projection(
+    x0: float,
+    x1: float,
+    ax: np.ndarray,
+    ay: np.ndarray,
+    b: np.ndarray,
+    m: int,
+    violated: bool,
+) -> tuple[float, float, float]:
+    """Of the projections of ``(x0, x1)`` onto each row (``violated``: only rows it
+    violates) that meet every row, the nearest: its distance (inf: none) and point."""
+    best = math.inf
+    bx = by = 0.0
+    for r in range(m):
+        n2 = ax[r] * ax[r] + ay[r] * ay[r]
+        if n2 <= 0.0:
+            continue
+        lhs = ax[r] * x0 + ay[r] * x1
+        if violated and not lhs < b[r] - 1e-12:
+            continue
+        step = (b[r] - lhs) / n2
+        px, py = x0 + step * ax[r], x1 + step * ay[r]
+        if _meets(px, py, ax, ay, b, m):
+            d = math.hypot(px - x0, py - x1)
+            if d < best:
+                best, bx, by = d, px, py
+    return best, bx, by
 
 
 def _meets(
@@ -257,6 +263,7 @@ def _compile() -> Callable[..., np.ndarray] | None:
         return None
     jit = numba.njit(cache=True, nogil=True)
     g = globals()
-    for name in ("_meets", "_closest"):  # the callees first: _drive calls them by name
+    # the callees first: each is called by name from the next
+    for name in ("_meets", "_projection", "_closest"):
         g[name] = jit(g[name])
     return jit(_drive)

@@ -29,9 +29,10 @@ __all__ = [
 
 def spot_free(ctx: Context, job: Job) -> bool:
     """Whether a team job may start: its pickup is clear of every other team's
-    load (two loads cannot lie on one spot), and no other team's load is on its
-    way to the same drop. Teams that share a drop go one at a time: five carrying
-    to one spot of dense-80 circled it, each in the others' way, for 1000 s."""
+    load (two loads cannot lie on one spot), and no other team is at work on a
+    load for the same drop (gathering, forming or carrying). Teams that share a
+    drop go one at a time: five carrying to one spot of dense-80 circled it, each
+    in the others' way, for 1000 s."""
     if len(job.robots) < 2:
         return True
     fleet = ctx.fleet

@@ -52,6 +52,8 @@ _GATE_K = 12  # robots the gate check asks the tree for near each target (more: 
 _GOALS_KEPT = 4096  # goal points whose cells are kept (the cache starts over past it)
 
 
+_NO_GOAL = np.array([np.nan, np.nan])  # an idle robot in the plan key
+
 def build(ctx: Context) -> TrafficState:
     """The traffic layer for the executor's floor: the cell graph and its timing."""
     p = ctx.params
@@ -147,14 +149,15 @@ def _key(ctx: Context) -> tuple[object, ...]:
     """What the plan was made for: who is online, on which task, in which phase,
     going where. A change asks for a new plan."""
     fleet = ctx.fleet
-    out: list[object] = []
-    for r in fleet.robots:
-        g = r.goal
-        goal = None if g is None else (round(float(g[0]), 2), round(float(g[1]), 2))
-        out.append((r.online, r.task, goal))
-    for tid, t in fleet.tasks.items():
-        out.append((tid, t.phase.value))
-    return tuple(out)
+    robots = fleet.robots
+    # to the centimetre, as one array: a tuple per robot cost 0.27 ms a tick at 200
+    goals = np.array([_NO_GOAL if r.goal is None else r.goal for r in robots])
+    return (
+        tuple([r.online for r in robots]),
+        tuple([r.task for r in robots]),
+        np.round(goals.reshape(-1, 2), 2).tobytes(),
+        tuple([(tid, t.phase) for tid, t in fleet.tasks.items()]),
+    )
 
 
 def _sensed(ctx: Context, st: TrafficState) -> None:

@@ -12,7 +12,8 @@ import pytest
 from app.simulation import Simulation
 from sim import World, generate_scenario, parse_scenario
 from sim.errors import SimError
-from sim.executor import ExecEvent, Executor, ExecutorParams, Job
+from sim.executor import ExecEvent, Executor, ExecutorParams, Job, planned
+from sim.executor.state import Phase
 from sim.traffic import (
     Agent,
     DependencyGraph,
@@ -369,3 +370,29 @@ def test_holds_taken_together_are_those_claimed_body_by_body() -> None:
         got = _own(g, bodies)
         assert {b: set(cs) for b, cs in got.items()} == want
         assert sum(len(cs) for cs in got.values()) == len(claims) > 0
+
+
+def test_the_plan_key_changes_with_a_goal_a_task_or_a_robot_going_offline() -> None:
+    """What a plan was made for: a goal moved by a centimetre or more, a task taken
+    or a phase passed, a robot offline all ask for a new plan; a goal moved by a
+    millimetre, or nothing, does not."""
+    world = World(_scenario([("a", [2.0, 2.0, 0.0]), ("b", [4.0, 2.0, 0.0])], []))
+    ex = Executor(world, PLANNED)
+    ctx = ex._ctx
+    idle = planned._key(ctx)
+    assert planned._key(ctx) == idle
+    ex.assign(Job("t", ("a",), (10.3, 2.2), (20.1, 8.4)))
+    working = planned._key(ctx)
+    assert working != idle
+    a = ex.fleet.robots[0]
+    assert a.goal is not None
+    a.goal = a.goal + np.array([0.001, 0.0])
+    assert planned._key(ctx) == working
+    a.goal = a.goal + np.array([0.02, 0.0])
+    moved = planned._key(ctx)
+    assert moved != working
+    ex.fleet.tasks["t"].phase = Phase.CARRYING
+    carrying = planned._key(ctx)
+    assert carrying != moved
+    ex.fleet.robots[1].online = False
+    assert planned._key(ctx) != carrying

@@ -54,6 +54,7 @@ _GOALS_KEPT = 4096  # goal points whose cells are kept (the cache starts over pa
 
 _NO_GOAL = np.array([np.nan, np.nan])  # an idle robot in the plan key
 
+
 def build(ctx: Context) -> TrafficState:
     """The traffic layer for the executor's floor: the cell graph and its timing."""
     p = ctx.params

@@ -243,7 +243,8 @@ class Executor:
 
     def spot_free(self, job: Job) -> bool:
         """Whether a team job may start: its pickup clear of other teams' loads,
-        no other team at work on a load for its drop (:func:`team.spot_free`)."""
+        under planned traffic no other team at work on a load for its drop
+        (:func:`team.spot_free`)."""
         return team.spot_free(self._ctx, job)
 
     # -- what the runtime asks ---------------------------------------------------

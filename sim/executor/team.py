@@ -29,10 +29,12 @@ __all__ = [
 
 def spot_free(ctx: Context, job: Job) -> bool:
     """Whether a team job may start: its pickup is clear of every other team's
-    load (two loads cannot lie on one spot), and no other team is at work on a
-    load for the same drop (gathering, forming or carrying). Teams that share a
-    drop go one at a time: five carrying to one spot of dense-80 circled it, each
-    in the others' way, for 1000 s."""
+    load (two loads cannot lie on one spot), and, under planned traffic, no other
+    team is at work on a load for the same drop (gathering, forming or carrying).
+    There teams that share a drop go one at a time: five carrying to one spot of
+    dense-80 circled it, each in the others' way, for 1000 s. The reactive rules
+    set a load down as near as they get, and lose more than they gain by waiting
+    (dense-80: 1117 s became 1310 s and one task failed)."""
     if len(job.robots) < 2:
         return True
     fleet = ctx.fleet
@@ -49,7 +51,7 @@ def spot_free(ctx: Context, job: Job) -> bool:
         drop = t.job.dropoff
         on_spot = np.hypot(where[0] - job.pickup[0], where[1] - job.pickup[1]) < room
         bound = np.hypot(drop[0] - job.dropoff[0], drop[1] - job.dropoff[1]) < room
-        if on_spot or bound:
+        if on_spot or (bound and ctx.traffic is not None):
             return False
     return True
 

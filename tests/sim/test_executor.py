@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from sim import World, parse_scenario
-from sim.executor import ExecEvent, Executor, Job, Phase, RobotState
+from sim.executor import ExecEvent, Executor, ExecutorParams, Job, Phase, RobotState
 
 
 def _scenario(
@@ -357,15 +357,19 @@ def test_a_second_team_load_waits_for_the_first_to_leave_its_spot() -> None:
     assert ex.spot_free(again)
 
 
-def test_teams_bound_for_one_drop_go_one_at_a_time() -> None:
-    """A team job whose drop lies within both shapes' reach of the drop another
-    team is carrying (or gathering) to waits until that team has set down, one to
-    a drop elsewhere does not: on dense-80 five teams bound for one spot circled
-    it in each other's way for 1000 s."""
-    world = _team_world()
-    ex = Executor(world)
-    ex.assign(Job("first", ("a", "b", "c"), (4.0, 9.5), (26.0, 10.0), 0.0))
+def test_teams_bound_for_one_drop_go_one_at_a_time_under_planned_traffic() -> None:
+    """Under planned traffic a team job whose drop lies within both shapes' reach
+    of the drop another team is carrying (or gathering) to waits until that team
+    has set down, one to a drop elsewhere does not: on dense-80 five teams bound
+    for one spot circled it in each other's way for 1000 s. The reactive rules
+    do not wait."""
+    first = Job("first", ("a", "b", "c"), (4.0, 9.5), (26.0, 10.0), 0.0)
     same = Job("second", ("d", "e", "f"), (15.0, 9.5), (26.5, 10.0))
+    reactive = Executor(_team_world())
+    reactive.assign(first)
+    assert reactive.spot_free(same)
+    ex = Executor(_team_world(), ExecutorParams(traffic="pibt"))
+    ex.assign(first)
     assert not ex.spot_free(same)
     assert ex.spot_free(replace(same, dropoff=(26.0, 3.0)))
     assert ex.spot_free(replace(same, robots=("d",)))  # one robot carries no shape

@@ -169,6 +169,7 @@ def _sensed(ctx: Context, st: TrafficState) -> None:
     free = _free_cells(ctx.maps.planner, wh.width, wh.height, st.cell_m)
     st.graph = _graph(ctx, free, st.cell_m)
     st.snapped.clear()
+    st.home_cells = None
     st.goals.clear()
     st.team_graphs.clear()
     st.dirty = True
@@ -187,14 +188,17 @@ def _park_idle(ctx: Context, st: TrafficState) -> None:
         return
     rows = [r.index for r in idle]
     here = fleet.points_of(rows)
-    spots = np.empty((len(idle), 2))
-    near = np.empty(len(idle))
+    if st.home_cells is None:
+        st.home_cells = np.array([_snap(st, h) for h in st.home]).reshape(-1, 2)
+    spots = st.home_cells[rows]
+    near = np.full(len(idle), st.cell_m)
+    assert ctx.parking is not None
+    homes = not len(ctx.parking.places)  # no parking places: every one goes home
     for i, r in enumerate(idle):
         if r.errand is not None:  # kept at a charger: back onto it
             spots[i], near[i] = r.errand, 0.5
-        else:
+        elif not homes:
             spots[i] = _snap(st, _spot(ctx, st, r, here[i]))
-            near[i] = st.cell_m
     away = np.hypot(here[:, 0] - spots[:, 0], here[:, 1] - spots[:, 1]) > near
     for k in np.flatnonzero(away).tolist():
         r = idle[k]

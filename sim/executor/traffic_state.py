@@ -73,6 +73,7 @@ class TrafficState:
     key: tuple[object, ...] = ()
     home: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     snapped: dict[tuple[float, float], np.ndarray] = field(default_factory=dict)
+    home_cells: np.ndarray | None = None  # ``home`` snapped, until the graph changes
     # goal point and reach: its cell and the cells within reach (planned.py)
     goals: dict[tuple[float, float, float], tuple[int | None, frozenset[int]]] = field(
         default_factory=dict

@@ -396,3 +396,20 @@ def test_the_plan_key_changes_with_a_goal_a_task_or_a_robot_going_offline() -> N
     assert carrying != moved
     ex.fleet.robots[1].online = False
     assert planned._key(ctx) != carrying
+
+
+def test_robots_with_no_parking_place_drive_back_to_where_they_started() -> None:
+    """A floor with no parking places: each robot, its task done, drives back to
+    the cell centre nearest where it started, the other robot staying on its own."""
+    world = World(_scenario([("a", [2.0, 2.0, 0.0]), ("b", [2.6, 9.4, 0.0])], []))
+    ex = Executor(world, ExecutorParams(traffic="pibt"))
+    ex.assign(Job("t", ("b",), (10.3, 8.2), (20.1, 8.4)))
+    _run(ex, 200, 1)
+    while ex.time < 260:
+        ex.step()
+    st = ex.traffic.state
+    for k, start in enumerate([(2.0, 2.0), (2.6, 9.4)]):
+        cell = st.graph.cell_at(start)
+        assert cell is not None
+        home = st.graph.center(cell)
+        assert np.hypot(*(world.points[k] - home)) < 0.3, k

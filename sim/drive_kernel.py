@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from collections.abc import Callable
 
 import numpy as np
@@ -214,13 +215,17 @@ def _drive(
 
 _kernel: Callable[..., np.ndarray] | None = None
 _loaded = False
-_warm = False
+# the Python functions numba compiles; the callees first, each called by name from
+# the next (its compiled form replaces it in the module)
+_PY = {"_meets": _meets, "_projection": _projection, "_closest": _closest}
 
 
 def kernel() -> Callable[..., np.ndarray] | None:
-    """The compiled drive, or None without numba or with ``DISPATCHER_NO_KERNEL``
-    set (the numpy reference then runs). Compiled on first use, once per machine:
-    numba keeps it in its cache, and later processes load it in about 0.2 s."""
+    """The compiled drive, or None without numba, with ``DISPATCHER_NO_KERNEL`` set,
+    or where numba cannot compile it (then a warning says so): the numpy reference
+    runs instead. Compiled on first use, once per machine: numba keeps it in its
+    cache (beside the source, else in the user's cache directory, else not at all),
+    and later processes load it in about 0.2 s."""
     global _kernel, _loaded
     if not _loaded:
         _loaded = True
@@ -229,29 +234,29 @@ def kernel() -> Callable[..., np.ndarray] | None:
 
 
 def warm() -> None:
-    """Compile (or load) the drive now, on one robot, so a service's first tick does
-    not wait for it (once per process)."""
-    global _warm
-    run = kernel()
-    if run is not None and not _warm:
-        _warm = True
-        one = np.zeros((1, 2))
-        tab = np.ones((1, 8))
-        empty = np.zeros(0, np.int64)
-        run(
-            np.zeros((1, 3)),
-            one,
-            np.zeros(1, np.bool_),
-            tab,
-            0.1,
-            0.2,
-            1.0,
-            empty,
-            np.zeros((0, 2)),
-            empty,
-            np.zeros(1),
-            False,
-        )
+    """Compile (or load) the drive now, so a service's first tick does not wait for
+    it (once per process)."""
+    kernel()
+
+
+def _trial(run: Callable[..., np.ndarray]) -> None:
+    """One robot through the compiled drive: compiles it, or loads it from cache."""
+    one = np.zeros((1, 2))
+    empty = np.zeros(0, np.int64)
+    run(
+        np.zeros((1, 3)),
+        one,
+        np.zeros(1, np.bool_),
+        np.ones((1, 8)),
+        0.1,
+        0.2,
+        1.0,
+        empty,
+        np.zeros((0, 2)),
+        empty,
+        np.zeros(1),
+        False,
+    )
 
 
 def _compile() -> Callable[..., np.ndarray] | None:
@@ -261,9 +266,22 @@ def _compile() -> Callable[..., np.ndarray] | None:
         import numba
     except ImportError:  # pragma: no cover - numba is a dependency
         return None
-    jit = numba.njit(cache=True, nogil=True)
     g = globals()
-    # the callees first: each is called by name from the next
-    for name in ("_meets", "_projection", "_closest"):
-        g[name] = jit(g[name])
-    return jit(_drive)
+    why: Exception | None = None
+    for cache in (True, False):  # no writable cache directory: compile each process
+        try:
+            jit = numba.njit(cache=cache, nogil=True)
+            for name, fn in _PY.items():
+                g[name] = jit(fn)
+            run = jit(_drive)
+            _trial(run)
+            return run
+        except Exception as exc:  # numba could not: the numpy drive is the fallback
+            why = exc
+    g.update(_PY)
+    warnings.warn(
+        f"the compiled fleet drive is off, the numpy drive runs: {why}",
+        RuntimeWarning,
+        stacklevel=2,
+    )
+    return None

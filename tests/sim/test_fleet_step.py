@@ -106,6 +106,29 @@ def test_compiled_drive_gives_the_numpy_drive_commands(seed: int) -> None:
     assert moved > 100  # the crowds drove, not only stood
 
 
+def test_where_numba_cannot_compile_the_numpy_drive_runs_with_a_warning(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A machine where numba fails (a cache it cannot write, a compiler error):
+    a warning, and the numpy drive, never a crash."""
+    import numba
+
+    def broken(**_: object) -> object:
+        raise RuntimeError("cannot cache function: no locator available")
+
+    monkeypatch.setattr(numba, "njit", broken)
+    monkeypatch.setattr(drive_kernel, "_loaded", False)
+    monkeypatch.setattr(drive_kernel, "_kernel", None)
+    with pytest.warns(RuntimeWarning, match="numpy drive runs: cannot cache"):
+        assert drive_kernel.kernel() is None
+    rng = np.random.default_rng(5)
+    poses, targets, final, which, per = _case(rng)
+    args = (poses, targets, final, MODEL, PARAMS, which, *_flat(per))
+    np.testing.assert_array_equal(
+        drive_commands(*args), drive_commands(*args, reference=True)
+    )
+
+
 def test_batched_qp_matches_the_single_qp_feasible_or_not() -> None:
     """The staged batch solve (as wanted, one violated row, every pair) finds the
     same optimum as trying every candidate, and the same infeasible problems."""

@@ -19,6 +19,8 @@ RUN pip install . \
     && mkdir -p /data && chown dispatcher /data
 
 USER dispatcher
+# the compiled fleet drive into this user's numba cache, so no container compiles it
+RUN cd / && python -c "from sim import drive_kernel; drive_kernel.warm()"
 VOLUME ["/data"]
 EXPOSE 8000 8080
 HEALTHCHECK --interval=15s --timeout=3s --start-period=20s --retries=3 \

@@ -12,6 +12,7 @@ from app.simulation import Simulation
 from control import DiffDrive, offset_points
 from sim import drive_kernel, generate_scenario
 from sim.drive import (
+    BEHIND,
     OBSTACLE,
     RACK,
     ROBOT,
@@ -92,6 +93,7 @@ def test_compiled_drive_gives_the_numpy_drive_commands(seed: int) -> None:
     reference's commands on random crowds, with and without last turn rates, in
     the usual case and the rare ones (inside margins, every pair tried)."""
     assert drive_kernel.kernel() is not None
+    assert (drive_kernel._BEHIND, drive_kernel._ROBOT) == (BEHIND, ROBOT)
     rng = np.random.default_rng(100 + seed)
     moved = 0
     for _ in range(60):

@@ -48,10 +48,13 @@ def spot_free(ctx: Context, job: Job) -> bool:
         else:
             where = fleet.estimate[t.members, :2].mean(axis=0)
         room = mine + team.reach + ctx.maps.warehouse.inflation
+        if np.hypot(where[0] - job.pickup[0], where[1] - job.pickup[1]) < room:
+            return False
         drop = t.job.dropoff
-        on_spot = np.hypot(where[0] - job.pickup[0], where[1] - job.pickup[1]) < room
-        bound = np.hypot(drop[0] - job.dropoff[0], drop[1] - job.dropoff[1]) < room
-        if on_spot or (bound and ctx.traffic is not None):
+        if (
+            ctx.traffic is not None
+            and np.hypot(drop[0] - job.dropoff[0], drop[1] - job.dropoff[1]) < room
+        ):
             return False
     return True
 

@@ -19,8 +19,9 @@ RUN pip install . \
     && mkdir -p /data && chown dispatcher /data
 
 USER dispatcher
-# the compiled fleet drive into this user's numba cache, so no container compiles it
-RUN cd / && python -c "from sim import drive_kernel; drive_kernel.warm()"
+# the compiled fleet drive and team tick into this user's numba cache, so no
+# container compiles them
+RUN cd / && python -c "from sim import drive_kernel; from control import team_kernel; drive_kernel.warm(); team_kernel.warm()"
 VOLUME ["/data"]
 EXPOSE 8000 8080
 HEALTHCHECK --interval=15s --timeout=3s --start-period=20s --retries=3 \

@@ -16,12 +16,14 @@ The controller watches the distance to the goal over a window and reports a stal
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from enum import StrEnum
 
 import numpy as np
 
+from control import team_kernel
 from control.errors import ControlError
 from control.graphs import Formation
 from control.hqp import HQPResult, HQPSolver, Level, LevelResult
@@ -161,6 +163,7 @@ class FormationController:
         )
         apart = min(apart, 0.9 * closest)
         self.members = MemberSeparation(apart, p.separation_gain, reach=apart + 0.5)
+        self._kernel = self._compiled()
         self.stage = Stage.S1
         self.time = 0.0
         self._progress = ProgressWindow()
@@ -249,6 +252,105 @@ class FormationController:
             pose,
         )
 
+    def _compiled(self) -> Callable[..., bool] | None:
+        """The compiled closed-form tick (:mod:`control.team_kernel`) where it
+        computes what the Python levels would: distance features (not a line's),
+        and an HQP that solves unbinding levels in closed form."""
+        solver = self.solver
+        if not solver.closed_form or self.formation_task.line_features:
+            return None
+        run = team_kernel.kernel()
+        if run is None:
+            return None
+        p, task, m, model = self.params, self.formation_task, self.members, self.model
+        values = {
+            "offset": model.offset,
+            "formation_gain": task.gain,
+            "max_wheel_speed": model.max_wheel_speed,
+            "wheel_radius": model.wheel_radius,
+            "half_wheel_base": 0.5 * model.wheel_base,
+            "member_safety": m.safety,
+            "member_gain": m.gain,
+            "member_reach": m.reach,
+            "obstacle_range": p.obstacle_range,
+            "obstacle_safety": self.obstacles.safety,
+            "obstacle_gain": self.obstacles.gain,
+            "separation_safety": self.separation.safety,
+            "separation_gain": self.separation.gain,
+            "regularization": solver.regularization,
+            "min_norm_weight": solver.min_norm_weight,
+            "rank_tol": solver.rank_tol,
+        }
+        self._scalars = np.array([values[k] for k in team_kernel.PARAMS], dtype=float)
+        return run
+
+    def _closed_form(
+        self,
+        state: TeamState,
+        err: np.ndarray,
+        obstacles: Sequence[np.ndarray] | None,
+        others: tuple[np.ndarray, np.ndarray] | None,
+    ) -> tuple[HQPResult, np.ndarray] | None:
+        """:meth:`_solve_at` through the compiled tick; None where an inequality
+        binds (or the compiled tick is off), for the Python levels and OSQP."""
+        run = self._kernel
+        if run is None:
+            return None
+        t0 = time.perf_counter()
+        n, N = state.n, 2 * state.n
+        pool = _pool(obstacles)
+        if others is not None and len(others[0]):
+            pts = np.ascontiguousarray(others[0], dtype=float).reshape(-1, 2)
+            vel = np.ascontiguousarray(others[1], dtype=float).reshape(-1, 2)
+        else:
+            pts = vel = _NONE
+        s2 = self.stage is Stage.S2
+        if s2:
+            ramp = min(1.0, (self.time - self._s2_since) / self.params.ramp_s)
+            nav_b = self.navigation.rate(err) * ramp
+        else:
+            nav_b = _NO_RATE
+        x = np.empty(N)
+        u = np.empty((n, 2))
+        info = np.zeros(3)
+        task = self.formation_task
+        if not run(
+            state.points,
+            state.cos,
+            state.sin,
+            state.Jx,
+            task.edge_i,
+            task.edge_j,
+            task.target,
+            self._scalars,
+            pool,
+            pts,
+            vel,
+            s2,
+            self.navigation.c,
+            nav_b,
+            x,
+            u,
+            info,
+        ):
+            return None
+        levels = [
+            LevelResult("formation", "solved", float(info[0]), 0, 0, (), True, True)
+        ]
+        if s2:
+            rank = int(info[2])
+            if rank >= N:
+                levels.append(
+                    LevelResult("navigation", "skipped", float(info[1]), rank, 0)
+                )
+            else:
+                levels.append(
+                    LevelResult(
+                        "navigation", "solved", float(info[1]), rank, 0, (), True, True
+                    )
+                )
+        return HQPResult(x, tuple(levels), (), time.perf_counter() - t0), u
+
     def _solve_at(
         self,
         state: TeamState,
@@ -257,7 +359,11 @@ class FormationController:
         others: tuple[np.ndarray, np.ndarray] | None,
     ) -> tuple[HQPResult, np.ndarray]:
         """The levels of this tick at ``state`` and their solution, saturated (zeros
-        when a level failed)."""
+        when a level failed): compiled where no inequality binds, else the Python
+        levels through the HQP."""
+        fast = self._closed_form(state, err, obstacles, others)
+        if fast is not None:
+            return fast
         n = state.n
         limits: list[Inequality] = [self.wheels.inequality(state)]
         apart = self.members.inequality(state)
@@ -286,14 +392,7 @@ class FormationController:
     def _shared_obstacles(
         self, state: TeamState, obstacles: Sequence[np.ndarray] | None
     ) -> Inequality | None:
-        if not obstacles:
-            return None
-        if len(obstacles) == 1:
-            pool = np.asarray(obstacles[0], dtype=float).reshape(-1, 2)
-        else:
-            pool = np.concatenate(
-                [np.asarray(o, dtype=float).reshape(-1, 2) for o in obstacles]
-            )
+        pool = _pool(obstacles)
         if not len(pool):
             return None
         p = state.points
@@ -322,3 +421,18 @@ class FormationController:
         if ref is None:
             return False  # not a whole window of S2 yet
         return ref[1] - distance < self.params.stall_progress_m
+
+
+_NONE = np.zeros((0, 2))
+_NO_RATE = np.zeros(3)
+
+
+def _pool(obstacles: Sequence[np.ndarray] | None) -> np.ndarray:
+    """Every member's sensed points in one ``(k, 2)`` array (the team shares them)."""
+    if not obstacles:
+        return _NONE
+    if len(obstacles) == 1:
+        return np.ascontiguousarray(obstacles[0], dtype=float).reshape(-1, 2)
+    return np.concatenate(
+        [np.asarray(o, dtype=float).reshape(-1, 2) for o in obstacles]
+    )

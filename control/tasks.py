@@ -119,6 +119,26 @@ class FormationTask:
         """Number of features."""
         return len(self._target)
 
+    @property
+    def line_features(self) -> bool:
+        """A line of three or more, held by line features, not distances."""
+        return self._ends is not None
+
+    @property
+    def edge_i(self) -> np.ndarray:
+        """First robot of each edge (the distance features' order)."""
+        return self._edge_i
+
+    @property
+    def edge_j(self) -> np.ndarray:
+        """Second robot of each edge."""
+        return self._edge_j
+
+    @property
+    def target(self) -> np.ndarray:
+        """The features' values at the shape ``s*``."""
+        return self._target
+
     def features(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Features ``s`` and their Jacobian in control-point space ``(rows, 2n)``."""
         p = np.asarray(points, dtype=float).reshape(-1, 2)
@@ -290,7 +310,11 @@ class NavigationTask:
         (rad/s), so a far goal does not drive the wheels into their limits."""
         J = self._jacobian(state.points)
         e = self.error(state.points) if error is None else error
-        ex, ey, et = e.tolist()
+        return Equality(J @ state.Jx, self.rate(e), "navigation")
+
+    def rate(self, error: np.ndarray) -> np.ndarray:
+        """The wanted pose rate ``b`` of :meth:`equation` for a pose ``error``."""
+        ex, ey, et = error.tolist()
         px, py = -self.gain_position * ex, -self.gain_position * ey
         pt = -self.gain_heading * et
         if self.max_speed is not None:
@@ -300,5 +324,4 @@ class NavigationTask:
         if self.max_turn is not None:
             pt = min(max(pt, -self.max_turn), self.max_turn)
         vx, vy, vt = self.velocity.tolist()
-        b = np.array([vx + px, vy + py, vt + pt])
-        return Equality(J @ state.Jx, b, "navigation")
+        return np.array([vx + px, vy + py, vt + pt])

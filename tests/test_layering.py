@@ -42,8 +42,23 @@ def test_package_imports_follow_the_layering(package: str) -> None:
     assert {k: v for k, v in bad.items() if v} == {}
 
 
+def _optional(tree: ast.AST) -> set[int]:
+    """Ids of the import nodes inside a ``try`` that catches ImportError: an
+    optional accelerator the module runs without."""
+    out: set[int] = set()
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Try):
+            continue
+        caught = [ast.unparse(h.type) for h in node.handlers if h.type is not None]
+        if any("ImportError" in c or "ModuleNotFoundError" in c for c in caught):
+            for inner in node.body:
+                out.update(id(n) for n in ast.walk(inner))
+    return out
+
+
 def test_pure_libraries_need_only_numeric_packages() -> None:
-    """allocation/ and control/ import no third party but numpy, scipy and osqp."""
+    """allocation/ and control/ import no third party but numpy, scipy and osqp,
+    except an optional accelerator imported where its absence is caught."""
     allowed_third_party = {"numpy", "scipy", "osqp"}
     import sys
 
@@ -51,7 +66,10 @@ def test_pure_libraries_need_only_numeric_packages() -> None:
     for package in ("allocation", "control"):
         for f in (ROOT / package).rglob("*.py"):
             tree = ast.parse(f.read_text(encoding="utf-8"))
+            optional = _optional(tree)
             for node in ast.walk(tree):
+                if id(node) in optional:
+                    continue
                 names = []
                 if isinstance(node, ast.Import):
                     names = [a.name.split(".")[0] for a in node.names]

@@ -9,7 +9,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from control import Formation, TickReport, integrate, offset_points
+from control import Formation, TickReport, integrate, offset_points, team_kernel
 from sim import drive_kernel
 from sim.energy import Batteries
 from sim.executor import aside, single, team, traffic
@@ -65,6 +65,7 @@ class Executor:
         localisation_sigma_m: float = 0.0,
     ) -> None:
         drive_kernel.warm()  # compiled before the first tick, not in it
+        team_kernel.warm()
         self.world = world
         params = params or ExecutorParams()
         if localisation_sigma_m > 0:

@@ -163,6 +163,7 @@ class FormationController:
         )
         apart = min(apart, 0.9 * closest)
         self.members = MemberSeparation(apart, p.separation_gain, reach=apart + 0.5)
+        self._state_kernel = team_kernel.state()
         self._kernel = self._compiled()
         self.stage = Stage.S1
         self.time = 0.0
@@ -198,14 +199,13 @@ class FormationController:
         them, so every robot avoids what any member sees (the idea of Eq. 2.30).
         ``others``: positions and velocities ``(k, 2)`` of robots outside the team.
         """
-        poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+        poses = np.ascontiguousarray(poses, dtype=float).reshape(-1, 3)
         turn = None
         if self._last_omega is not None and len(self._last_omega) == len(poses):
             turn = self._last_omega * dt
-        state = TeamState(poses, self.model.offset, turn)
+        state, errors, pose = self._derive(poses, turn)
         n = state.n
         self.time += dt
-        errors = self.formation_task.errors(state.points)
         worst = float(errors.max()) if len(errors) else 0.0
         if (
             self.stage is Stage.S1
@@ -224,7 +224,6 @@ class FormationController:
         elif self.stage is Stage.S2 and worst > self.params.jump_m:
             self.stage = Stage.S1
             self._s1_since = self.time
-        pose = self.navigation.pose(state.points)
         err = self.navigation.error_at(pose)
         result, commands = self._solve_at(state, err, obstacles, others)
         # the Jacobian was taken at the heading the last command predicted; a turn
@@ -233,7 +232,7 @@ class FormationController:
         new_turn = commands[:, 1] * dt
         old_turn = np.zeros(n) if turn is None else turn
         if float(np.abs(new_turn - old_turn).max()) > self.params.turn_tolerance:
-            state = TeamState(poses, self.model.offset, new_turn)
+            state = self._derive(poses, new_turn)[0]
             again, again_cmd = self._solve_at(state, err, obstacles, others)
             if not any(lv.status == "failed" for lv in again.levels):
                 result = replace(again, solve_s=result.solve_s + again.solve_s)
@@ -251,6 +250,40 @@ class FormationController:
             result.levels,
             pose,
         )
+
+    def _derive(
+        self, poses: np.ndarray, turn: np.ndarray | None
+    ) -> tuple[TeamState, np.ndarray, np.ndarray]:
+        """The tick's :class:`TeamState`, inter-distance errors and team pose,
+        through the compiled state where there is one."""
+        derive = self._state_kernel
+        if derive is None:
+            state = TeamState(poses, self.model.offset, turn)
+            pts = state.points
+            return state, self.formation_task.errors(pts), self.navigation.pose(pts)
+        n = len(poses)
+        points, cos, sin = np.empty((n, 2)), np.empty(n), np.empty(n)
+        Jx, pose = np.empty((2 * n, 2 * n)), np.empty(3)
+        task = self.formation_task
+        errors = np.empty(len(task.edge_i))
+        derive(
+            poses,
+            _NO_TURN if turn is None else np.ascontiguousarray(turn, dtype=float),
+            self.model.offset,
+            task.edge_i,
+            task.edge_j,
+            self.formation.distances,
+            self.navigation.c,
+            self.navigation.alpha,
+            points,
+            cos,
+            sin,
+            Jx,
+            errors,
+            pose,
+        )
+        state = TeamState.derived(poses, self.model.offset, turn, points, Jx, cos, sin)
+        return state, errors, pose
 
     def _compiled(self) -> Callable[..., bool] | None:
         """The compiled closed-form tick (:mod:`control.team_kernel`) where it
@@ -425,6 +458,7 @@ class FormationController:
 
 _NONE = np.zeros((0, 2))
 _NO_RATE = np.zeros(3)
+_NO_TURN = np.zeros(0)
 
 
 def _pool(obstacles: Sequence[np.ndarray] | None) -> np.ndarray:

@@ -68,6 +68,33 @@ class TeamState:
         jx_mid = jx_blocks(np.cos(mid) * k, np.sin(mid) * k, self.offset)
         object.__setattr__(self, "Jx", jx_mid)
 
+    @classmethod
+    def derived(
+        cls,
+        poses: np.ndarray,
+        offset: float,
+        turn: np.ndarray | None,
+        points: np.ndarray,
+        Jx: np.ndarray,
+        cos: np.ndarray,
+        sin: np.ndarray,
+    ) -> TeamState:
+        """A state whose derived arrays were computed already (by the compiled
+        tick, :func:`control.team_kernel.state`), as ``__post_init__`` computes
+        them."""
+        out = object.__new__(cls)
+        for name, value in (
+            ("poses", poses),
+            ("offset", offset),
+            ("turn", turn),
+            ("points", points),
+            ("Jx", Jx),
+            ("cos", cos),
+            ("sin", sin),
+        ):
+            object.__setattr__(out, name, value)
+        return out
+
     @property
     def n(self) -> int:
         """Number of robots."""

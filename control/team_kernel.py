@@ -16,13 +16,13 @@ osqp alone): without it :func:`kernel` is None and the Python path runs.
 from __future__ import annotations
 
 import math
-import os
-import warnings
 from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["PARAMS", "kernel", "warm"]
+from control.jit import compile_kernels
+
+__all__ = ["PARAMS", "kernel", "state", "warm"]
 
 # the scalars of the tick, in the order of its ``params`` array
 PARAMS = (
@@ -320,28 +320,90 @@ def _saturate(x: np.ndarray, params: np.ndarray, u: np.ndarray) -> None:
         u[i, 1] = w * scale
 
 
+def _state(
+    poses: np.ndarray,
+    turn: np.ndarray,
+    offset: float,
+    edge_i: np.ndarray,
+    edge_j: np.ndarray,
+    distances: np.ndarray,
+    weights: np.ndarray,
+    alpha: float,
+    points: np.ndarray,
+    cos: np.ndarray,
+    sin: np.ndarray,
+    Jx: np.ndarray,
+    errors: np.ndarray,
+    pose: np.ndarray,
+) -> None:
+    """What a tick derives from the poses, into the arrays given: the control
+    points (Eq. 2.3), each heading's cos and sin, ``J_x`` (Eq. 2.5) at the mid-step
+    heading of ``turn`` (none when ``turn`` is empty), as
+    :class:`control.tasks.TeamState`; the inter-distance errors of
+    :meth:`control.tasks.FormationTask.errors` and the pose of
+    :meth:`control.tasks.NavigationTask.pose`."""
+    n = poses.shape[0]
+    Jx[:, :] = 0.0
+    X = Y = sx = sy = 0.0
+    for i in range(n):
+        th = poses[i, 2]
+        c, s = math.cos(th), math.sin(th)
+        cos[i], sin[i] = c, s
+        px, py = poses[i, 0] + offset * c, poses[i, 1] + offset * s
+        points[i, 0], points[i, 1] = px, py
+        if turn.shape[0] == n:
+            half = 0.5 * turn[i]
+            k = 1.0 if abs(half) < 1e-8 else math.sin(half) / half
+            c, s = math.cos(th + half) * k, math.sin(th + half) * k
+        Jx[2 * i, 2 * i] = c
+        Jx[2 * i, 2 * i + 1] = -offset * s
+        Jx[2 * i + 1, 2 * i] = s
+        Jx[2 * i + 1, 2 * i + 1] = offset * c
+        X += weights[i] * px
+        Y += weights[i] * py
+        sx += px
+        sy += py
+    for r in range(edge_i.shape[0]):
+        i, j = edge_i[r], edge_j[r]
+        d = math.hypot(points[j, 0] - points[i, 0], points[j, 1] - points[i, 1])
+        errors[r] = abs(d - distances[r])
+    a = math.atan2(Y, X) - alpha
+    pose[0], pose[1], pose[2] = sx / n, sy / n, math.atan2(math.sin(a), math.cos(a))
+
+
 _kernel: Callable[..., bool] | None = None
+_state_kernel: Callable[..., None] | None = None
 _loaded = False
-# the Python functions numba compiles, callees first (each compiled form replaces
-# the Python one in this module, so the next finds it by name)
-_PY = {
-    "_cholesky_solve": _cholesky_solve,
-    "_least_squares": _least_squares,
-    "_residual": _residual,
-    "_feasible": _feasible,
-    "_saturate": _saturate,
-}
+# the Python functions the entries call, callees first
+_CALLEES = ("_cholesky_solve", "_least_squares", "_residual", "_feasible", "_saturate")
 
 
 def kernel() -> Callable[..., bool] | None:
     """The compiled tick, or None without numba, with ``DISPATCHER_NO_KERNEL`` set,
     or where numba cannot compile it (then a warning says so): the Python levels
     run instead. Compiled on first use and cached as :mod:`sim.drive_kernel` is."""
-    global _kernel, _loaded
+    _load()
+    return _kernel
+
+
+def state() -> Callable[..., None] | None:
+    """The compiled :func:`_state`, where :func:`kernel` is (else None)."""
+    _load()
+    return _state_kernel
+
+
+def _load() -> None:
+    global _kernel, _state_kernel, _loaded
     if not _loaded:
         _loaded = True
-        _kernel = _compile()
-    return _kernel
+        got = compile_kernels(
+            globals(),
+            _CALLEES,
+            ("_tick", "_state"),
+            _trial,
+            "the compiled team tick is off, the Python levels run",
+        )
+        _kernel, _state_kernel = got if got is not None else (None, None)
 
 
 def warm() -> None:
@@ -350,16 +412,32 @@ def warm() -> None:
     kernel()
 
 
-def _trial(run: Callable[..., bool]) -> None:
-    """A two-robot team through the compiled tick: compiles it, or loads it."""
+def _trial(run: Callable[..., bool], derive: Callable[..., None]) -> None:
+    """A two-robot team through the compiled tick and state: compiles them, or
+    loads them."""
     none = np.zeros((0, 2))
+    edge = np.array([0], np.int64), np.array([1], np.int64)
+    derive(
+        np.zeros((2, 3)),
+        np.zeros(0),
+        0.2,
+        *edge,
+        np.ones(1),
+        np.array([-0.5, 0.5]),
+        0.0,
+        np.zeros((2, 2)),
+        np.zeros(2),
+        np.zeros(2),
+        np.zeros((4, 4)),
+        np.zeros(1),
+        np.zeros(3),
+    )
     run(
         np.array([[0.0, 0.0], [1.0, 0.0]]),
         np.ones(2),
         np.zeros(2),
         np.eye(4),
-        np.array([0], np.int64),
-        np.array([1], np.int64),
+        *edge,
         np.ones(1),
         np.ones(len(PARAMS)),
         none,
@@ -372,31 +450,3 @@ def _trial(run: Callable[..., bool]) -> None:
         np.zeros((2, 2)),
         np.zeros(3),
     )
-
-
-def _compile() -> Callable[..., bool] | None:
-    if os.environ.get("DISPATCHER_NO_KERNEL"):
-        return None
-    try:
-        import numba
-    except ImportError:  # numba is optional for control/
-        return None
-    g = globals()
-    why: Exception | None = None
-    for cache in (True, False):  # no writable cache directory: compile each process
-        try:
-            jit = numba.njit(cache=cache, nogil=True)
-            for name, fn in _PY.items():
-                g[name] = jit(fn)
-            run = jit(_tick)
-            _trial(run)
-            return run
-        except Exception as exc:  # numba could not: the Python levels run
-            why = exc
-    g.update(_PY)
-    warnings.warn(
-        f"the compiled team tick is off, the Python levels run: {why}",
-        RuntimeWarning,
-        stacklevel=2,
-    )
-    return None

@@ -7,11 +7,11 @@ the reference runs."""
 from __future__ import annotations
 
 import math
-import os
-import warnings
 from collections.abc import Callable
 
 import numpy as np
+
+from control.jit import compile_kernels
 
 __all__ = ["kernel", "warm"]
 
@@ -215,9 +215,8 @@ def _drive(
 
 _kernel: Callable[..., np.ndarray] | None = None
 _loaded = False
-# the Python functions numba compiles; the callees first, each called by name from
-# the next (its compiled form replaces it in the module)
-_PY = {"_meets": _meets, "_projection": _projection, "_closest": _closest}
+# the Python functions the drive calls, callees first
+_CALLEES = ("_meets", "_projection", "_closest")
 
 
 def kernel() -> Callable[..., np.ndarray] | None:
@@ -229,7 +228,14 @@ def kernel() -> Callable[..., np.ndarray] | None:
     global _kernel, _loaded
     if not _loaded:
         _loaded = True
-        _kernel = _compile()
+        got = compile_kernels(
+            globals(),
+            _CALLEES,
+            ("_drive",),
+            _trial,
+            "the compiled fleet drive is off, the numpy drive runs",
+        )
+        _kernel = got[0] if got is not None else None
     return _kernel
 
 
@@ -257,31 +263,3 @@ def _trial(run: Callable[..., np.ndarray]) -> None:
         np.zeros(1),
         False,
     )
-
-
-def _compile() -> Callable[..., np.ndarray] | None:
-    if os.environ.get("DISPATCHER_NO_KERNEL"):
-        return None
-    try:
-        import numba
-    except ImportError:  # pragma: no cover - numba is a dependency
-        return None
-    g = globals()
-    why: Exception | None = None
-    for cache in (True, False):  # no writable cache directory: compile each process
-        try:
-            jit = numba.njit(cache=cache, nogil=True)
-            for name, fn in _PY.items():
-                g[name] = jit(fn)
-            run = jit(_drive)
-            _trial(run)
-            return run
-        except Exception as exc:  # numba could not: the numpy drive is the fallback
-            why = exc
-    g.update(_PY)
-    warnings.warn(
-        f"the compiled fleet drive is off, the numpy drive runs: {why}",
-        RuntimeWarning,
-        stacklevel=2,
-    )
-    return None

@@ -30,9 +30,47 @@ def _twins(
 ) -> tuple[FormationController, FormationController]:
     """The same controller twice: compiled tick on, and Python levels only."""
     fast, ref = FormationController(f, husky), FormationController(f, husky)
-    assert fast._kernel is not None  # numba is a dependency
-    ref._kernel = None
+    assert fast._state_kernel is not None  # numba is a dependency
+    # the closed form computes distance features, not a line's
+    assert (fast._kernel is None) == fast.formation_task.line_features
+    ref._kernel = ref._state_kernel = None
     return fast, ref
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 6])
+def test_compiled_state_derives_what_the_python_state_does(
+    n: int, husky: DiffDrive
+) -> None:
+    """Control points, cos and sin, J_x at the mid-step heading (or at the heading
+    with no turn), inter-distance errors and the team pose, as TeamState,
+    FormationTask.errors and NavigationTask.pose give them (a line of three
+    included)."""
+    rng = np.random.default_rng(n)
+    f = (
+        Formation.from_offsets(np.array([[-2.0, 0.0], [0.0, 0.0], [2.0, 0.0]]))
+        if n == 3
+        else Formation.polygon(n, 2.0)
+    )
+    fast, ref = _twins(f, husky)
+    for k in range(40):
+        poses = np.column_stack(
+            [
+                f.offsets + rng.normal(0, 0.3, f.offsets.shape),
+                rng.uniform(-np.pi, np.pi, n),
+            ]
+        )
+        turn = rng.normal(0, 0.3, n) if k % 2 else None
+        if k == 3:
+            turn = np.array([0.0, 1e-9, *rng.normal(0, 0.1, n - 2)])
+        got, errors, pose = fast._derive(poses, turn)
+        want, want_errors, want_pose = ref._derive(poses, turn)
+        for name in ("points", "cos", "sin", "Jx"):
+            np.testing.assert_allclose(
+                getattr(got, name), getattr(want, name), atol=1e-12
+            )
+        assert got.turn is turn and got.offset == want.offset and got.n == n
+        np.testing.assert_allclose(errors, want_errors, atol=1e-12)
+        np.testing.assert_allclose(pose, want_pose, atol=1e-12)
 
 
 @pytest.mark.parametrize("graph", ["minimal", "complete"])
@@ -145,11 +183,13 @@ def test_where_numba_cannot_compile_the_python_levels_run_with_a_warning(
     monkeypatch.setattr(numba, "njit", broken)
     monkeypatch.setattr(team_kernel, "_loaded", False)
     monkeypatch.setattr(team_kernel, "_kernel", None)
+    monkeypatch.setattr(team_kernel, "_state_kernel", None)
     with pytest.warns(RuntimeWarning, match="Python levels run: cannot cache"):
         assert team_kernel.kernel() is None
+    assert team_kernel.state() is None
     f = Formation.polygon(3, 2.0)
     ctl = FormationController(f, husky)
-    assert ctl._kernel is None
+    assert ctl._kernel is None and ctl._state_kernel is None
     u, rep = ctl.step(np.column_stack([f.offsets, np.zeros(3)]), 0.05)
     assert u.shape == (3, 2) and rep.stage is Stage.S1
 
@@ -161,7 +201,7 @@ def test_control_runs_where_numba_is_not_installed() -> None:
         "import sys; sys.modules['numba'] = None\n"
         "import numpy as np\n"
         "from control import DiffDrive, Formation, FormationController, team_kernel\n"
-        "assert team_kernel.kernel() is None\n"
+        "assert team_kernel.kernel() is None and team_kernel.state() is None\n"
         "f = Formation.polygon(3, 2.0)\n"
         "ctl = FormationController(f, DiffDrive())\n"
         "u, rep = ctl.step(np.column_stack([f.offsets * 1.01, np.zeros(3)]), 0.05)\n"

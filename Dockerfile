@@ -19,9 +19,8 @@ RUN pip install . \
     && mkdir -p /data && chown dispatcher /data
 
 USER dispatcher
-# the compiled fleet drive and team tick into this user's numba cache, so no
-# container compiles them
-RUN cd / && python -c "from sim import drive_kernel; from control import team_kernel; drive_kernel.warm(); team_kernel.warm()"
+# the tick's compiled parts into this user's numba cache, so no container compiles them
+RUN cd / && python -c "from sim.executor import warm_kernels; warm_kernels()"
 VOLUME ["/data"]
 EXPOSE 8000 8080
 HEALTHCHECK --interval=15s --timeout=3s --start-period=20s --retries=3 \

@@ -7,10 +7,12 @@ boxes. Distances are from a point to the shape's boundary, 0 inside.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
+from control.jit import compile_kernels
 from sim.scenario import BoxObstacle, CircleObstacle
 
 __all__ = [
@@ -21,6 +23,7 @@ __all__ = [
     "closest_on_rects",
     "polyline_distance",
     "shape_of",
+    "warm",
 ]
 
 
@@ -106,6 +109,27 @@ class Shapes:
     def __len__(self) -> int:
         return len(self.shapes)
 
+    def nearest(
+        self, points: np.ndarray, reference: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Every shape's closest point to each point, ``(n, k, 2)``, and its
+        distance ``(n, k)`` (0 inside): compiled where numba is, else (and with
+        ``reference``) through :meth:`closest`."""
+        p = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
+        run = None if reference else _kernels()
+        if run is None:
+            closest = self.closest(p)
+            d = np.hypot(
+                closest[..., 0] - p[:, None, 0], closest[..., 1] - p[:, None, 1]
+            )
+            return closest, d
+        out = np.empty((len(p), len(self.shapes), 2))
+        dist = np.empty((len(p), len(self.shapes)))
+        run[0](
+            p, self.centre, self.cos, self.sin, self.hx, self.hy, self.radius, out, dist
+        )
+        return out, dist
+
     def _parts(
         self, points: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -134,18 +158,138 @@ class Shapes:
         out[..., 1] = s * qx + c * qy + self.centre[:, 1]
         return out
 
-    def distance(self, points: np.ndarray) -> np.ndarray:
+    def distance(self, points: np.ndarray, reference: bool = False) -> np.ndarray:
         """Distance from each point to each shape (0 inside), ``(n, k)``."""
-        return np.maximum(self._parts(points)[4] - self.radius, 0.0)
+        run = None if reference else _kernels()
+        if run is None:
+            return np.maximum(self._parts(points)[4] - self.radius, 0.0)
+        p = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
+        out = np.empty((len(p), len(self.shapes)))
+        run[1](p, self.centre, self.cos, self.sin, self.hx, self.hy, self.radius, out)
+        return out
 
-    def within(self, points: np.ndarray, reach: float) -> np.ndarray:
+    def within(
+        self, points: np.ndarray, reach: float, reference: bool = False
+    ) -> np.ndarray:
         """Whether each point may be within ``reach`` of each shape, ``(n, k)``: a
         cheap test on bounding circles, true for every pair that is."""
-        p = np.asarray(points, dtype=float).reshape(-1, 2)
-        d = np.hypot(
-            p[:, None, 0] - self.centre[:, 0], p[:, None, 1] - self.centre[:, 1]
+        p = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
+        run = None if reference else _kernels()
+        if run is None:
+            d = np.hypot(
+                p[:, None, 0] - self.centre[:, 0], p[:, None, 1] - self.centre[:, 1]
+            )
+            return d < self.bound + reach
+        out = np.empty((len(p), len(self.shapes)), dtype=np.bool_)
+        run[2](p, self.centre, self.bound, float(reach), out)
+        return out
+
+
+def _nearest(
+    points: np.ndarray,
+    centre: np.ndarray,
+    cos: np.ndarray,
+    sin: np.ndarray,
+    hx: np.ndarray,
+    hy: np.ndarray,
+    radius: np.ndarray,
+    out: np.ndarray,
+    dist: np.ndarray,
+) -> None:
+    """:meth:`Shapes.nearest`, point by point and shape by shape (the rounded box
+    of :class:`Shapes`: clamp in the shape's frame, then out to its radius)."""
+    for i in range(points.shape[0]):
+        px, py = points[i, 0], points[i, 1]
+        for k in range(centre.shape[0]):
+            c, s = cos[k], sin[k]
+            dx, dy = px - centre[k, 0], py - centre[k, 1]
+            lx, ly = c * dx + s * dy, c * dy - s * dx
+            qx = min(max(lx, -hx[k]), hx[k])
+            qy = min(max(ly, -hy[k]), hy[k])
+            ex, ey = lx - qx, ly - qy
+            d = math.hypot(ex, ey)
+            r = radius[k]
+            scale = r / max(d, 1e-12) if d > r else 1.0
+            qx += ex * scale
+            qy += ey * scale
+            ox = c * qx - s * qy + centre[k, 0]
+            oy = s * qx + c * qy + centre[k, 1]
+            out[i, k, 0], out[i, k, 1] = ox, oy
+            dist[i, k] = math.hypot(ox - px, oy - py)
+
+
+def _clearance(
+    points: np.ndarray,
+    centre: np.ndarray,
+    cos: np.ndarray,
+    sin: np.ndarray,
+    hx: np.ndarray,
+    hy: np.ndarray,
+    radius: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """:meth:`Shapes.distance`, point by point and shape by shape."""
+    for i in range(points.shape[0]):
+        px, py = points[i, 0], points[i, 1]
+        for k in range(centre.shape[0]):
+            c, s = cos[k], sin[k]
+            dx, dy = px - centre[k, 0], py - centre[k, 1]
+            lx, ly = c * dx + s * dy, c * dy - s * dx
+            ex = lx - min(max(lx, -hx[k]), hx[k])
+            ey = ly - min(max(ly, -hy[k]), hy[k])
+            out[i, k] = max(math.hypot(ex, ey) - radius[k], 0.0)
+
+
+def _bounded(
+    points: np.ndarray,
+    centre: np.ndarray,
+    bound: np.ndarray,
+    reach: float,
+    out: np.ndarray,
+) -> None:
+    """:meth:`Shapes.within`, point by point and shape by shape."""
+    for i in range(points.shape[0]):
+        for k in range(centre.shape[0]):
+            d = math.hypot(points[i, 0] - centre[k, 0], points[i, 1] - centre[k, 1])
+            out[i, k] = d < bound[k] + reach
+
+
+_compiled: tuple[Callable[..., None], ...] | None = None
+_loaded = False
+
+
+def _kernels() -> tuple[Callable[..., None], ...] | None:
+    """The compiled :func:`_nearest`, :func:`_clearance` and :func:`_bounded`, or
+    None (numba off or unable: the numpy passes run)."""
+    global _compiled, _loaded
+    if not _loaded:
+        _loaded = True
+        _compiled = compile_kernels(
+            globals(),
+            (),
+            ("_nearest", "_clearance", "_bounded"),
+            _trial,
+            "the compiled obstacle geometry is off, the numpy passes run",
         )
-        return d < self.bound + reach
+    return _compiled
+
+
+def warm() -> None:
+    """Compile (or load) the obstacle geometry now, not in a tick."""
+    _kernels()
+
+
+def _trial(
+    nearest: Callable[..., None],
+    clearance: Callable[..., None],
+    bounded: Callable[..., None],
+) -> None:
+    """One point against one shape through each kernel."""
+    p, one = np.zeros((1, 2)), np.ones(1)
+    shape = (p, one, one, one, one, one)
+    nearest(p, *shape, np.zeros((1, 1, 2)), np.zeros((1, 1)))
+    clearance(p, *shape, np.zeros((1, 1)))
+    bounded(p, p, one, 1.0, np.zeros((1, 1), np.bool_))
 
 
 def shape_of(spec: CircleObstacle | BoxObstacle) -> Shape:

@@ -21,9 +21,7 @@ def closest_points(
     if not len(shapes):
         return np.zeros((len(p), 0, 2)), np.zeros((len(p), 0))
     packed = shapes if isinstance(shapes, Shapes) else Shapes(list(shapes))
-    closest = packed.closest(p)
-    dist = np.hypot(closest[..., 0] - p[:, None, 0], closest[..., 1] - p[:, None, 1])
-    return closest, dist
+    return packed.nearest(p)
 
 
 def sense(

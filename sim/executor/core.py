@@ -10,7 +10,7 @@ from typing import NamedTuple
 import numpy as np
 
 from control import Formation, TickReport, integrate, offset_points, team_kernel
-from sim import drive_kernel
+from sim import drive_kernel, geometry
 from sim.energy import Batteries
 from sim.executor import aside, single, team, traffic
 from sim.executor.context import Context
@@ -37,7 +37,15 @@ from sim.traffic import FloorGraph
 from sim.warehouse import Warehouse
 from sim.world import World
 
-__all__ = ["Executor", "TeamStatus"]
+__all__ = ["Executor", "TeamStatus", "warm_kernels"]
+
+
+def warm_kernels() -> None:
+    """Compile (or load from numba's cache) every compiled part of the tick: the
+    fleet drive, the team tick and the obstacle geometry (once per process)."""
+    drive_kernel.warm()
+    team_kernel.warm()
+    geometry.warm()
 
 
 class TeamStatus(NamedTuple):
@@ -64,8 +72,7 @@ class Executor:
         params: ExecutorParams | None = None,
         localisation_sigma_m: float = 0.0,
     ) -> None:
-        drive_kernel.warm()  # compiled before the first tick, not in it
-        team_kernel.warm()
+        warm_kernels()  # compiled before the first tick, not in it
         self.world = world
         params = params or ExecutorParams()
         if localisation_sigma_m > 0:

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -11,6 +14,8 @@ import pytest
 
 from sim import World, parse_scenario
 from sim.executor import ExecEvent, Executor, ExecutorParams, Job, Phase, RobotState
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _scenario(
@@ -375,3 +380,34 @@ def test_teams_bound_for_one_drop_go_one_at_a_time_under_planned_traffic() -> No
     assert ex.spot_free(replace(same, robots=("d",)))  # one robot carries no shape
     _run(ex, 300, until="completed")
     assert ex.spot_free(same)
+
+
+def test_the_tick_calls_each_compiled_part_as_it_was_compiled() -> None:
+    """A team forming, carrying past a box it senses, and robots driving alone
+    call every compiled kernel with the types it was warmed with: none compiles
+    again inside a tick (a stall of seconds). In a fresh process, so other tests'
+    calls do not count."""
+    code = """
+import numpy as np
+from control import team_kernel
+from sim import drive_kernel, geometry
+from sim.executor import Executor, Job
+from tests.sim.test_executor import _run, _team_world
+box = {"type": "box", "center": [15.0, 10.0], "size": [1.5, 1.5], "yaw": 0.0}
+ex = Executor(_team_world(obstacles=[box]))
+ex.assign(Job("carry", ("a", "b", "c"), (4.0, 9.5), (26.0, 10.0), 0.0))
+events = _run(ex, 300, until="completed")
+assert events[-1].kind == "completed"
+kernels = [drive_kernel.kernel(), team_kernel.kernel(), team_kernel.state()]
+kernels += list(geometry._kernels())
+print([len(k.signatures) for k in kernels])
+"""
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["[1,", "1,", "1,", "1,", "1,", "1]"]

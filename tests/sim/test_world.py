@@ -52,6 +52,40 @@ def test_packed_shapes_answer_as_each_shape_does() -> None:
     assert packed.within(pts, 0.3)[dist < 0.3].all()
 
 
+def test_compiled_shapes_answer_as_the_numpy_passes() -> None:
+    """The compiled closest points, distances and bounding test (numba is a
+    dependency) give the numpy reference's answers, inside shapes and out, and
+    for no points and no shapes."""
+    from sim import geometry
+
+    assert geometry._kernels() is not None
+    shapes = [
+        Box((1.0, 2.0), (2.0, 0.5), 0.3),
+        Circle((-1.0, 0.0), 0.7),
+        Box((0.0, -3.0), (1.0, 1.0), -1.1),
+        Circle((4.0, 4.0), 0.2),
+    ]
+    pts = np.random.default_rng(4).uniform(-5.0, 5.0, (300, 2))
+    pts[:2] = [[1.2, 2.1], [-1.1, 0.2]]
+    for packed, p in (
+        (Shapes(shapes), pts),
+        (Shapes(shapes), pts[:0]),
+        (Shapes([]), pts),
+    ):
+        closest, dist = packed.nearest(p)
+        want, want_dist = packed.nearest(p, reference=True)
+        np.testing.assert_allclose(closest, want, atol=1e-12)
+        np.testing.assert_allclose(dist, want_dist, atol=1e-12)
+        np.testing.assert_allclose(
+            packed.distance(p), packed.distance(p, reference=True), atol=1e-12
+        )
+        for reach in (0.0, 0.3, 2.0):
+            np.testing.assert_array_equal(
+                packed.within(p, reach), packed.within(p, reach, reference=True)
+            )
+    assert (Shapes(shapes).nearest(pts)[1][:2].diagonal() == 0.0).all()
+
+
 def test_sensing_range_and_sharing() -> None:
     """Only obstacles within reach are seen; a team shares what its members see."""
     shapes = [Circle((5.0, 0.0), 0.5), Box((0.0, 10.0), (1.0, 1.0))]

@@ -20,7 +20,8 @@ RUN pip install . \
 
 USER dispatcher
 # the tick's compiled parts into this user's numba cache, so no container compiles them
-RUN cd / && python -c "from sim.executor import warm_kernels; warm_kernels()"
+RUN cd / && python -c "from sim.executor import warm_kernels; from allocation import _kernel; \
+    warm_kernels(); _kernel.warm()"
 VOLUME ["/data"]
 EXPOSE 8000 8080
 HEALTHCHECK --interval=15s --timeout=3s --start-period=20s --retries=3 \

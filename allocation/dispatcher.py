@@ -28,6 +28,7 @@ from typing import Literal
 
 import numpy as np
 
+from allocation import _kernel
 from allocation.bound import lower_bound
 from allocation.contract_net import Award, CNPResult, contract_net
 from allocation.cost import Problem, QueueCosts
@@ -358,6 +359,7 @@ class Dispatcher:
         energy: EnergyModel | None = None,
         chargers: Sequence[Point] = (),
     ) -> None:
+        _kernel.warm()  # compiled (or loaded) now, not in the first batch
         self.params = params or DispatcherParams()
         self.oracle = oracle
         self.energy = energy

@@ -24,6 +24,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from allocation import _kernel
 from allocation.cost import Problem
 from allocation.problem import Objective, Objectives
 from allocation.schedule import Schedule
@@ -97,10 +98,15 @@ class Recreate:
         )
 
     def _options(
-        self, sched: Schedule, slots: tuple[np.ndarray, ...], t: int
+        self,
+        sched: Schedule,
+        slots: tuple[np.ndarray, ...],
+        t: int,
+        reference: bool = False,
     ) -> list[tuple[float, dict[int, int]]]:
         """The best-priced insertions of task ``t``: (price, {robot: position}), best
-        first, at most one per candidate start time."""
+        first, at most one per candidate start time (each robot's cheapest slot per
+        start compiled where numba is; ``reference``: the numpy pass)."""
         if sched.members[t]:  # a task still in the plan is not re-slotted here
             return []
         robot, pos, before, after, free, coef = slots
@@ -110,24 +116,48 @@ class Recreate:
             arrive = np.where(self.solo[robot], np.inf, arrive)
         base = c + fn[t, after] - fn[before, after] - free
         starts = np.unique(arrive[np.isfinite(arrive)])
-        cost = np.where(
-            arrive[None, :] <= starts[:, None] + _EPS,
-            (starts[:, None] + base[None, :]) * coef[None, :],
-            np.inf,
-        )
         bounds = np.flatnonzero(np.r_[True, robot[1:] != robot[:-1]])
-        per_robot = np.minimum.reduceat(cost, bounds, axis=1)  # (K, n)
+        if L == 1 and len(bounds) > 1 and not reference:
+            one = _kernel.cheapest(starts, arrive, base, coef, bounds, _EPS)
+            if one is not None:  # the cheapest robot per start, compiled
+                total, slot = one
+                if self.objective in (Objective.COMPLETION, Objective.LATENESS):
+                    total = total + self.w[t] * (starts + c)
+                order = np.argsort(total, kind="stable")
+                return _first_distinct(total, order, slot[order], robot, pos)
+        priced = (
+            None
+            if reference
+            else _kernel.per_robot(starts, arrive, base, coef, bounds, _EPS)
+        )
+        if priced is None:
+            cost = np.where(
+                arrive[None, :] <= starts[:, None] + _EPS,
+                (starts[:, None] + base[None, :]) * coef[None, :],
+                np.inf,
+            )
+            per_robot = np.minimum.reduceat(cost, bounds, axis=1)  # (K, n)
+        else:
+            per_robot, cheapest = priced  # and each robot's cheapest slot
         n = per_robot.shape[1]
         if n < L:
             return []
-        chosen = np.argpartition(per_robot, L - 1, axis=1)[:, :L] if n > L else None
-        if chosen is None:
+        if n == L:
+            chosen = None
             total = per_robot.sum(axis=1)
         else:
+            if L == 1:  # the first cheapest robot (a quarter of argpartition's cost)
+                safe = np.where(np.isnan(per_robot), np.inf, per_robot)
+                chosen = safe.argmin(axis=1)[:, None]
+            else:
+                chosen = np.argpartition(per_robot, L - 1, axis=1)[:, :L]
             total = np.take_along_axis(per_robot, chosen, axis=1).sum(axis=1)
         if self.objective in (Objective.COMPLETION, Objective.LATENESS):
             total = total + self.w[t] * (starts + c)
         order = np.argsort(total, kind="stable")
+        if priced is not None and chosen is not None and L == 1:
+            slot = cheapest[order, chosen[order, 0]]
+            return _first_distinct(total, order, slot, robot, pos)
         out: list[tuple[float, dict[int, int]]] = []
         seen: set[tuple[tuple[int, int], ...]] = set()
         for k in order:
@@ -138,9 +168,12 @@ class Recreate:
             )  # robots by their index among the slot groups
             place: dict[int, int] = {}
             for g in team:
-                lo = bounds[g]
-                hi = bounds[g + 1] if g + 1 < len(bounds) else len(robot)
-                s = lo + int(np.argmin(cost[k, lo:hi]))
+                if priced is None:
+                    lo = bounds[g]
+                    hi = bounds[g + 1] if g + 1 < len(bounds) else len(robot)
+                    s = lo + int(np.argmin(cost[k, lo:hi]))
+                else:
+                    s = int(cheapest[k, g])
                 place[int(robot[s])] = int(pos[s])
             key = tuple(sorted(place.items()))
             if key not in seen:
@@ -192,6 +225,25 @@ class Recreate:
             sched.apply(chosen[1])
             left.remove(best_t)
         return True
+
+
+def _first_distinct(
+    total: np.ndarray,
+    order: np.ndarray,
+    slot: np.ndarray,
+    robot: np.ndarray,
+    pos: np.ndarray,
+) -> list[tuple[float, dict[int, int]]]:
+    """A one-robot task's options as :meth:`Recreate._options`' loop finds them:
+    the first ``_EXACT`` distinct slots in price order (``slot[i]`` is the slot of
+    the ``i``-th cheapest start) before the first start with no finite price."""
+    finite = np.isfinite(total[order])
+    stop = len(order) if finite.all() else int(np.argmin(finite))
+    _, first = np.unique(slot[:stop], return_index=True)
+    return [
+        (float(total[order[i]]), {int(robot[slot[i]]): int(pos[slot[i]])})
+        for i in np.sort(first)[:_EXACT]
+    ]
 
 
 def related_tasks(

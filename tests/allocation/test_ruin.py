@@ -4,6 +4,10 @@ cheapest team, and the search with it escapes where the plain moves get stuck.""
 from __future__ import annotations
 
 import itertools
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -127,3 +131,57 @@ def test_single_robot_plans_search_as_before(rng: np.random.Generator) -> None:
         p, "completion", params=TabuParams(ruin_size=0), stop=MaxIterations(60), seed=3
     )
     assert a.plan == b.plan and a.objectives == b.objectives
+
+
+@pytest.mark.parametrize("objective", [Objective.TRAVEL, Objective.COMPLETION])
+def test_compiled_pricing_gives_the_numpy_options(objective: Objective) -> None:
+    """Each robot's cheapest slot per start, compiled (numba is installed here),
+    gives the numpy pass's insertion options exactly: prices and placements, solo
+    and team tasks, into empty and part-filled plans, with robots that work alone."""
+    from allocation import _kernel
+
+    assert _kernel._compiled() is not None
+    compared = 0
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        p = random_problem(rng, 7, 36, team_share=0.3)
+        if seed % 2:
+            p.solo[:2] = True  # two robots that take no team task
+        rec = Recreate(p, objective)
+        sched = Schedule(p, [[] for _ in p.robots], partial=True)
+        order = [int(t) for t in rng.permutation(len(p.tasks))]
+        for k, t in enumerate(order):
+            slots = rec._slots(sched)
+            got = rec._options(sched, slots, t)
+            want = rec._options(sched, slots, t, reference=True)
+            assert got == want, (seed, t)
+            compared += 1
+            if k % 3 == 0 and got:  # fill the plan as the recreate would
+                rec.insert(sched, [t])
+    assert compared > 150
+
+
+def test_allocation_runs_where_numba_is_not_installed() -> None:
+    """allocation/ stays a numpy and scipy library: with numba missing it imports,
+    the pricing kernel is off and a dispatcher's batch still places every task."""
+    code = (
+        "import sys; sys.modules['numba'] = None\n"
+        "from allocation import Dispatcher, EuclideanOracle, Robot, Task, _kernel\n"
+        "robots = [Robot(f'r{i}', (float(i), 0.0)) for i in range(3)]\n"
+        "d = Dispatcher(robots, EuclideanOracle(1.0))\n"
+        "assert _kernel._compiled() is None\n"
+        "for k in range(6):\n"
+        "    d.submit(Task(f't{k}', (k * 2.0, 5.0), (k * 2.0, 9.0)), 0.0)\n"
+        "d.tick(10.0)\n"
+        "print(sorted(t for r in robots for t in d.queue(r.id)))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=Path(__file__).resolve().parents[2],
+        capture_output=True,
+        text=True,
+        check=False,
+        env={k: v for k, v in os.environ.items() if k != "DISPATCHER_NO_KERNEL"},
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == str([f"t{k}" for k in range(6)])

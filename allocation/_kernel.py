@@ -1,0 +1,196 @@
+"""The pricing loop of :meth:`allocation.ruin.Recreate._options`, compiled with numba
+where it is installed.
+
+Pricing a task's insertion takes, for each candidate start time, each robot's
+cheapest slot it reaches by then: in numpy a (starts x slots) matrix, a quarter of a
+million entries per task on a busy fleet's first batch. Here it is one loop that
+keeps only the (starts x robots) minima. numba is optional: :mod:`allocation` stays
+a numpy and scipy library, and without numba the numpy pass runs (it is also the
+reference a test holds this to). :mod:`control.jit` does the same for the tick;
+allocation/ may import none of our other packages, so this module compiles its one
+kernel itself.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from collections.abc import Callable
+
+import numpy as np
+
+__all__ = ["cheapest", "per_robot", "warm"]
+
+
+def _per_robot(
+    starts: np.ndarray,
+    arrive: np.ndarray,
+    base: np.ndarray,
+    coef: np.ndarray,
+    bounds: np.ndarray,
+    eps: float,
+    best: np.ndarray,
+    arg: np.ndarray,
+) -> None:
+    """For each start ``k`` and robot ``g`` (its slots ``bounds[g]`` up to the next
+    group's), the least ``(starts[k] + base[j]) * coef[j]`` over its slots ``j``
+    reached by then (``arrive[j] <= starts[k] + eps``; inf if none) into ``best``,
+    and that slot into ``arg`` (the group's first slot if none), as numpy's
+    ``minimum.reduceat`` and ``argmin`` give them, NaN included."""
+    groups, slots = bounds.shape[0], arrive.shape[0]
+    for k in range(starts.shape[0]):
+        s = starts[k]
+        for g in range(groups):
+            lo = bounds[g]
+            hi = bounds[g + 1] if g + 1 < groups else slots
+            low, at, nan = math.inf, lo, False
+            for j in range(lo, hi):
+                v = (s + base[j]) * coef[j] if arrive[j] <= s + eps else math.inf
+                if math.isnan(v):
+                    if not nan:
+                        low, at, nan = v, j, True
+                elif not nan and v < low:
+                    low, at = v, j
+            best[k, g] = low
+            arg[k, g] = at
+
+
+def _cheapest(
+    starts: np.ndarray,
+    arrive: np.ndarray,
+    base: np.ndarray,
+    coef: np.ndarray,
+    bounds: np.ndarray,
+    eps: float,
+    best: np.ndarray,
+    arg: np.ndarray,
+) -> None:
+    """For a one-robot task: per start ``k``, the cheapest robot's price and slot
+    among :func:`_per_robot`'s minima (the first robot of the least price, a robot
+    whose price is NaN never chosen; inf and its first slot where none is finite)."""
+    groups, slots = bounds.shape[0], arrive.shape[0]
+    for k in range(starts.shape[0]):
+        s = starts[k]
+        top, top_at = math.inf, -1
+        for g in range(groups):
+            lo = bounds[g]
+            hi = bounds[g + 1] if g + 1 < groups else slots
+            low, at, nan = math.inf, lo, False
+            for j in range(lo, hi):
+                v = (s + base[j]) * coef[j] if arrive[j] <= s + eps else math.inf
+                if math.isnan(v):
+                    nan = True
+                    break
+                if v < low:
+                    low, at = v, j
+            if nan:
+                continue
+            if top_at < 0 or low < top:
+                top, top_at = low, at
+        best[k] = top
+        arg[k] = top_at if top_at >= 0 else bounds[0]
+
+
+_kernel: Callable[..., None] | None = None
+_cheap: Callable[..., None] | None = None
+_loaded = False
+
+
+def per_robot(
+    starts: np.ndarray,
+    arrive: np.ndarray,
+    base: np.ndarray,
+    coef: np.ndarray,
+    bounds: np.ndarray,
+    eps: float,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`_per_robot`'s minima ``(starts, robots)`` and their slots, compiled;
+    None where numba is not (the caller's numpy pass runs)."""
+    run = _compiled()
+    if run is None:
+        return None
+    best = np.empty((len(starts), len(bounds)))
+    arg = np.empty((len(starts), len(bounds)), dtype=np.int64)
+    run(
+        np.ascontiguousarray(starts, dtype=float),
+        np.ascontiguousarray(arrive, dtype=float),
+        np.ascontiguousarray(base, dtype=float),
+        np.ascontiguousarray(coef, dtype=float),
+        np.ascontiguousarray(bounds, dtype=np.int64),
+        float(eps),
+        best,
+        arg,
+    )
+    return best, arg
+
+
+def cheapest(
+    starts: np.ndarray,
+    arrive: np.ndarray,
+    base: np.ndarray,
+    coef: np.ndarray,
+    bounds: np.ndarray,
+    eps: float,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`_cheapest`'s prices and slots ``(starts,)``, compiled; None where
+    numba is not."""
+    if _compiled() is None:
+        return None
+    assert _cheap is not None
+    best = np.empty(len(starts))
+    arg = np.empty(len(starts), dtype=np.int64)
+    _cheap(
+        starts,
+        arrive,
+        base,
+        coef,
+        np.ascontiguousarray(bounds, np.int64),
+        float(eps),
+        best,
+        arg,
+    )
+    return best, arg
+
+
+def warm() -> None:
+    """Compile (or load) the pricing now (once per process)."""
+    _compiled()
+
+
+def _compiled() -> Callable[..., None] | None:
+    global _kernel, _cheap, _loaded
+    if not _loaded:
+        _loaded = True
+        got = _compile()
+        _kernel, _cheap = got if got is not None else (None, None)
+    return _kernel
+
+
+def _compile() -> tuple[Callable[..., None], Callable[..., None]] | None:
+    """Compiled once per machine into numba's cache (else once per process); None
+    without numba, with ``DISPATCHER_NO_KERNEL`` set, or where numba fails (then a
+    warning says so)."""
+    if os.environ.get("DISPATCHER_NO_KERNEL"):
+        return None
+    try:
+        import numba
+    except ImportError:
+        return None
+    why: Exception | None = None
+    one, ones, at = np.zeros(1), np.zeros((1, 1)), np.zeros(1, np.int64)
+    for cache in (True, False):
+        try:
+            jit = numba.njit(cache=cache, nogil=True)
+            run, cheap = jit(_per_robot), jit(_cheapest)
+            run(one, one, one, one, at, 0.0, ones, ones.astype(np.int64))
+            cheap(one, one, one, one, at, 0.0, one, at.copy())
+            return run, cheap
+        except Exception as exc:  # numba could not: the numpy pass runs
+            why = exc
+    warnings.warn(
+        f"the compiled insertion pricing is off, the numpy pass runs: {why}",
+        RuntimeWarning,
+        stacklevel=3,
+    )
+    return None

@@ -121,13 +121,15 @@ class QueueCosts(CostMatrix):
         same queued legs at every batch."""
         m = len(tasks)
         memo = {} if memo is None else memo
+        legs = [(t.pickup, t.dropoff) for t in tasks]
+        for r, q in enumerate(queues):
+            if q:
+                start = [robots[r].position, *(tasks[a].dropoff for a in q[:-1])]
+                legs.extend((h, tasks[b].pickup) for h, b in zip(start, q, strict=True))
+        _time_legs(oracle, legs, memo)
 
         def time(a: Sequence[float], b: Sequence[float]) -> float:
-            key = (a[0], a[1], b[0], b[1])
-            t = memo.get(key)
-            if t is None:
-                t = memo[key] = float(oracle.times([a], [b])[0, 0])
-            return t
+            return memo[(a[0], a[1], b[0], b[1])]
 
         carry = np.array([time(t.pickup, t.dropoff) for t in tasks], dtype=float)
         for j, c in enumerate(carry):
@@ -145,6 +147,29 @@ class QueueCosts(CostMatrix):
         empty = np.zeros((0, 0))
         carry.setflags(write=False)
         return cls(carry, empty, empty, empty, tuple(rows))
+
+
+_LEG_BLOCK = 256  # legs timed per oracle call (a block's matrix is its square)
+
+
+def _time_legs(
+    oracle: TravelTimeOracle,
+    legs: Sequence[tuple[Sequence[float], Sequence[float]]],
+    memo: dict[tuple[float, float, float, float], float],
+) -> None:
+    """Put the time of every leg ``(a, b)`` not yet in ``memo`` into it, in a few
+    oracle calls (a call per leg paid the oracle's fixed cost hundreds of times a
+    batch: every robot's way to its next pickup is new each batch)."""
+    todo = list(
+        dict.fromkeys(
+            key for a, b in legs if (key := (a[0], a[1], b[0], b[1])) not in memo
+        )
+    )
+    for lo in range(0, len(todo), _LEG_BLOCK):
+        block = todo[lo : lo + _LEG_BLOCK]
+        times = oracle.times([k[:2] for k in block], [k[2:] for k in block])
+        for k, key in enumerate(block):
+            memo[key] = float(times[k, k])
 
 
 @dataclass(frozen=True, eq=False)

@@ -8,11 +8,14 @@ over; the trees find the few pairs within a few metres directly.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["SMALL", "RackIndex", "pairs_within", "within"]
+from control.jit import compile_kernels
+
+__all__ = ["SMALL", "RackIndex", "pairs_within", "warm", "within"]
 
 SMALL = 24  # up to this many points, all pairs is the faster way
 
@@ -53,7 +56,7 @@ class RackIndex:
     within ``reach`` of some point of it, so a point's near racks are one lookup."""
 
     def __init__(self, rects: np.ndarray, reach: float, cell: float = 2.0) -> None:
-        self.rects = np.asarray(rects, dtype=float).reshape(-1, 4)
+        self.rects = np.ascontiguousarray(rects, dtype=float).reshape(-1, 4)
         self.reach = reach
         self.cell = cell
         r = self.rects
@@ -84,16 +87,30 @@ class RackIndex:
         self._table = table
 
     def near(
-        self, points: np.ndarray, reach: float | None = None
+        self,
+        points: np.ndarray,
+        reach: float | None = None,
+        reference: bool = False,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Each rack closer than ``reach`` (at most the index's) to each of
         ``points`` ``(n, 2)``: the point's index, the rack's, the rack's closest
-        point ``(m, 2)`` and its distance, sorted by point then rack."""
+        point ``(m, 2)`` and its distance, sorted by point then rack (compiled
+        where numba is; ``reference``: the numpy pass)."""
         reach = self.reach if reach is None else min(reach, self.reach)
-        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        p = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
         if not len(self.rects) or not len(p):
             none = np.zeros(0, dtype=int)
             return none, none, np.zeros((0, 2)), np.zeros(0)
+        run = None if reference else _kernels()
+        if run is not None:
+            size = len(p) * self._table.shape[1]
+            owner, rack = np.empty(size, np.int64), np.empty(size, np.int64)
+            at, dist = np.empty((size, 2)), np.empty(size)
+            k = run[0](
+                p, self._origin, float(self.cell), self._nx, self._ny, self._table,
+                self.rects, float(reach), owner, rack, at, dist,
+            )  # fmt: skip
+            return owner[:k], rack[:k], at[:k], dist[:k]
         cell = ((p - self._origin) // self.cell).astype(int)
         ix = np.clip(cell[:, 0], 0, self._nx - 1)
         iy = np.clip(cell[:, 1], 0, self._ny - 1)
@@ -107,3 +124,72 @@ class RackIndex:
         d = np.hypot(x - q[:, 0], y - q[:, 1])
         keep = d < reach
         return owner[keep], rack[keep], np.column_stack([x, y])[keep], d[keep]
+
+
+def _near(
+    p: np.ndarray,
+    origin: np.ndarray,
+    cell: float,
+    nx: int,
+    ny: int,
+    table: np.ndarray,
+    rects: np.ndarray,
+    reach: float,
+    owner: np.ndarray,
+    rack: np.ndarray,
+    at: np.ndarray,
+    dist: np.ndarray,
+) -> int:
+    """:meth:`RackIndex.near` point by point, each point's grid cell's racks in
+    the table's order; how many it found (the outputs' first rows)."""
+    found = 0
+    for i in range(p.shape[0]):
+        px, py = p[i, 0], p[i, 1]
+        ix = min(max(int((px - origin[0]) // cell), 0), nx - 1)
+        iy = min(max(int((py - origin[1]) // cell), 0), ny - 1)
+        row = table[iy * nx + ix]
+        for c in range(row.shape[0]):
+            k = row[c]
+            if k < 0:
+                continue
+            x = min(max(px, rects[k, 0]), rects[k, 2])
+            y = min(max(py, rects[k, 1]), rects[k, 3])
+            d = math.hypot(x - px, y - py)
+            if d < reach:
+                owner[found], rack[found] = i, k
+                at[found, 0], at[found, 1], dist[found] = x, y, d
+                found += 1
+    return found
+
+
+_compiled: tuple[Callable[..., int], ...] | None = None
+_loaded = False
+
+
+def _kernels() -> tuple[Callable[..., int], ...] | None:
+    """The compiled :func:`_near`, or None (the numpy pass runs)."""
+    global _compiled, _loaded
+    if not _loaded:
+        _loaded = True
+        _compiled = compile_kernels(
+            globals(),
+            (),
+            ("_near",),
+            _trial,
+            "the compiled rack index is off, the numpy pass runs",
+        )
+    return _compiled
+
+
+def warm() -> None:
+    """Compile (or load) the rack lookup now, not in a tick."""
+    _kernels()
+
+
+def _trial(near: Callable[..., int]) -> None:
+    """One point against one rack."""
+    one = np.zeros(1, np.int64)
+    near(
+        np.zeros((1, 2)), np.zeros(2), 1.0, 1, 1, np.zeros((1, 1), np.int64),
+        np.ones((1, 4)), 1.0, one, one.copy(), np.zeros((1, 2)), np.zeros(1),
+    )  # fmt: skip

@@ -10,7 +10,7 @@ from typing import NamedTuple
 import numpy as np
 
 from control import Formation, TickReport, integrate, offset_points, team_kernel
-from sim import drive_kernel, geometry
+from sim import drive_kernel, geometry, neighbours
 from sim.energy import Batteries
 from sim.executor import aside, single, team, traffic
 from sim.executor.context import Context
@@ -42,10 +42,12 @@ __all__ = ["Executor", "TeamStatus", "warm_kernels"]
 
 def warm_kernels() -> None:
     """Compile (or load from numba's cache) every compiled part of the tick: the
-    fleet drive, the team tick and the obstacle geometry (once per process)."""
+    fleet drive, the team tick, the obstacle geometry and the rack lookup (once
+    per process)."""
     drive_kernel.warm()
     team_kernel.warm()
     geometry.warm()
+    neighbours.warm()
 
 
 class TeamStatus(NamedTuple):

@@ -383,23 +383,24 @@ def test_teams_bound_for_one_drop_go_one_at_a_time_under_planned_traffic() -> No
 
 
 def test_the_tick_calls_each_compiled_part_as_it_was_compiled() -> None:
-    """A team forming, carrying past a box it senses, and robots driving alone
-    call every compiled kernel with the types it was warmed with: none compiles
+    """A team forming, carrying past a box it senses and a rack, and robots
+    driving alone call every compiled kernel with the types it was warmed with: none compiles
     again inside a tick (a stall of seconds). In a fresh process, so other tests'
     calls do not count."""
     code = """
 import numpy as np
 from control import team_kernel
-from sim import drive_kernel, geometry
+from sim import drive_kernel, geometry, neighbours
 from sim.executor import Executor, Job
 from tests.sim.test_executor import _run, _team_world
 box = {"type": "box", "center": [15.0, 10.0], "size": [1.5, 1.5], "yaw": 0.0}
-ex = Executor(_team_world(obstacles=[box]))
+racks = [[10.0, 0.0, 11.0, 6.0]]
+ex = Executor(_team_world(obstacles=[box], racks=racks))
 ex.assign(Job("carry", ("a", "b", "c"), (4.0, 9.5), (26.0, 10.0), 0.0))
 events = _run(ex, 300, until="completed")
 assert events[-1].kind == "completed"
 kernels = [drive_kernel.kernel(), team_kernel.kernel(), team_kernel.state()]
-kernels += list(geometry._kernels())
+kernels += list(geometry._kernels()) + list(neighbours._kernels())
 print([len(k.signatures) for k in kernels])
 """
     out = subprocess.run(
@@ -410,4 +411,4 @@ print([len(k.signatures) for k in kernels])
         check=False,
     )
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["[1,", "1,", "1,", "1,", "1,", "1]"]
+    assert out.stdout.split() == ["[1,", "1,", "1,", "1,", "1,", "1,", "1]"]

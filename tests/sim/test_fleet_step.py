@@ -184,6 +184,27 @@ def test_rack_index_matches_every_rack() -> None:
     assert (d2 < 1.0).all() and len(o2) == int((dist < 1.0).sum())
 
 
+def test_compiled_rack_lookup_gives_the_numpy_pass() -> None:
+    """The compiled rack lookup (numba is a dependency) finds the same racks, in
+    the same order, with the same closest points and distances as the numpy pass,
+    at full reach and less, for points on and off the racks' extent."""
+    from sim import neighbours
+
+    assert neighbours._kernels() is not None
+    rng = np.random.default_rng(9)
+    lo = rng.uniform(0, 50, (60, 2))
+    rects = np.column_stack([lo, lo + rng.uniform(0.5, 12, (60, 2))])
+    index = RackIndex(rects, 3.0)
+    pts = rng.uniform(-10, 70, (700, 2))
+    pts[:3] = rects[:3, :2]  # on a corner
+    for reach in (None, 1.0, 3.0, 5.0):
+        got = index.near(pts, reach)
+        want = index.near(pts, reach, reference=True)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert len(index.near(pts[:0])[0]) == 0
+
+
 def _per_robot(ctx, rows: list[int], seen: list[np.ndarray]) -> np.ndarray:
     """Commands the way the executor made them one robot at a time: all-pairs
     distances, every rack's closest point, then :func:`drive_command`."""

@@ -38,22 +38,36 @@ def _per_robot(
     reached by then (``arrive[j] <= starts[k] + eps``; inf if none) into ``best``,
     and that slot into ``arg`` (the group's first slot if none), as numpy's
     ``minimum.reduceat`` and ``argmin`` give them, NaN included."""
-    groups, slots = bounds.shape[0], arrive.shape[0]
+    groups = bounds.shape[0]
     for k in range(starts.shape[0]):
-        s = starts[k]
         for g in range(groups):
-            lo = bounds[g]
-            hi = bounds[g + 1] if g + 1 < groups else slots
-            low, at, nan = math.inf, lo, False
-            for j in range(lo, hi):
-                v = (s + base[j]) * coef[j] if arrive[j] <= s + eps else math.inf
-                if math.isnan(v):
-                    if not nan:
-                        low, at, nan = v, j, True
-                elif not nan and v < low:
-                    low, at = v, j
-            best[k, g] = low
-            arg[k, g] = at
+            best[k, g], arg[k, g], _ = _group(
+                starts[k], g, arrive, base, coef, bounds, eps
+            )
+
+
+def _group(
+    s: float,
+    g: int,
+    arrive: np.ndarray,
+    base: np.ndarray,
+    coef: np.ndarray,
+    bounds: np.ndarray,
+    eps: float,
+) -> tuple[float, int, bool]:
+    """Robot ``g``'s least price at start ``s``, its slot, and whether a price
+    was NaN (then the price is that NaN and the slot the first NaN's)."""
+    lo = bounds[g]
+    hi = bounds[g + 1] if g + 1 < bounds.shape[0] else arrive.shape[0]
+    low, at, nan = math.inf, lo, False
+    for j in range(lo, hi):
+        v = (s + base[j]) * coef[j] if arrive[j] <= s + eps else math.inf
+        if math.isnan(v):
+            if not nan:
+                low, at, nan = v, j, True
+        elif not nan and v < low:
+            low, at = v, j
+    return low, at, nan
 
 
 def _cheapest(
@@ -69,29 +83,17 @@ def _cheapest(
     """For a one-robot task: per start ``k``, the cheapest robot's price and slot
     among :func:`_per_robot`'s minima (the first robot of the least price, a robot
     whose price is NaN never chosen; inf and its first slot where none is finite)."""
-    groups, slots = bounds.shape[0], arrive.shape[0]
     for k in range(starts.shape[0]):
-        s = starts[k]
         top, top_at = math.inf, -1
-        for g in range(groups):
-            lo = bounds[g]
-            hi = bounds[g + 1] if g + 1 < groups else slots
-            low, at, nan = math.inf, lo, False
-            for j in range(lo, hi):
-                v = (s + base[j]) * coef[j] if arrive[j] <= s + eps else math.inf
-                if math.isnan(v):
-                    nan = True
-                    break
-                if v < low:
-                    low, at = v, j
-            if nan:
-                continue
-            if top_at < 0 or low < top:
+        for g in range(bounds.shape[0]):
+            low, at, nan = _group(starts[k], g, arrive, base, coef, bounds, eps)
+            if not nan and (top_at < 0 or low < top):
                 top, top_at = low, at
         best[k] = top
         arg[k] = top_at if top_at >= 0 else bounds[0]
 
 
+_PY_GROUP = _group  # the Python form, compiled in its place by _compile
 _kernel: Callable[..., None] | None = None
 _cheap: Callable[..., None] | None = None
 _loaded = False
@@ -182,12 +184,14 @@ def _compile() -> tuple[Callable[..., None], Callable[..., None]] | None:
     for cache in (True, False):
         try:
             jit = numba.njit(cache=cache, nogil=True)
+            globals()["_group"] = jit(_PY_GROUP)
             run, cheap = jit(_per_robot), jit(_cheapest)
             run(one, one, one, one, at, 0.0, ones, ones.astype(np.int64))
             cheap(one, one, one, one, at, 0.0, one, at.copy())
             return run, cheap
         except Exception as exc:  # numba could not: the numpy pass runs
             why = exc
+    globals()["_group"] = _PY_GROUP
     warnings.warn(
         f"the compiled insertion pricing is off, the numpy pass runs: {why}",
         RuntimeWarning,

@@ -185,6 +185,25 @@ class Shapes:
         return out
 
 
+def _clamped(
+    px: float,
+    py: float,
+    k: int,
+    centre: np.ndarray,
+    c: float,
+    s: float,
+    hx: np.ndarray,
+    hy: np.ndarray,
+) -> tuple[float, float, float, float]:
+    """In shape ``k``'s frame (yaw cos ``c``, sin ``s``): the point of its box
+    nearest ``(px, py)`` and the offset from it (:meth:`Shapes._parts`)."""
+    dx, dy = px - centre[k, 0], py - centre[k, 1]
+    lx, ly = c * dx + s * dy, c * dy - s * dx
+    qx = min(max(lx, -hx[k]), hx[k])
+    qy = min(max(ly, -hy[k]), hy[k])
+    return qx, qy, lx - qx, ly - qy
+
+
 def _nearest(
     points: np.ndarray,
     centre: np.ndarray,
@@ -202,11 +221,7 @@ def _nearest(
         px, py = points[i, 0], points[i, 1]
         for k in range(centre.shape[0]):
             c, s = cos[k], sin[k]
-            dx, dy = px - centre[k, 0], py - centre[k, 1]
-            lx, ly = c * dx + s * dy, c * dy - s * dx
-            qx = min(max(lx, -hx[k]), hx[k])
-            qy = min(max(ly, -hy[k]), hy[k])
-            ex, ey = lx - qx, ly - qy
+            qx, qy, ex, ey = _clamped(px, py, k, centre, c, s, hx, hy)
             d = math.hypot(ex, ey)
             r = radius[k]
             scale = r / max(d, 1e-12) if d > r else 1.0
@@ -232,11 +247,7 @@ def _clearance(
     for i in range(points.shape[0]):
         px, py = points[i, 0], points[i, 1]
         for k in range(centre.shape[0]):
-            c, s = cos[k], sin[k]
-            dx, dy = px - centre[k, 0], py - centre[k, 1]
-            lx, ly = c * dx + s * dy, c * dy - s * dx
-            ex = lx - min(max(lx, -hx[k]), hx[k])
-            ey = ly - min(max(ly, -hy[k]), hy[k])
+            _, _, ex, ey = _clamped(px, py, k, centre, cos[k], sin[k], hx, hy)
             out[i, k] = max(math.hypot(ex, ey) - radius[k], 0.0)
 
 
@@ -266,7 +277,7 @@ def _kernels() -> tuple[Callable[..., None], ...] | None:
         _loaded = True
         _compiled = compile_kernels(
             globals(),
-            (),
+            ("_clamped",),
             ("_nearest", "_clearance", "_bounded"),
             _trial,
             "the compiled obstacle geometry is off, the numpy passes run",

@@ -383,8 +383,8 @@ def test_teams_bound_for_one_drop_go_one_at_a_time_under_planned_traffic() -> No
 
 
 def test_the_tick_calls_each_compiled_part_as_it_was_compiled() -> None:
-    """A team forming, carrying past a box it senses and a rack, and robots
-    driving alone call every compiled kernel with the types it was warmed with: none compiles
+    """A team gathering, forming and carrying past a box it senses and a rack
+    calls every compiled kernel with the types it was warmed with: none compiles
     again inside a tick (a stall of seconds). In a fresh process, so other tests'
     calls do not count."""
     code = """

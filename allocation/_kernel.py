@@ -114,16 +114,7 @@ def per_robot(
         return None
     best = np.empty((len(starts), len(bounds)))
     arg = np.empty((len(starts), len(bounds)), dtype=np.int64)
-    run(
-        np.ascontiguousarray(starts, dtype=float),
-        np.ascontiguousarray(arrive, dtype=float),
-        np.ascontiguousarray(base, dtype=float),
-        np.ascontiguousarray(coef, dtype=float),
-        np.ascontiguousarray(bounds, dtype=np.int64),
-        float(eps),
-        best,
-        arg,
-    )
+    run(*_inputs(starts, arrive, base, coef, bounds, eps), best, arg)
     return best, arg
 
 
@@ -142,17 +133,25 @@ def cheapest(
     assert _cheap is not None
     best = np.empty(len(starts))
     arg = np.empty(len(starts), dtype=np.int64)
-    _cheap(
-        starts,
-        arrive,
-        base,
-        coef,
-        np.ascontiguousarray(bounds, np.int64),
-        float(eps),
-        best,
-        arg,
-    )
+    _cheap(*_inputs(starts, arrive, base, coef, bounds, eps), best, arg)
     return best, arg
+
+
+def _inputs(
+    starts: np.ndarray,
+    arrive: np.ndarray,
+    base: np.ndarray,
+    coef: np.ndarray,
+    bounds: np.ndarray,
+    eps: float,
+) -> tuple[np.ndarray | float, ...]:
+    """The kernels' inputs in the types they were compiled for (another type
+    would have numba compile again, inside a batch)."""
+    return (
+        *(np.ascontiguousarray(a, dtype=float) for a in (starts, arrive, base, coef)),
+        np.ascontiguousarray(bounds, dtype=np.int64),
+        float(eps),
+    )
 
 
 def warm() -> None:

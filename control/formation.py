@@ -321,17 +321,17 @@ class FormationController:
         self,
         state: TeamState,
         err: np.ndarray,
-        obstacles: Sequence[np.ndarray] | None,
+        pool: np.ndarray,
         others: tuple[np.ndarray, np.ndarray] | None,
     ) -> tuple[HQPResult, np.ndarray] | None:
-        """:meth:`_solve_at` through the compiled tick; None where an inequality
-        binds (or the compiled tick is off), for the Python levels and OSQP."""
+        """:meth:`_solve_at` through the compiled tick, with the team's obstacle
+        points ``pool`` ``(k, 2)``; None where an inequality binds (or the compiled
+        tick is off), for the Python levels and OSQP."""
         run = self._kernel
         if run is None:
             return None
         t0 = time.perf_counter()
         n, N = state.n, 2 * state.n
-        pool = _pool(obstacles)
         if others is not None and len(others[0]):
             pts = np.ascontiguousarray(others[0], dtype=float).reshape(-1, 2)
             vel = np.ascontiguousarray(others[1], dtype=float).reshape(-1, 2)
@@ -394,7 +394,8 @@ class FormationController:
         """The levels of this tick at ``state`` and their solution, saturated (zeros
         when a level failed): compiled where no inequality binds, else the Python
         levels through the HQP."""
-        fast = self._closed_form(state, err, obstacles, others)
+        pool = _pool(obstacles)
+        fast = self._closed_form(state, err, pool, others)
         if fast is not None:
             return fast
         n = state.n
@@ -402,7 +403,7 @@ class FormationController:
         apart = self.members.inequality(state)
         if apart is not None:
             limits.append(apart)
-        shared = self._shared_obstacles(state, obstacles)
+        shared = self._shared_obstacles(state, pool)
         if shared is not None:
             limits.append(shared)
         if others is not None and len(others[0]):
@@ -423,9 +424,8 @@ class FormationController:
         return result, saturate(result.x.reshape(n, 2), self.model)
 
     def _shared_obstacles(
-        self, state: TeamState, obstacles: Sequence[np.ndarray] | None
+        self, state: TeamState, pool: np.ndarray
     ) -> Inequality | None:
-        pool = _pool(obstacles)
         if not len(pool):
             return None
         p = state.points

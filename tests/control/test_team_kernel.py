@@ -19,6 +19,7 @@ from control import (
     offset_points,
     team_kernel,
 )
+from control.formation import _pool
 from control.tasks import TeamState
 from tests.control.conftest import sense
 
@@ -112,7 +113,7 @@ def test_compiled_tick_gives_the_python_levels_commands(
                 c.stage, c._s2_since, c.time = Stage.S2, -1.0 * (seed % 7 > 0), 0.5
         err = ref.navigation.error_at(ref.navigation.pose(state.points))
         want, want_u = ref._solve_at(state, err, obstacles, others)
-        got = fast._closed_form(state, err, obstacles, others)
+        got = fast._closed_form(state, err, _pool(obstacles), others)
         if not all(lv.closed_form for lv in want.levels):
             assert got is None, seed
             declined += 1

@@ -38,7 +38,14 @@ from allocation.oracle import TravelTimeOracle
 from allocation.problem import Objective, Objectives, Plan, Robot, Task
 from allocation.ruin import Recreate
 from allocation.schedule import Schedule
-from allocation.stop import FirstOf, MaxIterations, MaxRuntime, NetGain
+from allocation.stop import (
+    FirstOf,
+    MaxIterations,
+    MaxRuntime,
+    NetGain,
+    OutOfReach,
+    SearchState,
+)
 from allocation.tabu_search import SearchResult, default_stop, tabu_search
 
 _PROBE_ITERATIONS = 10  # the short search whose gain predicts the rest's (Eq. 3.8)
@@ -149,12 +156,36 @@ def _tabu_result(
     )
 
 
+def _start_result(
+    start: Schedule,
+    cnp: CNPResult,
+    objective: Objective,
+    compute_s: float,
+    iterations: int,
+    reason: str,
+) -> AllocationResult:
+    """A given start plan (not CNP's) as the allocation, CNP's objectives beside it."""
+    return AllocationResult(
+        start.plan(),
+        objective,
+        start.objectives,
+        cnp.objectives,
+        "kept",
+        compute_s,
+        iterations,
+        cnp.awards,
+        reason,
+    )
+
+
 def allocate(
     problem: Problem,
     method: Method = "auto",
     objective: Objective | str = Objective.COMPLETION,
     time_budget_s: float = 0.5,
     seed: int = 0,
+    initial: Sequence[Sequence[int]] | None = None,
+    need: float = 0.0,
 ) -> AllocationResult:
     """Allocate every task of ``problem`` by ``method`` under ``objective``.
 
@@ -163,8 +194,17 @@ def allocate(
     the compute it took (Eq. 3.8), CNP's plan is returned; otherwise Tabu runs on while
     each window of search saves more seconds of objective than it spends. The result
     carries a lower bound on the objective and says how far above it the plan is.
+
+    ``initial``: queues (task indices per robot) the search starts from instead of
+    CNP's plan where they cost less, such as the work queued before this batch.
+    ``need``: the least saving over that start a plan must bring to be used; ``auto``
+    stops once its rate of gain says it would not get there within the budget, and
+    returns the start.
     """
-    res = _allocate(problem, method, Objective(objective), time_budget_s, seed)
+    start = None if initial is None else Schedule(problem, initial)
+    res = _allocate(
+        problem, method, Objective(objective), time_budget_s, seed, start, need
+    )
     return _with_bound(res, problem)
 
 
@@ -174,21 +214,30 @@ def _allocate(
     objective: Objective,
     time_budget_s: float,
     seed: int,
+    initial: Schedule | None = None,
+    need: float = 0.0,
 ) -> AllocationResult:
-    """:func:`allocate` without the bound."""
+    """:func:`allocate` without the bound; ``initial`` already scheduled."""
     if method not in ("cnp", "tabu", "auto"):
         raise InvalidInput(f"method: must be cnp, tabu or auto, not {method!r}")
     if not (time_budget_s >= 0 and math.isfinite(time_budget_s)):
         raise InvalidInput("time_budget_s: must be finite and >= 0")
+    if not (need >= 0 and math.isfinite(need)):
+        raise InvalidInput("need: must be finite and >= 0")
     cnp = contract_net(problem, objective)
-    base = cnp.objectives.of(objective)
     if method == "cnp" or not problem.tasks:
         return _cnp_result(cnp, objective, cnp.compute_s, 0, "CNP as asked")
+    start, named = cnp.schedule, "CNP"
+    if initial is not None and initial.objectives.of(objective) < cnp.objectives.of(
+        objective
+    ):
+        start, named = initial, "the queues as they were"
+    base = start.objectives.of(objective)
     if method == "tabu":
         res = tabu_search(
             problem,
             objective,
-            cnp.schedule.queues,
+            start.queues,
             stop=default_stop(time_budget_s),
             seed=seed,
         )
@@ -198,43 +247,53 @@ def _allocate(
             objective,
             cnp.compute_s + res.compute_s,
             res.iterations,
-            f"Tabu from CNP: {base - res.objectives.of(objective):.1f} s "
+            f"Tabu from {named}: {base - res.objectives.of(objective):.1f} s "
             f"better in {res.compute_s * 1e3:.1f} ms",
         )
     probe = tabu_search(
         problem,
         objective,
-        cnp.schedule.queues,
+        start.queues,
         stop=FirstOf(MaxIterations(_PROBE_ITERATIONS), MaxRuntime(time_budget_s)),
         seed=seed,
     )
     gain = base - probe.objectives.of(objective)
     spent = cnp.compute_s + probe.compute_s
-    if gain <= probe.compute_s:
-        return _cnp_result(
-            cnp,
-            objective,
-            spent,
-            probe.iterations,
-            f"auto: {probe.iterations} search iterations saved "
-            f"{gain:.3f} s for {probe.compute_s * 1e3:.1f} ms of "
-            f"compute (Eq. 3.8)",
+    reach = OutOfReach(base, need, time_budget_s, probe.compute_s)
+    if gain <= probe.compute_s or reach(_after(probe, objective)):
+        why = (
+            f"{gain:.3f} s for {probe.compute_s * 1e3:.1f} ms of compute (Eq. 3.8)"
+            if gain <= probe.compute_s
+            else f"{gain:.1f} s for {probe.compute_s * 1e3:.1f} ms, at a rate that "
+            f"would not save the {need:.1f} s needed within the budget"
         )
+        note = f"auto: {probe.iterations} search iterations saved {why}"
+        if start is cnp.schedule:
+            return _cnp_result(cnp, objective, spent, probe.iterations, note)
+        return _start_result(start, cnp, objective, spent, probe.iterations, note)
     stop = FirstOf(
         NetGain(window_s=max(0.02, probe.compute_s)),
         default_stop(max(0.0, time_budget_s - probe.compute_s)),
+        *((reach,) if need > 0 else ()),
     )
     res = tabu_search(problem, objective, probe.schedule.queues, stop=stop, seed=seed)
     total = base - res.objectives.of(objective)
+    frm = "" if start is cnp.schedule else f" from {named}"
     return _tabu_result(
         res,
         cnp,
         objective,
         spent + res.compute_s,
         probe.iterations + res.iterations,
-        f"auto: search saved {total:.1f} s for "
+        f"auto: search{frm} saved {total:.1f} s for "
         f"{(probe.compute_s + res.compute_s) * 1e3:.1f} ms (Eq. 3.8)",
     )
+
+
+def _after(res: SearchResult, objective: Objective) -> SearchState:
+    """What a stopping rule that already counts ``res``' compute sees at its end."""
+    best = res.objectives.of(objective)
+    return SearchState(res.iterations, 0.0, best, best, 0)
 
 
 AUCTION_SHORTLIST = 8
@@ -733,16 +792,35 @@ class Dispatcher:
         tasks = [self._planned(self._tasks[t], now) for t in todo]
         energy = self._budget(robots, tasks, ends) if self.energy is not None else None
         problem = Problem.build(robots, tasks, self.oracle, energy)
+        kept = (
+            self._kept(problem, objective, saved, before)
+            if before and energy is None
+            else None
+        )
+        # what a re-plan must save over the kept queues to move queued work
+        need = (
+            0.0
+            if kept is None
+            else kept.objectives.of(objective) * self.params.queue_move_gain
+        )
         res = allocate(
             problem,
             self.params.method,
             objective,
             self.params.time_budget_s,
             self.params.seed,
+            None if kept is None else kept.queues,
+            need,
         )
         queues = {rid: list(res.plan.queue(rid)) for rid in ids}
-        if before and energy is None:
-            queues = self._kept(problem, res, objective, queues, saved, before)
+        if kept is not None and not (
+            res.objectives.of(objective) < kept.objectives.of(objective) - need
+        ):
+            # the queued work stays where it was: moving it saves too little
+            queues = {
+                r.id: [problem.tasks[k].id for k in kept.queues[i]]
+                for i, r in enumerate(problem.robots)
+            }
         assignments: dict[str, list[str]] = {}
         for rid in ids:
             for tid in queues[rid]:
@@ -798,15 +876,14 @@ class Dispatcher:
     def _kept(
         self,
         problem: Problem,
-        res: AllocationResult,
         objective: Objective,
-        planned: dict[str, list[str]],
         saved: dict[str, list[str]],
         before: dict[str, tuple[str, ...]],
-    ) -> dict[str, list[str]]:
-        """``planned``, unless keeping the queued work where it was (each robot's
-        queue in its old order, the pool's new tasks inserted where they cost
-        least) costs at most ``queue_move_gain`` more: then those queues."""
+    ) -> Schedule | None:
+        """The queued work kept where it was: each robot's queue in its old order,
+        the pool's new tasks inserted where they cost least (None where that plan
+        cannot be made). A re-plan is used only if it beats this by
+        ``queue_move_gain``; the search starts from it where it beats CNP."""
         index = {t.id: k for k, t in enumerate(problem.tasks)}
         try:
             old_only = [
@@ -814,23 +891,16 @@ class Dispatcher:
             ]
             sched = Schedule(problem, old_only, partial=True)
         except (InvalidPlan, KeyError):
-            return planned
-        new = sorted(  # in the batch's order: most urgent, then oldest
-            index[t]
-            for t in dict.fromkeys(t for q in planned.values() for t in q)
-            if t not in before
-        )
+            return None
+        new = [k for k, t in enumerate(problem.tasks) if t.id not in before]
         if new and not Recreate(problem, objective).insert(
             sched, new, window=_KEPT_WINDOW
         ):
-            return planned
-        kept = sched.objectives.of(objective)
-        if res.objectives.of(objective) < kept * (1.0 - self.params.queue_move_gain):
-            return planned
-        return {
-            r.id: [problem.tasks[k].id for k in sched.queues[i]]
-            for i, r in enumerate(problem.robots)
-        }
+            return None
+        try:
+            return Schedule(problem, sched.queues)
+        except InvalidPlan:
+            return None
 
     def _movable(self, ids: list[str]) -> list[str]:
         """Queued, unstarted work of robots ``ids`` that a batch may move: all but

@@ -18,6 +18,7 @@ __all__ = [
     "MaxRuntime",
     "NetGain",
     "NoImprovement",
+    "OutOfReach",
     "SearchState",
     "StoppingCriterion",
 ]
@@ -134,6 +135,36 @@ class SmallGain:
         if before is None:
             return False
         return (before - state.best) <= self.rel * abs(before)
+
+
+@dataclass(frozen=True)
+class OutOfReach:
+    """Stop when, at the rate it has gained so far, the search would not improve on
+    ``start`` by ``need`` within ``budget_s``: a plan must save that much to be
+    used (a re-plan of queued work must beat keeping it), so searching on is waste.
+
+    ``spent_s`` and the gain before it belong to an earlier stage of the same search
+    (the probe), so the rate holds across both. Once ``need`` is reached it never
+    stops the search; the other criteria do.
+    """
+
+    start: float
+    need: float
+    budget_s: float
+    spent_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.need >= 0 and self.budget_s >= 0 and self.spent_s >= 0):
+            raise InvalidInput("OutOfReach: need, budget_s and spent_s must be >= 0")
+
+    def __call__(self, state: SearchState) -> bool:
+        gained = self.start - state.best
+        if gained >= self.need:
+            return False
+        elapsed = self.spent_s + state.elapsed_s
+        if elapsed <= 0:
+            return False
+        return gained * self.budget_s / elapsed < self.need
 
 
 @dataclass(frozen=True)

@@ -11,10 +11,16 @@ from allocation import (
     EuclideanOracle,
     InfeasibleTask,
     InvalidInput,
+    MaxIterations,
     Objective,
+    OutOfReach,
     Robot,
+    SearchState,
     Task,
     allocate,
+    contract_net,
+    queues_of,
+    tabu_search,
 )
 from tests.conftest import random_problem
 
@@ -154,6 +160,64 @@ def test_auto_searches_when_it_pays(rng: np.random.Generator) -> None:
     res = allocate(p, "auto", Objective.TRAVEL, time_budget_s=0.5)
     assert res.method == "tabu"
     assert res.objectives.travel_s < res.cnp_objectives.travel_s
+
+
+@pytest.mark.parametrize("objective", [Objective.TRAVEL, Objective.COMPLETION])
+def test_auto_starts_from_a_given_plan_that_beats_cnp(
+    objective: Objective, rng: np.random.Generator
+) -> None:
+    """Given queues better than CNP's (a searched plan), auto starts there: the
+    result is never worse than them, and says where it started."""
+    p = random_problem(rng, 8, 40, team_share=0.1)
+    good = allocate(p, "tabu", objective, time_budget_s=0.3)
+    assert good.objectives.of(objective) < good.cnp_objectives.of(objective)
+    queues = queues_of(p, good.plan)
+    res = allocate(p, "auto", objective, time_budget_s=0.2, initial=queues)
+    assert res.objectives.of(objective) <= good.objectives.of(objective) + 1e-9
+    assert res.cnp_objectives == good.cnp_objectives
+    if res.method == "tabu":
+        assert "from the queues as they were" in res.reason
+    else:
+        assert res.method == "kept" and res.plan == good.plan
+    # a plan worse than CNP's is not a start: the search starts from CNP
+    bad = [[] for _ in p.robots]
+    for j, t in enumerate(p.tasks):
+        for r in range(t.robots_required):
+            bad[r].append(j)
+    res = allocate(p, "auto", objective, time_budget_s=0.2, initial=bad)
+    assert res.method in ("cnp", "tabu") and "queues as they were" not in res.reason
+
+
+def test_auto_stops_when_it_cannot_save_what_a_move_needs(
+    rng: np.random.Generator,
+) -> None:
+    """Asked to save far more than its rate of gain could in the budget, the search
+    stops after its probe and returns the start, saying why."""
+    p = random_problem(rng, 10, 60)
+    start = tabu_search(p, Objective.TRAVEL, stop=MaxIterations(1))
+    cnp = contract_net(p, Objective.TRAVEL)
+    assert start.objectives.travel_s < cnp.objectives.travel_s
+    queues = queues_of(p, start.plan)
+    need = 1e3 * start.objectives.travel_s  # out of reach at any rate
+    res = allocate(
+        p, "auto", Objective.TRAVEL, time_budget_s=2.0, initial=queues, need=need
+    )
+    assert res.method == "kept" and res.plan == start.plan
+    assert "would not save" in res.reason
+    assert res.compute_s < 1.0  # the probe, not the 2 s budget
+    with pytest.raises(InvalidInput, match="need"):
+        allocate(p, "auto", initial=queues, need=-1.0)
+
+
+def test_out_of_reach_extrapolates_the_rate_of_gain() -> None:
+    """Gaining 10 s in 1 s of a 5 s budget reaches 40 s but not 60 s; once the
+    need is met it never stops the search."""
+    state = SearchState(10, 0.5, 90.0, 90.0, 0)
+    assert not OutOfReach(100.0, 40.0, 5.0, spent_s=0.5)(state)
+    assert OutOfReach(100.0, 60.0, 5.0, spent_s=0.5)(state)
+    assert not OutOfReach(100.0, 10.0, 0.0)(state)
+    with pytest.raises(InvalidInput, match="OutOfReach"):
+        OutOfReach(100.0, -1.0, 5.0)
 
 
 def _due_behind_queued_work(**params: object) -> tuple[Dispatcher, object]:

@@ -25,13 +25,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from sim.executor.context import Context
 from sim.executor.routing import route
 from sim.executor.state import Fleet, Phase, RobotRun, TaskRun
 from sim.executor.traffic_state import AgentPlan, MoveWatch, TrafficState
-from sim.neighbours import SMALL
+from sim.neighbours import pairs_near
 from sim.planning import Planner
 from sim.traffic import (
     Agent,
@@ -48,7 +47,6 @@ from sim.traffic import (
 
 __all__ = ["build", "update"]
 
-_GATE_K = 12  # robots the gate check asks the tree for near each target (more: all)
 _GOALS_KEPT = 4096  # goal points whose cells are kept (the cache starts over past it)
 
 
@@ -876,34 +874,6 @@ def _drive_path(
     return np.vstack([here[None, :], way])
 
 
-def _pairs_near(
-    at: np.ndarray, pts: np.ndarray, gate: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Every pair ``(k, j)`` with ``pts[j]`` closer than ``gate`` to ``at[k]``, in
-    the order ``np.nonzero`` gives them; a k-d tree past a few robots."""
-    if len(pts) <= SMALL:
-        d = np.hypot(pts[None, :, 0] - at[:, None, 0], pts[None, :, 1] - at[:, None, 1])
-        ks, js = np.nonzero(d < gate)
-        return ks, js
-    tree = cKDTree(pts)
-    k = min(_GATE_K, len(pts))
-    d, j = tree.query(at, k=k, distance_upper_bound=gate)
-    d, j = d.reshape(len(at), k), j.reshape(len(at), k)
-    ks, cols = np.nonzero(d < gate)
-    js = j[ks, cols]
-    full = np.flatnonzero(np.isfinite(d[:, -1])) if k < len(pts) else ()
-    if len(full):  # more robots near than asked for: every one of them
-        near = tree.query_ball_point(at[full], gate)
-        more = np.repeat(full, [len(n) for n in near])
-        extra = np.array([i for n in near for i in n], dtype=np.int64)
-        keep = ~np.isin(ks, full)
-        ks, js = np.concatenate([ks[keep], more]), np.concatenate([js[keep], extra])
-    keep = np.hypot(*(pts[js] - at[ks]).T) < gate  # the tree's test is <=
-    ks, js = ks[keep], js[keep]
-    order = np.lexsort((js, ks))
-    return ks[order], js[order]
-
-
 def _gates_blocked(
     fleet: Fleet, st: TrafficState, agents: list[str], pts: np.ndarray, gate: float
 ) -> set[str]:
@@ -935,7 +905,7 @@ def _gates_blocked(
         else:
             targets.append((cx, cy))
             owner.append(k)
-    ks, js = _pairs_near(np.array(targets), pts, gate)
+    ks, js = pairs_near(np.array(targets), pts, gate)
     out = set()
     robots = fleet.robots
     for i, j in zip(ks.tolist(), js.tolist(), strict=True):

@@ -411,4 +411,4 @@ print([len(k.signatures) for k in kernels])
         check=False,
     )
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["[1,", "1,", "1,", "1,", "1,", "1,", "1]"]
+    assert out.stdout.split() == ["[1,", "1,", "1,", "1,", "1,", "1,", "1,", "1]"]

@@ -25,7 +25,7 @@ from sim.drive import (
 )
 from sim.executor import ExecutorParams, single
 from sim.geometry import closest_on_rects
-from sim.neighbours import RackIndex, pairs_within
+from sim.neighbours import RackIndex, pairs_near, pairs_within
 
 MODEL = DiffDrive(0.1, 0.5, 0.2, 10.0)
 PARAMS = [DriveParams(), DriveParams(robot_safety=1.1, keep_right=0.0)]
@@ -149,13 +149,14 @@ def test_batched_qp_matches_the_single_qp_feasible_or_not() -> None:
     assert 0 < ok.sum() < len(ok)  # both kinds were tried
 
 
-def test_pairs_within_matches_all_pairs() -> None:
-    """The k-d tree's pairs are exactly those all-pairs distances put under the
-    radius, sorted by robot then neighbour."""
+@pytest.mark.parametrize("reference", [False, True])
+def test_pairs_within_matches_all_pairs(reference: bool) -> None:
+    """The grid's pairs (and the k-d tree's) are exactly those all-pairs
+    distances put under the radius, sorted by robot then neighbour."""
     rng = np.random.default_rng(3)
     for n in (0, 1, 2, 30, 300):
         c = rng.uniform(0, 40, (n, 2))
-        i, j, d = pairs_within(c, 3.0)
+        i, j, d = pairs_within(c, 3.0, reference=reference)
         full = np.hypot(*(c[:, None] - c[None]).transpose(2, 0, 1))
         np.fill_diagonal(full, np.inf)
         wi, wj = np.nonzero(full < 3.0)
@@ -163,6 +164,37 @@ def test_pairs_within_matches_all_pairs() -> None:
             zip(wi.tolist(), wj.tolist(), strict=True)
         )
         np.testing.assert_allclose(d, full[wi, wj])
+
+
+def test_compiled_robot_pairs_give_the_reference_pass() -> None:
+    """The compiled grid query (numba is a dependency) gives the pairs, order and
+    distances of the k-d tree pass: points exactly on the radius left out, points
+    on one spot, a crowd with more pairs than the first try had room for, a sparse
+    floor, and queries far off the points' extent."""
+    from sim import neighbours
+
+    assert neighbours._kernels() is not None
+    rng = np.random.default_rng(11)
+    line = np.column_stack([np.arange(0.0, 30.0, 1.5), np.zeros(20)])  # 1.5 apart
+    cases = [
+        line,
+        np.zeros((5, 2)),
+        rng.uniform(0, 1.0, (120, 2)),  # every robot near every other
+        np.vstack([rng.uniform(0, 2000, (40, 2)), [[0.5, 0.5], [1.0, 0.5]]]),
+        rng.uniform(-20, 60, (400, 2)),
+    ]
+    for c in cases:
+        for radius in (1.5, 3.0):
+            got = pairs_within(c, radius)
+            want = pairs_within(c, radius, reference=True)
+            for a, b in zip(got, want, strict=True):
+                np.testing.assert_array_equal(a, b)
+            at = np.vstack([c[::3] + 0.7, rng.uniform(-3000, 3000, (10, 2))])
+            got = pairs_near(at, c, radius)
+            want = pairs_near(at, c, radius, reference=True)
+            for a, b in zip(got, want, strict=True):
+                np.testing.assert_array_equal(a, b)
+    assert len(pairs_near(np.zeros((0, 2)), line, 1.0)[0]) == 0
 
 
 def test_rack_index_matches_every_rack() -> None:

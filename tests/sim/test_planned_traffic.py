@@ -316,11 +316,14 @@ def test_one_way_lanes_are_validated(lane: dict[str, Any], message: str) -> None
         )
 
 
-def test_gate_pairs_from_the_tree_are_the_dense_pairs() -> None:
-    """The gate check's pairs from a k-d tree (a fleet) are those the dense
+@pytest.mark.parametrize("reference", [False, True])
+def test_gate_pairs_are_the_dense_pairs(reference: bool) -> None:
+    """The gate check's pairs from the grid (or a k-d tree) are those the dense
     distance matrix gives, in its order, the test strict at the gate."""
-    from sim.executor.planned import _pairs_near
-    from sim.neighbours import SMALL
+    from sim.neighbours import SMALL, pairs_near
+
+    def _pairs_near(at, pts, gate):
+        return pairs_near(at, pts, gate, reference=reference)
 
     rng = np.random.default_rng(5)
     pts = rng.uniform(0, 30, (200, 2))

@@ -98,16 +98,28 @@ BEHIND = 0.8 * math.pi  # a target this far off the heading is turned to as befo
 
 
 def lookahead_point(
-    path: np.ndarray, point: np.ndarray, segment: int, lookahead: float
+    path: np.ndarray,
+    point: np.ndarray,
+    segment: int,
+    lookahead: float,
+    reference: bool = False,
 ) -> tuple[np.ndarray, int]:
     """The point ``lookahead`` metres on along ``path`` past the projection of
     ``point`` on segment ``segment``; also the segment reached (it never goes back).
 
-    Plain floats, not numpy: it runs for every robot every tick on a few points.
+    Compiled where numba is (:func:`sim.drive_kernel.lookahead`) for a float path;
+    ``reference``: the plain-float Python pass, which runs for every robot every
+    tick on a few points where numba is not.
     """
     n = len(path)
     if n == 1:
         return path[0], 0
+    look = None if reference else drive_kernel.lookahead()
+    if look is not None and path.dtype == np.float64 and path.flags.c_contiguous:
+        x, y, seg = look(
+            path, float(point[0]), float(point[1]), int(segment), lookahead
+        )
+        return np.array([x, y]), seg
     seg = min(segment, n - 2)
     px, py = float(point[0]), float(point[1])
     # the part of the path it can reach: from the segment on, lookahead-bounded

@@ -1,8 +1,10 @@
 """The fleet drive (:func:`sim.drive.drive_commands`) compiled with numba: robot by
 robot in one loop, where the numpy pass pays a fixed cost per array operation (0.3 ms
-a tick at 50 robots, 0.8 ms at 200). The numpy pass stays the reference; a test
-holds the two to the same commands. Without numba, :func:`kernel` is None and
-the reference runs."""
+a tick at 50 robots, 0.8 ms at 200); and the lookahead point along a path
+(:func:`sim.drive.lookahead_point`, 7 us a robot a tick in Python, 1 us compiled).
+The Python passes stay the reference; tests hold the two to the same answers.
+Without numba, :func:`kernel` and :func:`lookahead` are None and the references
+run."""
 
 from __future__ import annotations
 
@@ -13,7 +15,7 @@ import numpy as np
 
 from control.jit import compile_kernels
 
-__all__ = ["kernel", "warm"]
+__all__ = ["kernel", "lookahead", "warm"]
 
 _BEHIND = 0.8 * math.pi  # sim.drive.BEHIND
 _ROBOT = 2  # sim.drive.ROBOT
@@ -213,7 +215,41 @@ def _drive(
     return out
 
 
+def _lookahead(
+    path: np.ndarray, px: float, py: float, segment: int, ahead: float
+) -> tuple[float, float, int]:
+    """:func:`sim.drive.lookahead_point` on a float path ``(n, 2)``, n >= 2: the
+    point's coordinates and the segment reached, operation for operation."""
+    n = path.shape[0]
+    seg = min(segment, n - 2)
+    while seg < n - 2:
+        if math.hypot(px - path[seg + 1, 0], py - path[seg + 1, 1]) >= ahead:
+            break
+        seg += 1
+    ax, ay = path[seg, 0], path[seg, 1]
+    dx, dy = path[seg + 1, 0] - ax, path[seg + 1, 1] - ay
+    length2 = dx * dx + dy * dy
+    t = 0.0
+    if length2 >= 1e-18:
+        t = min(1.0, max(0.0, ((px - ax) * dx + (py - ay) * dy) / length2))
+    remaining = ahead
+    x, y = ax + t * dx, ay + t * dy
+    k = seg
+    while True:
+        ex, ey = path[k + 1, 0], path[k + 1, 1]
+        left = math.hypot(ex - x, ey - y)
+        if left >= remaining or k + 1 == n - 1:
+            if left < 1e-9:
+                return ex, ey, seg
+            f = min(1.0, remaining / left)
+            return x + (ex - x) * f, y + (ey - y) * f, seg
+        remaining -= left
+        x, y = ex, ey
+        k += 1
+
+
 _kernel: Callable[..., np.ndarray] | None = None
+_look: Callable[..., tuple[float, float, int]] | None = None
 _loaded = False
 # the Python functions the drive calls, callees first
 _CALLEES = ("_meets", "_projection", "_closest")
@@ -225,18 +261,24 @@ def kernel() -> Callable[..., np.ndarray] | None:
     runs instead. Compiled on first use, once per machine: numba keeps it in its
     cache (beside the source, else in the user's cache directory, else not at all),
     and later processes load it in about 0.2 s."""
-    global _kernel, _loaded
+    global _kernel, _look, _loaded
     if not _loaded:
         _loaded = True
         got = compile_kernels(
             globals(),
             _CALLEES,
-            ("_drive",),
+            ("_drive", "_lookahead"),
             _trial,
             "the compiled fleet drive is off, the numpy drive runs",
         )
-        _kernel = got[0] if got is not None else None
+        _kernel, _look = got if got is not None else (None, None)
     return _kernel
+
+
+def lookahead() -> Callable[..., tuple[float, float, int]] | None:
+    """The compiled :func:`_lookahead`, or None (as :func:`kernel`)."""
+    kernel()
+    return _look
 
 
 def warm() -> None:
@@ -245,8 +287,12 @@ def warm() -> None:
     kernel()
 
 
-def _trial(run: Callable[..., np.ndarray]) -> None:
-    """One robot through the compiled drive: compiles it, or loads it from cache."""
+def _trial(
+    run: Callable[..., np.ndarray], look: Callable[..., tuple[float, float, int]]
+) -> None:
+    """One robot through the compiled drive and lookahead: compiles them, or loads
+    them from cache."""
+    look(np.zeros((2, 2)), 0.0, 0.0, 0, 1.0)
     one = np.zeros((1, 2))
     empty = np.zeros(0, np.int64)
     run(

@@ -54,6 +54,42 @@ def test_lookahead_moves_along_the_path_and_stops_at_its_end() -> None:
     assert p == pytest.approx([4.0, 4.0])
 
 
+@pytest.mark.parametrize("reference", [False, True])
+def test_lookahead_moves_along_the_path_in_both_passes(reference: bool) -> None:
+    path = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0]])
+    p, seg = lookahead_point(path, np.array([1.0, 0.2]), 0, 1.0, reference)
+    assert seg == 0 and p == pytest.approx([2.0, 0.0])
+    p, seg = lookahead_point(path, np.array([3.8, 0.0]), seg, 1.0, reference)
+    assert seg == 1 and p[0] == pytest.approx(4.0) and 0.0 < p[1] <= 1.0
+
+
+def test_compiled_lookahead_gives_the_python_pass() -> None:
+    """The compiled lookahead (numba is a dependency) gives the Python pass's
+    segment exactly and its point to the last bit or two (the compiler may fuse a
+    multiply and add): random paths, dense and sparse, repeated waypoints, points
+    on and far off the path, segments past the end."""
+    from sim import drive_kernel
+
+    assert drive_kernel.lookahead() is not None
+    rng = np.random.default_rng(8)
+    compared = 0
+    for _ in range(300):
+        n = int(rng.integers(2, 40))
+        steps = rng.normal(0, rng.choice([0.05, 0.5, 3.0]), (n, 2))
+        steps[rng.random(n) < 0.1] = 0.0  # a waypoint twice
+        path = np.cumsum(steps, axis=0)
+        for _ in range(5):
+            p = path[rng.integers(n)] + rng.normal(0, rng.choice([0.01, 1.0, 20.0]), 2)
+            seg = int(rng.integers(0, n + 2))
+            look = float(rng.choice([0.3, 1.0, 5.0]))
+            got = lookahead_point(path, p, seg, look)
+            want = lookahead_point(path, p, seg, look, reference=True)
+            assert got[1] == want[1]
+            np.testing.assert_allclose(got[0], want[0], rtol=1e-14, atol=1e-12)
+            compared += 1
+    assert compared == 1500
+
+
 @pytest.mark.parametrize("theta", [0.0, 1.0, 2.5, -2.0])
 def test_command_respects_wheel_limits_and_keeps_off_an_obstacle(theta: float) -> None:
     """Headed straight at a box point 1 m ahead: the command never closes on it

@@ -101,11 +101,19 @@ class AllocationResult:
         return max(0.0, value / self.bound_s - 1.0)
 
 
-def _with_bound(res: AllocationResult, problem: Problem) -> AllocationResult:
-    """``res`` with the lower bound on its objective, and the gap in its reason."""
+def _bound(problem: Problem, objective: Objective) -> float | None:
+    """A lower bound on ``objective`` over every plan of ``problem``, or None where
+    it is not computed (an energy budget; no tasks, or more than
+    ``_BOUND_MAX_TASKS``)."""
     if problem.energy is not None or not 0 < len(problem.tasks) <= _BOUND_MAX_TASKS:
+        return None
+    return lower_bound(problem, objective)
+
+
+def _with_bound(res: AllocationResult, bound: float | None) -> AllocationResult:
+    """``res`` with the lower bound on its objective, and the gap in its reason."""
+    if bound is None:
         return res
-    bound = lower_bound(problem, res.objective)
     res = replace(res, bound_s=bound)
     gap = res.gap
     if gap is None:
@@ -202,10 +210,10 @@ def allocate(
     returns the start.
     """
     start = None if initial is None else Schedule(problem, initial)
-    res = _allocate(
-        problem, method, Objective(objective), time_budget_s, seed, start, need
-    )
-    return _with_bound(res, problem)
+    objective = Objective(objective)
+    bound = _bound(problem, objective)
+    res = _allocate(problem, method, objective, time_budget_s, seed, start, need, bound)
+    return _with_bound(res, bound)
 
 
 def _allocate(
@@ -216,8 +224,11 @@ def _allocate(
     seed: int,
     initial: Schedule | None = None,
     need: float = 0.0,
+    bound: float | None = None,
 ) -> AllocationResult:
-    """:func:`allocate` without the bound; ``initial`` already scheduled."""
+    """:func:`allocate` without the bound in the result; ``initial`` already
+    scheduled. Under ``auto`` a start that meets ``bound`` is optimal: no search
+    runs."""
     if method not in ("cnp", "tabu", "auto"):
         raise InvalidInput(f"method: must be cnp, tabu or auto, not {method!r}")
     if not (time_budget_s >= 0 and math.isfinite(time_budget_s)):
@@ -233,6 +244,13 @@ def _allocate(
     ):
         start, named = initial, "the queues as they were"
     base = start.objectives.of(objective)
+    optimal = bound is not None and base <= bound + 1e-9 * max(1.0, abs(bound))
+    if method == "auto" and optimal:
+        note = f"{named}'s plan meets the lower bound: optimal, no search"
+        spent = cnp.compute_s
+        if start is cnp.schedule:
+            return _cnp_result(cnp, objective, spent, 0, note)
+        return _start_result(start, cnp, objective, spent, 0, note)
     if method == "tabu":
         res = tabu_search(
             problem,

@@ -148,10 +148,25 @@ def test_allocate_reports_every_objective(
 
 
 def test_auto_keeps_cnp_when_search_cannot_pay() -> None:
-    """With one robot and one task nothing can improve: auto returns CNP's plan."""
+    """Where ten iterations save nothing (CNP's plan is locally optimal, though
+    the bound cannot prove it), auto returns CNP's plan."""
+    p = random_problem(np.random.default_rng(8), 3, 3, team_share=0.4)
+    res = allocate(p, "auto", Objective.COMPLETION)
+    assert res.method == "cnp" and "Eq. 3.8" in res.reason
+    assert res.gap is not None and res.gap > 0
+    assert res.objectives == res.cnp_objectives
+
+
+def test_auto_runs_no_search_when_cnp_meets_the_lower_bound() -> None:
+    """With one robot and one task CNP's plan is optimal, and the lower bound
+    proves it: auto returns it without searching, and says so."""
     p = random_problem(np.random.default_rng(0), 1, 1)
     res = allocate(p, "auto")
-    assert res.method == "cnp" and "Eq. 3.8" in res.reason
+    assert res.method == "cnp" and res.iterations == 0
+    assert "meets the lower bound: optimal, no search" in res.reason
+    assert res.gap == 0.0
+    # asked for Tabu by name, it searches all the same
+    assert allocate(p, "tabu").iterations > 0
 
 
 def test_auto_searches_when_it_pays(rng: np.random.Generator) -> None:

@@ -15,7 +15,7 @@ import numpy as np
 
 from allocation.energy import EnergyBudget
 from allocation.errors import InfeasibleTask, InvalidInput
-from allocation.oracle import TravelTimeOracle
+from allocation.oracle import TravelTimeOracle, pairwise_times
 from allocation.problem import Robot, Task
 
 __all__ = ["CostMatrix", "Problem", "QueueCosts"]
@@ -51,9 +51,7 @@ class CostMatrix:
         pick = [t.pickup for t in tasks]
         drop = [t.dropoff for t in tasks]
         if m:
-            carry = np.array(
-                [oracle.times([t.pickup], [t.dropoff])[0, 0] for t in tasks]
-            )
+            carry = pairwise_times(oracle, pick, drop)
             trans = np.asarray(oracle.times(drop, pick), dtype=float).reshape(m, m)
             start = np.asarray(
                 oracle.times([r.position for r in robots], pick), dtype=float
@@ -149,27 +147,24 @@ class QueueCosts(CostMatrix):
         return cls(carry, empty, empty, empty, tuple(rows))
 
 
-_LEG_BLOCK = 256  # legs timed per oracle call (a block's matrix is its square)
-
-
 def _time_legs(
     oracle: TravelTimeOracle,
     legs: Sequence[tuple[Sequence[float], Sequence[float]]],
     memo: dict[tuple[float, float, float, float], float],
 ) -> None:
-    """Put the time of every leg ``(a, b)`` not yet in ``memo`` into it, in a few
-    oracle calls (a call per leg paid the oracle's fixed cost hundreds of times a
-    batch: every robot's way to its next pickup is new each batch)."""
+    """Put the time of every leg ``(a, b)`` not yet in ``memo`` into it, in one
+    pairwise oracle call (a call per leg paid the oracle's fixed cost hundreds of
+    times a batch: every robot's way to its next pickup is new each batch)."""
     todo = list(
         dict.fromkeys(
             key for a, b in legs if (key := (a[0], a[1], b[0], b[1])) not in memo
         )
     )
-    for lo in range(0, len(todo), _LEG_BLOCK):
-        block = todo[lo : lo + _LEG_BLOCK]
-        times = oracle.times([k[:2] for k in block], [k[2:] for k in block])
-        for k, key in enumerate(block):
-            memo[key] = float(times[k, k])
+    if not todo:
+        return
+    times = pairwise_times(oracle, [k[:2] for k in todo], [k[2:] for k in todo])
+    for key, t in zip(todo, times.tolist(), strict=True):
+        memo[key] = t
 
 
 @dataclass(frozen=True, eq=False)

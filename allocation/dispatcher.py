@@ -53,6 +53,9 @@ _BOUND_MAX_TASKS = 400  # above this the lower bound costs more than a batch sho
 # regret is weighed among this many of the new tasks at a time when the queued work
 # is priced in place (all 200 of a floor's tasks at once took 6 s, regret over all)
 _KEPT_WINDOW = 8
+# past this many new tasks they are auctioned, not inserted by regret (3 ms a task:
+# half a second for a busy floor's first batch, whose search then started from CNP)
+_KEPT_INSERTED = 32
 
 __all__ = [
     "AllocationResult",
@@ -899,9 +902,10 @@ class Dispatcher:
         before: dict[str, tuple[str, ...]],
     ) -> Schedule | None:
         """The queued work kept where it was: each robot's queue in its old order,
-        the pool's new tasks inserted where they cost least (None where that plan
-        cannot be made). A re-plan is used only if it beats this by
-        ``queue_move_gain``; the search starts from it where it beats CNP."""
+        the pool's new tasks inserted where they cost least, or past
+        ``_KEPT_INSERTED`` of them auctioned by CNP from the queues' ends (None
+        where that plan cannot be made). A re-plan is used only if it beats this
+        by ``queue_move_gain``; the search starts from it where it beats CNP."""
         index = {t.id: k for k, t in enumerate(problem.tasks)}
         try:
             old_only = [
@@ -911,6 +915,10 @@ class Dispatcher:
         except (InvalidPlan, KeyError):
             return None
         new = [k for k, t in enumerate(problem.tasks) if t.id not in before]
+        if len(new) > _KEPT_INSERTED:
+            # many new tasks: auctioned from the ends of the queues, as a batch
+            # that does not plan queued work again allocates them
+            return contract_net(problem, objective, initial=sched.queues).schedule
         if new and not Recreate(problem, objective).insert(
             sched, new, window=_KEPT_WINDOW
         ):

@@ -11,7 +11,7 @@ import numpy as np
 
 from allocation.errors import InvalidInput
 
-__all__ = ["EuclideanOracle", "TravelTimeOracle"]
+__all__ = ["EuclideanOracle", "TravelTimeOracle", "pairwise_times"]
 
 
 class TravelTimeOracle(Protocol):
@@ -22,6 +22,31 @@ class TravelTimeOracle(Protocol):
     ) -> np.ndarray:
         """Shape ``(len(sources), len(targets))``; ``inf`` where unreachable."""
         ...
+
+
+_BLOCK = 256  # pairs timed per matrix call where the oracle has no pairwise
+
+
+def pairwise_times(
+    oracle: TravelTimeOracle,
+    sources: Sequence[Sequence[float]],
+    targets: Sequence[Sequence[float]],
+) -> np.ndarray:
+    """The time from each source to its own target, shape ``(n,)``, in few oracle
+    calls: the oracle's own ``pairwise`` where it has one, else the diagonals of
+    blocks of ``times``."""
+    if len(sources) != len(targets):
+        raise InvalidInput("pairwise times: as many sources as targets")
+    own = getattr(oracle, "pairwise", None)
+    if own is not None:
+        return np.asarray(own(sources, targets), dtype=float).reshape(-1)
+    out = np.zeros(len(sources))
+    for lo in range(0, len(sources), _BLOCK):
+        s, t = sources[lo : lo + _BLOCK], targets[lo : lo + _BLOCK]
+        out[lo : lo + len(s)] = np.diagonal(
+            np.asarray(oracle.times(s, t), dtype=float).reshape(len(s), len(t))
+        )
+    return out
 
 
 class EuclideanOracle:

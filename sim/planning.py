@@ -46,6 +46,7 @@ class TravelTimes:
         self._dist: dict[int, np.ndarray] = {}
         self._pred: dict[int, np.ndarray] = {}
         self._cell_of_point: dict[tuple[float, ...], int] = {}
+        self._cell_of_target: dict[tuple[float, ...], int] = {}
         self._last_sources: tuple[bytes, np.ndarray] = (b"", np.zeros(0, np.int64))
         self.searches = 0
 
@@ -107,6 +108,23 @@ class TravelTimes:
         self._last_sources = (raw, out)
         return out
 
+    def _target_cells(self, tgt: np.ndarray) -> np.ndarray:
+        """The cells of target points ``(n, 2)`` (:meth:`Warehouse.cells_of`, whose
+        :class:`MapError` names the first bad one), remembered by point: targets
+        are a floor's places, asked for again at every auction."""
+        known = self._cell_of_target
+        keys = list(map(tuple, tgt.tolist()))
+        out = np.fromiter((known.get(k, -1) for k in keys), np.int64, len(keys))
+        miss = np.flatnonzero(out < 0)
+        if len(miss):
+            found = self.warehouse.cells_of(tgt[miss])
+            if len(known) > 100_000:
+                known.clear()
+            for k, c in zip(miss.tolist(), found.tolist(), strict=True):
+                out[k] = c
+                known[keys[k]] = c
+        return out
+
     def distances(
         self, sources: Sequence[Sequence[float]], targets: Sequence[Sequence[float]]
     ) -> np.ndarray:
@@ -117,7 +135,7 @@ class TravelTimes:
         src = np.asarray(sources, dtype=float).reshape(-1, 2)
         tgt = np.asarray(targets, dtype=float).reshape(-1, 2)
         sc = self._source_cells(src)
-        tc = self.warehouse.cells_of(tgt)
+        tc = self._target_cells(tgt)
         if not len(sc) or not len(tc):
             return np.zeros((len(sc), len(tc)))
         known = self._dist.keys()
@@ -144,6 +162,54 @@ class TravelTimes:
     ) -> np.ndarray:
         """Travel times in seconds at the nominal speed, shape ``(S, T)``."""
         return self.distances(sources, targets) / self.speed
+
+    def pairwise(
+        self, sources: Sequence[Sequence[float]], targets: Sequence[Sequence[float]]
+    ) -> np.ndarray:
+        """Travel times in seconds from each source to its own target, shape
+        ``(n,)``: one oracle call for a batch's legs. Each pair searches at most one
+        new cell, the one more pairs share (the grid is undirected), and all in one
+        Dijkstra call, where ``times`` on the pairs' matrix searched every new cell
+        of one side."""
+        src = np.asarray(sources, dtype=float).reshape(-1, 2)
+        tgt = np.asarray(targets, dtype=float).reshape(-1, 2)
+        if len(src) != len(tgt):
+            raise ValueError("pairwise: as many sources as targets")
+        if not len(src):
+            return np.zeros(0)
+        sc = self._source_cells(src).tolist()
+        tc = self._target_cells(tgt).tolist()
+        known = set(self._dist)
+        share: dict[int, int] = {}
+        for a, b in zip(sc, tc, strict=True):
+            if a not in known and b not in known:
+                share[a] = share.get(a, 0) + 1
+                share[b] = share.get(b, 0) + 1
+        todo: list[int] = []
+        for a, b in zip(sc, tc, strict=True):
+            if a not in known and b not in known:
+                c = a if share[a] >= share[b] else b
+                known.add(c)
+                todo.append(c)
+        self._search(todo)
+        dist = self._dist
+        base = np.array(
+            [
+                dist[a][b] if a in dist else dist[b][a]
+                for a, b in zip(sc, tc, strict=True)
+            ],
+            dtype=float,
+        )
+        cx, cy = self.warehouse.cell_centers()
+        s, t = np.array(sc), np.array(tc)
+        out = (
+            base
+            + np.hypot(src[:, 0] - cx[s], src[:, 1] - cy[s])
+            + np.hypot(tgt[:, 0] - cx[t], tgt[:, 1] - cy[t])
+        )
+        same = s == t
+        out[same] = np.hypot(tgt[same, 0] - src[same, 0], tgt[same, 1] - src[same, 1])
+        return out / self.speed
 
     def time(self, a: Sequence[float], b: Sequence[float]) -> float:
         """Travel time in seconds from ``a`` to ``b``."""

@@ -70,6 +70,38 @@ def test_one_search_per_source_cell(one_aisle_oracle: TravelTimes) -> None:
     assert tt.searches == 3
 
 
+def test_pairwise_times_are_the_matrix_diagonal_with_fewer_searches() -> None:
+    """Each source's time to its own target equals the matrix entry (to the
+    float32 cache's last bit either way round); pairs sharing a place search it
+    once, not every new cell of one side; the helper gives the same for an
+    oracle without ``pairwise``."""
+    from allocation.oracle import EuclideanOracle, pairwise_times
+
+    spec = MapSpec(width=20, height=10, resolution=0.25, racks=[(0.0, 4.5, 16.0, 5.5)])
+    wh = Warehouse.from_spec(spec, 0.5)
+    rng = np.random.default_rng(2)
+    drops = [(1.0, 9.0), (18.0, 5.0)]  # two dropoffs, many pickups: 2 searches
+    picks = [tuple(p) for p in rng.uniform([1, 1], [19, 4], (12, 2))]
+    to = [drops[k % 2] for k in range(12)]
+    tt = TravelTimes(wh, 1.0)
+    got = tt.pairwise(picks, to)
+    assert tt.searches == 2
+    want = np.diagonal(TravelTimes(wh, 1.0).times(picks, to))
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    same = tt.pairwise([(2.0, 2.0)], [(2.05, 2.02)])  # one cell: the straight line
+    assert same[0] == pytest.approx(math.hypot(0.05, 0.02))
+    assert len(tt.pairwise([], [])) == 0
+    with pytest.raises(ValueError, match="as many"):
+        tt.pairwise(picks, to[:3])
+    with pytest.raises(MapError):
+        tt.pairwise([(2.0, 2.0)], [(5.0, 5.0)])  # a target inside the rack
+    euclid = EuclideanOracle(2.0)
+    np.testing.assert_allclose(
+        pairwise_times(euclid, picks, to), np.diagonal(euclid.times(picks, to))
+    )
+    np.testing.assert_allclose(pairwise_times(tt, picks, to), got)
+
+
 def test_travel_times_are_symmetric(one_aisle_oracle: TravelTimes) -> None:
     """On an undirected grid, a to b takes as long as b to a."""
     pts = [(2.0, 2.0), (10.0, 8.0), (18.0, 5.0), (1.0, 9.0)]

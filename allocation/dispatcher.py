@@ -49,6 +49,9 @@ from allocation.stop import (
 from allocation.tabu_search import SearchResult, default_stop, tabu_search
 
 _PROBE_ITERATIONS = 10  # the short search whose gain predicts the rest's (Eq. 3.8)
+# a re-plan that must beat the kept queues is judged by its rate of gain from this
+# many iterations on (ten took the whole 0.2 s budget on a busy floor's batch)
+_REACH_ITERATIONS = 3
 _BOUND_MAX_TASKS = 400  # above this the lower bound costs more than a batch should
 # regret is weighed among this many of the new tasks at a time when the queued work
 # is priced in place (all 200 of a floor's tasks at once took 6 s, regret over all)
@@ -271,11 +274,18 @@ def _allocate(
             f"Tabu from {named}: {base - res.objectives.of(objective):.1f} s "
             f"better in {res.compute_s * 1e3:.1f} ms",
         )
+    early = (  # a start the search must beat by ``need``: judged from a few steps
+        (OutOfReach(base, need, time_budget_s, min_iterations=_REACH_ITERATIONS),)
+        if need > 0
+        else ()
+    )
     probe = tabu_search(
         problem,
         objective,
         start.queues,
-        stop=FirstOf(MaxIterations(_PROBE_ITERATIONS), MaxRuntime(time_budget_s)),
+        stop=FirstOf(
+            MaxIterations(_PROBE_ITERATIONS), MaxRuntime(time_budget_s), *early
+        ),
         seed=seed,
     )
     gain = base - probe.objectives.of(objective)

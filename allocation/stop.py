@@ -144,20 +144,26 @@ class OutOfReach:
     used (a re-plan of queued work must beat keeping it), so searching on is waste.
 
     ``spent_s`` and the gain before it belong to an earlier stage of the same search
-    (the probe), so the rate holds across both. Once ``need`` is reached it never
-    stops the search; the other criteria do.
+    (the probe), so the rate holds across both. It judges no rate before
+    ``min_iterations``, and once ``need`` is reached it never stops the search; the
+    other criteria do.
     """
 
     start: float
     need: float
     budget_s: float
     spent_s: float = 0.0
+    min_iterations: int = 0
 
     def __post_init__(self) -> None:
         if not (self.need >= 0 and self.budget_s >= 0 and self.spent_s >= 0):
             raise InvalidInput("OutOfReach: need, budget_s and spent_s must be >= 0")
+        if self.min_iterations < 0:
+            raise InvalidInput("OutOfReach: min_iterations must be >= 0")
 
     def __call__(self, state: SearchState) -> bool:
+        if state.iteration < self.min_iterations:
+            return False
         gained = self.start - state.best
         if gained >= self.need:
             return False

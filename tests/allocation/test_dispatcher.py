@@ -226,13 +226,17 @@ def test_auto_stops_when_it_cannot_save_what_a_move_needs(
 
 def test_out_of_reach_extrapolates_the_rate_of_gain() -> None:
     """Gaining 10 s in 1 s of a 5 s budget reaches 40 s but not 60 s; once the
-    need is met it never stops the search."""
+    need is met it never stops the search, nor before its least iterations."""
     state = SearchState(10, 0.5, 90.0, 90.0, 0)
     assert not OutOfReach(100.0, 40.0, 5.0, spent_s=0.5)(state)
     assert OutOfReach(100.0, 60.0, 5.0, spent_s=0.5)(state)
     assert not OutOfReach(100.0, 10.0, 0.0)(state)
+    assert not OutOfReach(100.0, 60.0, 5.0, spent_s=0.5, min_iterations=11)(state)
+    assert OutOfReach(100.0, 60.0, 5.0, spent_s=0.5, min_iterations=10)(state)
     with pytest.raises(InvalidInput, match="OutOfReach"):
         OutOfReach(100.0, -1.0, 5.0)
+    with pytest.raises(InvalidInput, match="min_iterations"):
+        OutOfReach(100.0, 1.0, 5.0, min_iterations=-1)
 
 
 def _due_behind_queued_work(**params: object) -> tuple[Dispatcher, object]:

@@ -12,6 +12,7 @@ at most two active constraints, so it is solved exactly by trying them all.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -97,6 +98,17 @@ def _wheel_rows(theta: float, model: DiffDrive) -> tuple[np.ndarray, np.ndarray]
 BEHIND = 0.8 * math.pi  # a target this far off the heading is turned to as before
 
 
+_F64 = np.dtype(np.float64)
+_look: Callable[..., tuple[float, float, int]] | None = None
+
+
+def _compiled_lookahead() -> Callable[..., tuple[float, float, int]] | None:
+    """The compiled lookahead, looked up once (None: the Python pass runs)."""
+    global _look
+    _look = drive_kernel.lookahead()
+    return _look
+
+
 def lookahead_point(
     path: np.ndarray,
     point: np.ndarray,
@@ -114,11 +126,10 @@ def lookahead_point(
     n = len(path)
     if n == 1:
         return path[0], 0
-    look = None if reference else drive_kernel.lookahead()
-    if look is not None and path.dtype == np.float64 and path.flags.c_contiguous:
-        x, y, seg = look(
-            path, float(point[0]), float(point[1]), int(segment), lookahead
-        )
+    look = None if reference else _look or _compiled_lookahead()
+    if look is not None and path.dtype is _F64 and path.flags.c_contiguous:
+        px, py = point.tolist() if type(point) is np.ndarray else point
+        x, y, seg = look(path, float(px), float(py), int(segment), lookahead)
         return np.array([x, y]), seg
     seg = min(segment, n - 2)
     px, py = float(point[0]), float(point[1])

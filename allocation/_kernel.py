@@ -20,7 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["cheapest", "per_robot", "warm"]
+__all__ = ["cheapest", "cheapest_team", "per_robot", "warm"]
 
 
 def _per_robot(
@@ -93,9 +93,35 @@ def _cheapest(
         arg[k] = top_at if top_at >= 0 else bounds[0]
 
 
+def _team(prices: np.ndarray, size: int, out: np.ndarray) -> None:
+    """Per row of ``prices`` ``(K, n)``, the ``size`` cheapest columns into ``out``
+    ``(K, size)``, cheapest first, ties to the first column, NaN after every
+    number: the first ``size`` of a stable argsort, in one pass per row."""
+    n = prices.shape[1]
+    vals = np.empty(size)
+    for k in range(prices.shape[0]):
+        found = 0
+        for g in range(n):
+            v = prices[k, g]
+            # the slot v takes: after every kept one not above it (NaN: the end)
+            at = found
+            while at > 0 and (
+                (math.isnan(vals[at - 1]) and not math.isnan(v)) or v < vals[at - 1]
+            ):
+                at -= 1
+            if at >= size:
+                continue
+            last = min(found, size - 1)
+            for b in range(last, at, -1):
+                vals[b], out[k, b] = vals[b - 1], out[k, b - 1]
+            vals[at], out[k, at] = v, g
+            found = min(found + 1, size)
+
+
 _PY_GROUP = _group  # the Python form, compiled in its place by _compile
 _kernel: Callable[..., None] | None = None
 _cheap: Callable[..., None] | None = None
+_pick: Callable[..., None] | None = None
 _loaded = False
 
 
@@ -137,6 +163,18 @@ def cheapest(
     return best, arg
 
 
+def cheapest_team(prices: np.ndarray, size: int) -> np.ndarray:
+    """The ``size`` cheapest robots of each row of ``prices`` ``(K, n)``, cheapest
+    first, ties to the first robot (:func:`_team`, compiled; the numpy pass, a
+    stable argsort, where numba is not)."""
+    if _compiled() is None:
+        return np.argsort(prices, axis=1, kind="stable")[:, :size]
+    assert _pick is not None
+    out = np.empty((prices.shape[0], size), dtype=np.int64)
+    _pick(np.ascontiguousarray(prices, dtype=float), int(size), out)
+    return out
+
+
 def _inputs(
     starts: np.ndarray,
     arrive: np.ndarray,
@@ -160,15 +198,15 @@ def warm() -> None:
 
 
 def _compiled() -> Callable[..., None] | None:
-    global _kernel, _cheap, _loaded
+    global _kernel, _cheap, _pick, _loaded
     if not _loaded:
         _loaded = True
         got = _compile()
-        _kernel, _cheap = got if got is not None else (None, None)
+        _kernel, _cheap, _pick = got if got is not None else (None, None, None)
     return _kernel
 
 
-def _compile() -> tuple[Callable[..., None], Callable[..., None]] | None:
+def _compile() -> tuple[Callable[..., None], ...] | None:
     """Compiled once per machine into numba's cache (else once per process); None
     without numba, with ``DISPATCHER_NO_KERNEL`` set, or where numba fails (then a
     warning says so)."""
@@ -184,10 +222,11 @@ def _compile() -> tuple[Callable[..., None], Callable[..., None]] | None:
         try:
             jit = numba.njit(cache=cache, nogil=True)
             globals()["_group"] = jit(_PY_GROUP)
-            run, cheap = jit(_per_robot), jit(_cheapest)
+            run, cheap, pick = jit(_per_robot), jit(_cheapest), jit(_team)
             run(one, one, one, one, at, 0.0, ones, ones.astype(np.int64))
             cheap(one, one, one, one, at, 0.0, one, at.copy())
-            return run, cheap
+            pick(ones, 1, ones.astype(np.int64))
+            return run, cheap, pick
         except Exception as exc:  # numba could not: the numpy pass runs
             why = exc
     globals()["_group"] = _PY_GROUP

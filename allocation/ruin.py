@@ -71,31 +71,35 @@ class Recreate:
 
     def _slots(self, sched: Schedule) -> tuple[np.ndarray, ...]:
         """Every insertion slot of ``sched``: robot, position, node before, task after
-        (m: none), when the node before ends, and the cost of a second's delay there."""
-        m = self.m
-        robot, pos, before, after, free, coef = [], [], [], [], [], []
-        completion = self.objective in (Objective.COMPLETION, Objective.LATENESS)
-        w = self.w
-        for r, q in enumerate(sched.queues):
-            nodes = [m + r, *q]
-            behind = float(sum(w[t] for t in q))
-            for k, u in enumerate(nodes):
-                robot.append(r)
-                pos.append(k)
-                before.append(u)
-                after.append(q[k] if k < len(q) else m)
-                free.append(sched.finish[u] if k else self.avail[r])
-                coef.append(behind if completion else 1.0)
-                if k < len(q):
-                    behind -= w[q[k]]
-        return (
-            np.array(robot, dtype=np.int64),
-            np.array(pos, dtype=np.int64),
-            np.array(before, dtype=np.int64),
-            np.array(after, dtype=np.int64),
-            np.array(free),
-            np.array(coef),
-        )
+        (m: none), when the node before ends, and the cost of a second's delay there.
+        Slot k of a robot's queue of length L (k = 0 .. L) is the gap before entry
+        k; all at once, as a fleet's robots mostly have short queues here."""
+        m, n = self.m, self.n
+        queues = sched.queues
+        lens = np.fromiter(map(len, queues), np.int64, n)
+        total = int(lens.sum())
+        tasks = np.fromiter(
+            (t for q in queues for t in q), np.int64, total
+        )  # fmt: skip
+        robot = np.repeat(np.arange(n, dtype=np.int64), lens + 1)
+        first = np.cumsum(lens + 1) - (lens + 1)  # each robot's first slot
+        entry = np.cumsum(lens) - lens  # each robot's first queue entry
+        pos = np.arange(total + n, dtype=np.int64) - first[robot]
+        k = entry[robot] + pos  # the entry after the slot (past the queue: none)
+        head = pos == 0
+        tail = pos == lens[robot]
+        pad = np.append(tasks, m)  # an index past the entries reads "none"
+        before = np.where(head, m + robot, pad[np.maximum(k - 1, 0)])
+        after = np.where(tail, m, pad[np.minimum(k, total)])
+        finish = np.append(np.asarray(sched.finish, dtype=float), 0.0)
+        free = np.where(head, self.avail[robot], finish[np.where(head, m, before)])
+        if self.objective in (Objective.COMPLETION, Objective.LATENESS):
+            # the weight queued at and after the slot: a suffix sum per queue
+            cw = np.concatenate([[0.0], np.cumsum(self.w[tasks])])
+            coef = cw[(entry + lens)[robot]] - cw[k]
+        else:
+            coef = np.ones(total + n)
+        return robot, pos, before, after, free, coef
 
     def _options(
         self,
@@ -149,8 +153,12 @@ class Recreate:
             if L == 1:  # the first cheapest robot (a quarter of argpartition's cost)
                 safe = np.where(np.isnan(per_robot), np.inf, per_robot)
                 chosen = safe.argmin(axis=1)[:, None]
-            else:
-                chosen = np.argpartition(per_robot, L - 1, axis=1)[:, :L]
+            else:  # the L cheapest, ties to the first robot
+                chosen = (
+                    np.argsort(per_robot, axis=1, kind="stable")[:, :L]
+                    if reference
+                    else _kernel.cheapest_team(per_robot, L)
+                )
             total = np.take_along_axis(per_robot, chosen, axis=1).sum(axis=1)
         if self.objective in (Objective.COMPLETION, Objective.LATENESS):
             total = total + self.w[t] * (starts + c)

@@ -85,7 +85,9 @@ class Schedule:
         self._pos: list[dict[int, int]] = [
             {t: k for k, t in enumerate(q)} for q in self.queues
         ]
-        run = self._run(dict.fromkeys(range(self.n), 0), {})
+        # an empty queue ends where its robot is free: only the others are run
+        busy = [r for r, q in enumerate(self.queues) if q]
+        run = self._run(dict.fromkeys(busy, 0), {})
         if not isinstance(run, _Run):
             raise InvalidPlan(
                 "team tasks are ordered so that their members wait forever"
@@ -98,9 +100,11 @@ class Schedule:
         self.travel = sum(self.end[r] - self._avail[r] for r in range(self.n))
         self.completion = sum(self._w[t] * self.finish[t] for t in range(self.m))
         self.lateness = sum(self._late(t, self.finish[t]) for t in range(self.m))
-        self.energy_wh: list[float] = [
-            self._energy(r, q, self.end[r]) for r, q in enumerate(self.queues)
-        ]
+        self.energy_wh: list[float] = (
+            [0.0] * self.n
+            if problem.energy is None
+            else [self._energy(r, q, self.end[r]) for r, q in enumerate(self.queues)]
+        )
 
     def _late(self, t: int, finish: float) -> float:
         """Weighted tardiness of task ``t`` if it ends at ``finish``."""

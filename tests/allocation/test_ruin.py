@@ -161,6 +161,58 @@ def test_compiled_pricing_gives_the_numpy_options(objective: Objective) -> None:
     assert compared > 150
 
 
+def test_compiled_team_pick_is_the_stable_sort() -> None:
+    """The compiled pick of each row's L cheapest robots is a stable argsort's
+    first L: ties to the first robot, inf before NaN, NaN last, L up to n."""
+    from allocation import _kernel
+
+    assert _kernel._compiled() is not None
+    rng = np.random.default_rng(12)
+    for trial in range(2000):
+        k, n = int(rng.integers(1, 8)), int(rng.integers(1, 12))
+        size = int(rng.integers(1, n + 1))
+        if trial % 2:
+            values = [0.0, 1.0, 2.0, np.inf, np.nan, 3.5]
+            prices = rng.choice(values, size=(k, n))
+        else:
+            prices = rng.uniform(0, 5, (k, n))
+        want = np.argsort(prices, axis=1, kind="stable")[:, :size]
+        np.testing.assert_array_equal(_kernel.cheapest_team(prices, size), want)
+
+
+@pytest.mark.parametrize("objective", [Objective.TRAVEL, Objective.COMPLETION])
+def test_insertion_slots_are_every_gap_of_every_queue(objective: Objective) -> None:
+    """The slots, built at once, are each queue's gaps in order as a walk along
+    the queues lists them: robot, position, the node before and the task after,
+    when the node before ends, and the weight queued from there on (1 for
+    travel); empty queues, a plan with no entries, and a full plan."""
+    rng = np.random.default_rng(4)
+    p = random_problem(rng, 6, 30, team_share=0.2)
+    rec = Recreate(p, objective)
+    m = len(p.tasks)
+    full = Schedule(p, contract_net(p, objective).schedule.queues)
+    part = rec.ruin(full, list(range(0, m, 2)))
+    plans = [Schedule(p, [[] for _ in p.robots], partial=True), part, full]
+    plans.append(rec.ruin(full, [t for t in range(m) if t not in full.queues[0]]))
+    for sched in plans:
+        want: list[list[float]] = [[] for _ in range(6)]
+        for r, q in enumerate(sched.queues):
+            nodes = [m + r, *q]
+            for k, u in enumerate(nodes):
+                behind = sum(p.weights[t] for t in q[k:])
+                want[0].append(r)
+                want[1].append(k)
+                want[2].append(u)
+                want[3].append(q[k] if k < len(q) else m)
+                want[4].append(sched.finish[u] if k else p.available[r])
+                want[5].append(behind if objective is Objective.COMPLETION else 1.0)
+        got = rec._slots(sched)
+        for a, b in zip(got[:4], want[:4], strict=True):
+            assert a.tolist() == b
+        np.testing.assert_array_equal(got[4], want[4])
+        np.testing.assert_allclose(got[5], want[5], rtol=1e-12, atol=1e-12)
+
+
 def test_allocation_runs_where_numba_is_not_installed() -> None:
     """allocation/ stays a numpy and scipy library: with numba missing it imports,
     the pricing kernel is off and a dispatcher's batch still places every task."""

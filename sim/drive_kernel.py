@@ -15,7 +15,7 @@ import numpy as np
 
 from control.jit import compile_kernels
 
-__all__ = ["kernel", "lookahead", "warm"]
+__all__ = ["kernel", "lookahead", "remaining", "warm"]
 
 _BEHIND = 0.8 * math.pi  # sim.drive.BEHIND
 _ROBOT = 2  # sim.drive.ROBOT
@@ -248,8 +248,24 @@ def _lookahead(
         k += 1
 
 
+def _remaining(path: np.ndarray, seg: int, px: float, py: float) -> float:
+    """:func:`sim.executor.routing.remaining`: the length of ``path`` from the
+    point ``(px, py)`` on, past segment ``seg`` (to the end if none is left)."""
+    n = path.shape[0]
+    if seg + 1 >= n:
+        return math.hypot(px - path[n - 1, 0], py - path[n - 1, 1])
+    x, y = path[seg + 1, 0], path[seg + 1, 1]
+    total = math.hypot(px - x, py - y)
+    for k in range(seg + 2, n):
+        qx, qy = path[k, 0], path[k, 1]
+        total += math.hypot(qx - x, qy - y)
+        x, y = qx, qy
+    return total
+
+
 _kernel: Callable[..., np.ndarray] | None = None
 _look: Callable[..., tuple[float, float, int]] | None = None
+_rest: Callable[..., float] | None = None
 _loaded = False
 # the Python functions the drive calls, callees first
 _CALLEES = ("_meets", "_projection", "_closest")
@@ -261,17 +277,17 @@ def kernel() -> Callable[..., np.ndarray] | None:
     runs instead. Compiled on first use, once per machine: numba keeps it in its
     cache (beside the source, else in the user's cache directory, else not at all),
     and later processes load it in about 0.2 s."""
-    global _kernel, _look, _loaded
+    global _kernel, _look, _rest, _loaded
     if not _loaded:
         _loaded = True
         got = compile_kernels(
             globals(),
             _CALLEES,
-            ("_drive", "_lookahead"),
+            ("_drive", "_lookahead", "_remaining"),
             _trial,
             "the compiled fleet drive is off, the numpy drive runs",
         )
-        _kernel, _look = got if got is not None else (None, None)
+        _kernel, _look, _rest = got if got is not None else (None, None, None)
     return _kernel
 
 
@@ -281,6 +297,12 @@ def lookahead() -> Callable[..., tuple[float, float, int]] | None:
     return _look
 
 
+def remaining() -> Callable[..., float] | None:
+    """The compiled :func:`_remaining`, or None (as :func:`kernel`)."""
+    kernel()
+    return _rest
+
+
 def warm() -> None:
     """Compile (or load) the drive now, so a service's first tick does not wait for
     it (once per process)."""
@@ -288,11 +310,14 @@ def warm() -> None:
 
 
 def _trial(
-    run: Callable[..., np.ndarray], look: Callable[..., tuple[float, float, int]]
+    run: Callable[..., np.ndarray],
+    look: Callable[..., tuple[float, float, int]],
+    rest: Callable[..., float],
 ) -> None:
-    """One robot through the compiled drive and lookahead: compiles them, or loads
-    them from cache."""
+    """One robot through the compiled drive, lookahead and path length: compiles
+    them, or loads them from cache."""
     look(np.zeros((2, 2)), 0.0, 0.0, 0, 1.0)
+    rest(np.zeros((2, 2)), 0, 0.0, 0.0)
     one = np.zeros((1, 2))
     empty = np.zeros(0, np.int64)
     run(

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
+from sim import drive_kernel
 from sim.executor.context import Context
 from sim.executor.state import Phase, Point, RobotRun, TaskRun
 
@@ -93,11 +95,29 @@ def plan_team(ctx: Context, t: TaskRun) -> None:
     team.path = np.array(path, dtype=float)
 
 
-def remaining(r: RobotRun, p: np.ndarray) -> float:
-    """Length (m) of ``r``'s path still ahead of its control point ``p``."""
+_F64 = np.dtype(np.float64)
+_rest: Callable[..., float] | None = None
+
+
+def _compiled_rest() -> Callable[..., float] | None:
+    """The compiled path length, looked up once (None: the Python pass runs)."""
+    global _rest
+    _rest = drive_kernel.remaining()
+    return _rest
+
+
+def remaining(r: RobotRun, p: np.ndarray, reference: bool = False) -> float:
+    """Length (m) of ``r``'s path still ahead of its control point ``p``
+    (compiled where numba is; ``reference``: the Python pass)."""
     assert r.path is not None
-    rest = r.path[r.seg + 1 :]
-    px, py = float(p[0]), float(p[1])
+    path = r.path
+    px, py = p.tolist() if type(p) is np.ndarray else p
+    px, py = float(px), float(py)
+    if not reference and path.dtype is _F64 and path.flags.c_contiguous:
+        run = _rest or _compiled_rest()
+        if run is not None:
+            return float(run(path, int(r.seg), px, py))
+    rest = path[r.seg + 1 :]
     if not len(rest):
         end = r.path[-1]
         return math.hypot(px - float(end[0]), py - float(end[1]))

@@ -90,6 +90,27 @@ def test_compiled_lookahead_gives_the_python_pass() -> None:
     assert compared == 1500
 
 
+def test_compiled_path_left_gives_the_python_pass() -> None:
+    """The compiled length of path still ahead gives the Python pass's, short
+    paths and long (which the Python pass sums with numpy), segments at and past
+    the end."""
+    from types import SimpleNamespace
+
+    from sim import drive_kernel
+    from sim.executor.routing import remaining
+
+    assert drive_kernel.remaining() is not None
+    rng = np.random.default_rng(9)
+    for _ in range(400):
+        n = int(rng.integers(1, 60))
+        path = np.cumsum(rng.normal(0, 1.0, (n, 2)), axis=0)
+        r = SimpleNamespace(path=path, seg=int(rng.integers(0, n + 1)))
+        p = path[rng.integers(n)] + rng.normal(0, 0.5, 2)
+        got = remaining(r, p)  # type: ignore[arg-type]
+        want = remaining(r, p, reference=True)  # type: ignore[arg-type]
+        assert got == pytest.approx(want, rel=1e-12, abs=1e-12)
+
+
 @pytest.mark.parametrize("theta", [0.0, 1.0, 2.5, -2.0])
 def test_command_respects_wheel_limits_and_keeps_off_an_obstacle(theta: float) -> None:
     """Headed straight at a box point 1 m ahead: the command never closes on it

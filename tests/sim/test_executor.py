@@ -399,7 +399,7 @@ ex = Executor(_team_world(obstacles=[box], racks=racks))
 ex.assign(Job("carry", ("a", "b", "c"), (4.0, 9.5), (26.0, 10.0), 0.0))
 events = _run(ex, 300, until="completed")
 assert events[-1].kind == "completed"
-kernels = [drive_kernel.kernel(), drive_kernel.lookahead()]
+kernels = [drive_kernel.kernel(), drive_kernel.lookahead(), drive_kernel.remaining()]
 kernels += [team_kernel.kernel(), team_kernel.state()]
 kernels += list(geometry._kernels()) + list(neighbours._kernels())
 print([len(k.signatures) for k in kernels])
@@ -412,4 +412,4 @@ print([len(k.signatures) for k in kernels])
         check=False,
     )
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["[1,", *["1,"] * 7, "1]"]
+    assert out.stdout.split() == ["[1,", *["1,"] * 8, "1]"]

@@ -139,9 +139,11 @@ class SmallGain:
 
 @dataclass(frozen=True)
 class OutOfReach:
-    """Stop when, at the rate it has gained so far, the search would not improve on
+    """Stop when, at the rate it gains now, the search would not improve on
     ``start`` by ``need`` within ``budget_s``: a plan must save that much to be
     used (a re-plan of queued work must beat keeping it), so searching on is waste.
+    The rate is that of the later half of the stage where it is lower than the
+    average (gains fall off as a search goes on).
 
     ``spent_s`` and the gain before it belong to an earlier stage of the same search
     (the probe), so the rate holds across both. It judges no rate before
@@ -170,7 +172,13 @@ class OutOfReach:
         elapsed = self.spent_s + state.elapsed_s
         if elapsed <= 0:
             return False
-        return gained * self.budget_s / elapsed < self.need
+        # the rate of the later half of this stage: gains fall off as it goes on
+        rate = gained / elapsed
+        half = state.elapsed_s / 2.0
+        before = next((b for t, b in reversed(state.best_history) if t <= half), None)
+        if before is not None and half > 0:
+            rate = min(rate, (before - state.best) / half)
+        return gained + rate * max(0.0, self.budget_s - elapsed) < self.need
 
 
 @dataclass(frozen=True)

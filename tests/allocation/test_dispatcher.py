@@ -225,13 +225,19 @@ def test_auto_stops_when_it_cannot_save_what_a_move_needs(
 
 
 def test_out_of_reach_extrapolates_the_rate_of_gain() -> None:
-    """Gaining 10 s in 1 s of a 5 s budget reaches 40 s but not 60 s; once the
-    need is met it never stops the search, nor before its least iterations."""
+    """Gaining 10 s in 1 s of a 5 s budget reaches 40 s but not 60 s, unless the
+    gains are falling off; once the need is met it never stops the search, nor
+    before its least iterations."""
     state = SearchState(10, 0.5, 90.0, 90.0, 0)
     assert not OutOfReach(100.0, 40.0, 5.0, spent_s=0.5)(state)
     assert OutOfReach(100.0, 60.0, 5.0, spent_s=0.5)(state)
     assert not OutOfReach(100.0, 10.0, 0.0)(state)
     assert not OutOfReach(100.0, 60.0, 5.0, spent_s=0.5, min_iterations=11)(state)
+    # 9 s of the 10 came in the first 0.1 s: 1 s in the last 0.25 s, 4 s a second
+    # over the 4 s left reach 26 s, not 40
+    slowing = SearchState(10, 0.5, 90.0, 90.0, 0, ((0.0, 100.0), (0.1, 91.0)))
+    assert OutOfReach(100.0, 40.0, 5.0, spent_s=0.5)(slowing)
+    assert not OutOfReach(100.0, 25.0, 5.0, spent_s=0.5)(slowing)
     assert OutOfReach(100.0, 60.0, 5.0, spent_s=0.5, min_iterations=10)(state)
     with pytest.raises(InvalidInput, match="OutOfReach"):
         OutOfReach(100.0, -1.0, 5.0)

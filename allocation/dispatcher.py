@@ -211,9 +211,9 @@ def allocate(
 
     ``initial``: queues (task indices per robot) the search starts from instead of
     CNP's plan where they cost less, such as the work queued before this batch.
-    ``need``: the least saving over that start a plan must bring to be used; ``auto``
+    ``need``: the least saving over ``initial`` a plan must bring to be used; ``auto``
     stops once its rate of gain says it would not get there within the budget, and
-    returns the start.
+    returns its start.
     """
     start = None if initial is None else Schedule(problem, initial)
     objective = Objective(objective)
@@ -250,6 +250,9 @@ def _allocate(
     ):
         start, named = initial, "the queues as they were"
     base = start.objectives.of(objective)
+    if initial is not None and start is not initial:
+        # CNP's plan already saves part of what a plan must save over ``initial``
+        need = max(0.0, need - (initial.objectives.of(objective) - base))
     optimal = bound is not None and base <= bound + 1e-9 * max(1.0, abs(bound))
     if method == "auto" and optimal:
         note = f"{named}'s plan meets the lower bound: optimal, no search"

@@ -15,6 +15,7 @@ from allocation import (
     Objective,
     OutOfReach,
     Robot,
+    Schedule,
     SearchState,
     Task,
     allocate,
@@ -222,6 +223,29 @@ def test_auto_stops_when_it_cannot_save_what_a_move_needs(
     assert res.compute_s < 1.0  # the probe, not the 2 s budget
     with pytest.raises(InvalidInput, match="need"):
         allocate(p, "auto", initial=queues, need=-1.0)
+
+
+def test_a_start_from_cnp_needs_only_what_cnp_has_not_saved() -> None:
+    """Where the given queues cost more than CNP's plan, the search starts from
+    CNP, and the saving it must find is what is left of ``need`` after CNP's own
+    lead: a need that lead covers never stops the search for being out of reach."""
+    p = random_problem(np.random.default_rng(6), 6, 30)
+    bad = [[] for _ in p.robots]
+    for j in range(len(p.tasks)):
+        bad[0].append(j)  # everything on one robot: far worse than CNP
+    worse = Schedule(p, bad).value(Objective.TRAVEL)
+    cnp = contract_net(p, Objective.TRAVEL)
+    lead = worse - cnp.objectives.travel_s
+    assert lead > 0
+    covered = allocate(
+        p, "tabu", Objective.TRAVEL, time_budget_s=0.2, initial=bad, need=0.5 * lead
+    )
+    assert "from CNP" in covered.reason
+    res = allocate(
+        p, "auto", Objective.TRAVEL, time_budget_s=2.0, initial=bad, need=0.5 * lead
+    )
+    assert "would not save" not in res.reason
+    assert res.objectives.travel_s <= worse - 0.5 * lead
 
 
 def test_out_of_reach_extrapolates_the_rate_of_gain() -> None:

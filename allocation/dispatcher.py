@@ -131,16 +131,23 @@ def _with_bound(res: AllocationResult, bound: float | None) -> AllocationResult:
     )
 
 
-def _cnp_result(
-    cnp: CNPResult, objective: Objective, compute_s: float, iterations: int, reason: str
+def _result(
+    cnp: CNPResult,
+    objective: Objective,
+    plan: Plan,
+    objectives: Objectives,
+    method: str,
+    compute_s: float,
+    iterations: int,
+    reason: str,
 ) -> AllocationResult:
-    """CNP's plan as the allocation, with what was spent deciding on it."""
+    """``plan`` as the allocation, with CNP's objectives and awards beside it."""
     return AllocationResult(
-        cnp.plan,
+        plan,
         objective,
+        objectives,
         cnp.objectives,
-        cnp.objectives,
-        "cnp",
+        method,
         compute_s,
         iterations,
         cnp.awards,
@@ -148,25 +155,12 @@ def _cnp_result(
     )
 
 
-def _tabu_result(
-    res: SearchResult,
-    cnp: CNPResult,
-    objective: Objective,
-    compute_s: float,
-    iterations: int,
-    reason: str,
+def _cnp_result(
+    cnp: CNPResult, objective: Objective, compute_s: float, iterations: int, reason: str
 ) -> AllocationResult:
-    """The search's plan as the allocation, with CNP's objectives beside it."""
-    return AllocationResult(
-        res.plan,
-        objective,
-        res.objectives,
-        cnp.objectives,
-        "tabu",
-        compute_s,
-        iterations,
-        cnp.awards,
-        reason,
+    """CNP's plan as the allocation, with what was spent deciding on it."""
+    return _result(
+        cnp, objective, cnp.plan, cnp.objectives, "cnp", compute_s, iterations, reason
     )
 
 
@@ -179,16 +173,9 @@ def _start_result(
     reason: str,
 ) -> AllocationResult:
     """A given start plan (not CNP's) as the allocation, CNP's objectives beside it."""
-    return AllocationResult(
-        start.plan(),
-        objective,
-        start.objectives,
-        cnp.objectives,
-        "kept",
-        compute_s,
-        iterations,
-        cnp.awards,
-        reason,
+    plan, objectives = start.plan(), start.objectives
+    return _result(
+        cnp, objective, plan, objectives, "kept", compute_s, iterations, reason
     )
 
 
@@ -268,10 +255,12 @@ def _allocate(
             stop=default_stop(time_budget_s),
             seed=seed,
         )
-        return _tabu_result(
-            res,
+        return _result(
             cnp,
             objective,
+            res.plan,
+            res.objectives,
+            "tabu",
             cnp.compute_s + res.compute_s,
             res.iterations,
             f"Tabu from {named}: {base - res.objectives.of(objective):.1f} s "
@@ -313,10 +302,12 @@ def _allocate(
     res = tabu_search(problem, objective, probe.schedule.queues, stop=stop, seed=seed)
     total = base - res.objectives.of(objective)
     frm = "" if start is cnp.schedule else f" from {named}"
-    return _tabu_result(
-        res,
+    return _result(
         cnp,
         objective,
+        res.plan,
+        res.objectives,
+        "tabu",
         spent + res.compute_s,
         probe.iterations + res.iterations,
         f"auto: search{frm} saved {total:.1f} s for "

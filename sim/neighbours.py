@@ -92,10 +92,10 @@ def _query(
     q: np.ndarray, p: np.ndarray, radius: float, skip_self: bool
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """The compiled grid query behind :func:`pairs_within` and :func:`pairs_near`
-    (None where numba is not)."""
+    (None where numba is not, or a point is not finite: the reference runs)."""
     run = _kernels()
-    if run is None:
-        return None
+    if run is None or not (np.isfinite(q).all() and np.isfinite(p).all()):
+        return None  # no point off the floor's numbers reaches the grid
     cap = 16 * len(q) + 16
     while True:
         out_k, out_j = np.empty(cap, np.int64), np.empty(cap, np.int64)

@@ -195,6 +195,12 @@ def test_compiled_robot_pairs_give_the_reference_pass() -> None:
             for a, b in zip(got, want, strict=True):
                 np.testing.assert_array_equal(a, b)
     assert len(pairs_near(np.zeros((0, 2)), line, 1.0)[0]) == 0
+    lost = line.copy()
+    lost[3] = np.nan  # a point with no position: the reference pass answers
+    got = pairs_within(lost, 3.0)
+    want = pairs_within(lost, 3.0, reference=True)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_rack_index_matches_every_rack() -> None:

@@ -163,11 +163,11 @@ def cheapest(
     return best, arg
 
 
-def cheapest_team(prices: np.ndarray, size: int) -> np.ndarray:
+def cheapest_team(prices: np.ndarray, size: int, reference: bool = False) -> np.ndarray:
     """The ``size`` cheapest robots of each row of ``prices`` ``(K, n)``, cheapest
     first, ties to the first robot (:func:`_team`, compiled; the numpy pass, a
-    stable argsort, where numba is not)."""
-    if _compiled() is None:
+    stable argsort, where numba is not or ``reference`` asks for it)."""
+    if reference or _compiled() is None:
         return np.argsort(prices, axis=1, kind="stable")[:, :size]
     assert _pick is not None
     out = np.empty((prices.shape[0], size), dtype=np.int64)

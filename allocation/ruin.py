@@ -154,18 +154,11 @@ class Recreate:
                 safe = np.where(np.isnan(per_robot), np.inf, per_robot)
                 chosen = safe.argmin(axis=1)[:, None]
             else:  # the L cheapest, ties to the first robot
-                chosen = (
-                    np.argsort(per_robot, axis=1, kind="stable")[:, :L]
-                    if reference
-                    else _kernel.cheapest_team(per_robot, L)
-                )
+                chosen = _kernel.cheapest_team(per_robot, L, reference)
             total = np.take_along_axis(per_robot, chosen, axis=1).sum(axis=1)
         if self.objective in (Objective.COMPLETION, Objective.LATENESS):
             total = total + self.w[t] * (starts + c)
         order = np.argsort(total, kind="stable")
-        if priced is not None and chosen is not None and L == 1:
-            slot = cheapest[order, chosen[order, 0]]
-            return _first_distinct(total, order, slot, robot, pos)
         out: list[tuple[float, dict[int, int]]] = []
         seen: set[tuple[tuple[int, int], ...]] = set()
         for k in order:

@@ -42,8 +42,8 @@ __all__ = ["Executor", "TeamStatus", "warm_kernels"]
 
 def warm_kernels() -> None:
     """Compile (or load from numba's cache) every compiled part of the tick: the
-    fleet drive, the team tick, the obstacle geometry and the rack lookup (once
-    per process)."""
+    fleet drive (with the lookahead point and the path length left), the team tick,
+    the obstacle geometry and the rack and robot lookups (once per process)."""
     drive_kernel.warm()
     team_kernel.warm()
     geometry.warm()

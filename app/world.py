@@ -82,7 +82,9 @@ def task_of(world: World, spec: TaskSpec, what: str | None = None) -> Task:
             f"needs {spec.robots_required} robots but the fleet has "
             f"{len(world.robots)}",
         )
-    joiners = [r.id for r in world.robots if r.teams]
+    joiners = (
+        [r.id for r in world.robots if r.teams] if spec.robots_required > 1 else ()
+    )
     if spec.robots_required > 1 and spec.robots_required > len(joiners):
         raise InfeasibleTask(
             spec.id,

@@ -107,6 +107,7 @@ class Warehouse:
         xs, ys = self.cell_centers()
         self.free = self._clearance_ok(xs, ys).reshape(self.ny, self.nx)
         self.component = self._label_components()
+        self._cells: dict[tuple[float, float], int | str] = {}
 
     @property
     def n_cells(self) -> int:
@@ -179,10 +180,24 @@ class Warehouse:
         A point that is free in continuous space but whose cell centre is blocked snaps
         to the nearest free cell within two cells. Raises :class:`MapError` otherwise.
         """
-        reason = self.why_blocked(point)
-        if reason is not None:
-            raise MapError((point[0], point[1]), reason, what)
         x, y = float(point[0]), float(point[1])
+        got = self._cells.get((x, y))
+        if got is None:
+            got = self._cell(x, y)
+            if len(self._cells) >= 65_536:
+                self._cells.clear()
+            self._cells[(x, y)] = got
+        if isinstance(got, str):
+            raise MapError((point[0], point[1]), got, what)
+        return got
+
+    def _cell(self, x: float, y: float) -> int | str:
+        """:meth:`cell_of` worked out: the cell, or why there is none. Tasks come
+        and go between a few places, so it is remembered by point (the racks and
+        the grid never change)."""
+        reason = self.why_blocked((x, y))
+        if reason is not None:
+            return reason
         ix = min(int(x / self.resolution), self.nx - 1)
         iy = min(int(y / self.resolution), self.ny - 1)
         if self.free[iy, ix]:
@@ -196,7 +211,7 @@ class Warehouse:
                     if d < best_d:
                         best, best_d = jy * self.nx + jx, d
         if best < 0:
-            raise MapError((x, y), "has no free grid cell nearby", what)
+            return "has no free grid cell nearby"
         return best
 
     def cells_of(self, points: np.ndarray, what: str = "point") -> np.ndarray:

@@ -16,6 +16,7 @@ import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
+from types import SimpleNamespace
 from typing import Any
 
 from pydantic import ValidationError
@@ -65,8 +66,8 @@ Loc = tuple[str | int, ...]
 """Where in the request body a field is (``("body", "tasks", 3)`` in a batch)."""
 
 
-def task_out(row: TaskRow) -> TaskOut:
-    """The API's view of a stored task."""
+def task_out(row: TaskRow | SimpleNamespace) -> TaskOut:
+    """The API's view of a stored task (a row, or the values just inserted)."""
     return TaskOut(
         id=row.id,
         status=row.status,  # type: ignore[arg-type]
@@ -334,7 +335,7 @@ class TaskService:
             for spec, body in zip(specs, bodies, strict=True)
         ]
         self.runtime.post(lambda sim: self._admit(sim, jobs))
-        return [task_out(TaskRow(**values)) for values in rows]
+        return [task_out(SimpleNamespace(**_NOT_YET, **values)) for values in rows]
 
     def _store(
         self,
@@ -561,6 +562,20 @@ class TaskService:
 
 def _digest(body: Any) -> str:
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+# what a task just stored has not had yet (an ORM row built to answer with cost an
+# eighth of the request's own work)
+_NOT_YET: dict[str, Any] = dict.fromkeys(
+    (
+        "assigned_at",
+        "started_at",
+        "finished_at",
+        "estimated_s",
+        "actual_s",
+        "lateness_s",
+    )
+)
 
 
 def _row_values(spec: TaskSpec, body: TaskIn, at: Any) -> dict[str, Any]:

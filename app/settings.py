@@ -118,6 +118,7 @@ class Settings(BaseSettings):
     scenario: str = "warehouse-demo"
     speed: float = 1.0
     control_rate_hz: float = 20.0
+    snapshot_rate_hz: float = 10.0  # the view handlers and the dashboard read
     urgent_threshold: int = 80
     batch_period_s: float = 5.0
     method: Literal["cnp", "tabu", "auto"] = "auto"
@@ -218,6 +219,8 @@ class Settings(BaseSettings):
             raise ValueError("urgent_threshold: must be between 0 and 101")
         if not self.dashboard_rate_hz > 0:
             raise ValueError("dashboard_rate_hz: must be > 0")
+        if not (math.isfinite(self.snapshot_rate_hz) and self.snapshot_rate_hz > 0):
+            raise ValueError("snapshot_rate_hz: must be a finite number > 0")
         if (
             self.dashboard
             and not _loopback(self.dashboard_host)

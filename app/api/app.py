@@ -191,6 +191,7 @@ def _runtime(
         executor=ExecutorParams(traffic=settings.traffic),
         fence=Fence(lease),
         active=False,  # the node activates it while this instance leads
+        snapshot_rate_hz=settings.snapshot_rate_hz,
     )
     metrics.bind(
         lambda: float(runtime.snapshot.pool),

@@ -135,6 +135,7 @@ class Runtime:
         executor: ExecutorParams | None = None,
         fence: Fence | None = None,
         active: bool = True,
+        snapshot_rate_hz: float | None = None,
     ) -> None:
         self.engine = engine
         self.write_lock = lock if lock is not None else write_lock(engine)
@@ -142,6 +143,10 @@ class Runtime:
         self.sessions = session_factory(engine)
         self.speed = float(speed)
         self.dt = 1.0 / control_rate_hz
+        # wall seconds between snapshots (None: one every tick); advance and the
+        # commands a caller waits on build one whenever the last is older
+        self.snapshot_period_s = 1.0 / snapshot_rate_hz if snapshot_rate_hz else 0.0
+        self._snapshot_at = -math.inf
         self.threaded = threaded
         self.event_retention = event_retention
         self.on_tick = on_tick
@@ -385,7 +390,8 @@ class Runtime:
     def _loop(self) -> None:
         next_at = time.perf_counter()
         while not self._stop.is_set():
-            self._run_commands()
+            idle = self.paused or self.speed <= 0
+            self._run_commands(write=idle)
             if self.paused or self.speed <= 0:
                 self._stop.wait(0.05)
                 next_at = time.perf_counter()
@@ -415,8 +421,10 @@ class Runtime:
         if self.on_fenced is not None:
             self.on_fenced()
 
-    def _run_commands(self) -> None:
-        """Every queued command, then one write for all they changed."""
+    def _run_commands(self, write: bool = True) -> None:
+        """Every queued command, then one write for all they changed: at once where
+        a caller waits on one or ``write`` says so, else with the tick that
+        follows (one transaction, not two, a tick under a stream of new tasks)."""
         done: list[tuple[Future[Any], Any, BaseException | None]] = []
         waited = False
         with self._lock:
@@ -434,12 +442,13 @@ class Runtime:
                     done.append((fut, None, exc))
             if not done:
                 return
-            try:
-                self._flush()
-            except Fenced as exc:
-                done = [(f, None, exc) for f, _, _ in done]
-                self._fenced()
-            if waited:  # posted commands (new tasks) wait for the tick's snapshot
+            if waited or write:
+                try:
+                    self._flush()
+                except Fenced as exc:
+                    done = [(f, None, exc) for f, _, _ in done]
+                    self._fenced()
+            if waited:  # a caller waits: it reads the snapshot next
                 self.snapshot = self._snapshots.build(self.ticks)
         for fut, result, error in done:
             if error is None:
@@ -496,6 +505,14 @@ class Runtime:
         except Fenced as exc:
             log.warning("runtime stopped: %s", exc)
             self._fenced()
+            return
+        self._fresh_snapshot()
+
+    def _fresh_snapshot(self) -> None:
+        """The snapshot of the last tick, where the rate left an older one."""
+        with self._lock:
+            if self.snapshot.tick != self.ticks:
+                self.snapshot = self._snapshots.build(self.ticks)
 
     def _tick(self) -> None:
         t0 = time.perf_counter()
@@ -507,7 +524,9 @@ class Runtime:
             self._robot_changes()
             self._save_robots()
             self._flush()
-            self.snapshot = self._snapshots.build(self.ticks)
+            if t0 - self._snapshot_at >= 0.9 * self.snapshot_period_s:  # jitter
+                self._snapshot_at = t0
+                self.snapshot = self._snapshots.build(self.ticks)
             if self.sim.time - self._last_prune > PRUNE_EVERY_S:
                 self._last_prune = self.sim.time
                 self.prune()

@@ -425,3 +425,31 @@ def test_cli_db_upgrade(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     tables = set(inspect(create_engine(url)).get_table_names())
     assert {"tasks", "events", "decisions", "robots", "idempotency_keys"} <= tables
     assert main(["db", "upgrade", "--database", "nosuchdb://x"]) == 2
+
+
+def test_the_snapshot_is_built_at_its_rate_and_fresh_after_a_run(
+    db_url: str,
+) -> None:
+    """Handlers read a snapshot built at ``snapshot_rate_hz`` of wall time, not
+    every tick; a run of simulated time ends on a fresh one, and so does a command
+    a caller waits on."""
+    settings = make_settings(db_url, snapshot_rate_hz=0.001)  # one per 1000 s
+    app = create_app(settings, threaded=False)
+    with TestClient(app) as client:
+        runtime = app.state.runtime
+        seen: list[int] = []
+        runtime.on_tick = lambda snap: seen.append(snap.tick)
+        start = runtime.ticks
+        advance(client, 2.0)
+        assert runtime.ticks == start + 40
+        assert len(set(seen)) <= 2  # at most one built inside the run
+        assert runtime.snapshot.tick == runtime.ticks
+        assert runtime.snapshot.time == pytest.approx(runtime.sim.time)
+        robots = client.get("/v1/robots", headers=READ).json()
+        assert {r["id"] for r in robots} == {r.id for r in runtime.snapshot.robots}
+
+
+def test_a_snapshot_rate_that_is_not_positive_is_refused() -> None:
+    """The setting is named in the error."""
+    with pytest.raises(ValueError, match="snapshot_rate_hz"):
+        make_settings("sqlite://", snapshot_rate_hz=0)

@@ -17,7 +17,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from sim.errors import MapError
-from sim.warehouse import Warehouse, grid_graph
+from sim.warehouse import GridPruner, Warehouse, grid_graph
 
 __all__ = ["Planner", "TravelTimes", "team_warehouse"]
 
@@ -281,7 +281,7 @@ class Planner:
         self.warehouse = warehouse
         self.sensed = np.zeros_like(warehouse.free)
         self.version = 0
-        self._graph: csr_matrix | None = None
+        self._pruner: GridPruner | None = None
         self._graph_version = -1
         self._free = warehouse.free
         self.plans = 0
@@ -339,12 +339,15 @@ class Planner:
         return True
 
     def _graph_for(self, free: np.ndarray) -> csr_matrix:
+        """The graph of ``free``: the map's as it is now, or a mask with fewer free
+        cells than it (a path's own things to avoid), cut from it."""
+        if self._pruner is None or self._graph_version != self.version:
+            graph = grid_graph(self._free, self.warehouse.resolution)
+            self._pruner = GridPruner(graph, self.warehouse.nx)
+            self._graph_version = self.version
         if free is self._free:
-            if self._graph_version != self.version or self._graph is None:
-                self._graph = grid_graph(free, self.warehouse.resolution)
-                self._graph_version = self.version
-            return self._graph
-        return grid_graph(free, self.warehouse.resolution)
+            return self._pruner.graph
+        return self._pruner.without((self._free & ~free).ravel())
 
     def _cell(self, free: np.ndarray, p: Sequence[float]) -> int | None:
         """The free cell nearest ``p`` (within a few metres), or None."""

@@ -71,6 +71,50 @@ def grid_graph(free: np.ndarray, resolution: float) -> csr_matrix:
     return csr_matrix((w, (r, c)), shape=(nx * ny, nx * ny))
 
 
+class GridPruner:
+    """:func:`grid_graph` with some free cells shut, cut from a grid's graph
+    instead of built again: every edge that ends on a shut cell, or cuts the corner
+    of one (a diagonal past it), weighs ``inf``, which a search never takes. Only
+    the rows round the shut cells are looked at, so a path's own things to avoid
+    (a few robots) cost a copy of the weights, not a new graph."""
+
+    def __init__(self, graph: csr_matrix, nx: int) -> None:
+        self.graph = graph
+        row = np.repeat(np.arange(graph.shape[0]), np.diff(graph.indptr))
+        col = graph.indices.astype(np.int64)
+        ux, uy = row % nx, row // nx
+        dx, dy = col % nx - ux, col // nx - uy
+        diag = (dx != 0) & (dy != 0)
+        # a diagonal needs both cells beside it: (ux+dx, uy) and (ux, uy+dy)
+        self._row, self._col = row, col
+        self._corner_a = np.where(diag, uy * nx + ux + dx, row)
+        self._corner_b = np.where(diag, (uy + dy) * nx + ux, row)
+
+    def _entries(self, rows: np.ndarray) -> np.ndarray:
+        """The entry indices of ``rows``."""
+        ptr = self.graph.indptr
+        starts, lens = ptr[rows], ptr[rows + 1] - ptr[rows]
+        offsets = np.repeat(starts - np.cumsum(lens) + lens, lens)
+        return np.arange(int(lens.sum())) + offsets
+
+    def without(self, blocked: np.ndarray) -> csr_matrix:
+        """The graph with the cells ``blocked`` (flat bool, one per cell) shut."""
+        g = self.graph
+        cells = np.flatnonzero(blocked)
+        if not len(cells):
+            return g
+        # a dropped edge starts on a shut cell or on a neighbour of one
+        rows = np.union1d(cells, self._col[self._entries(cells)])
+        e = self._entries(rows)
+        kill = blocked[self._row[e]] | blocked[self._col[e]]
+        kill |= blocked[self._corner_a[e]] | blocked[self._corner_b[e]]
+        data = g.data.copy()
+        data[e[kill]] = np.inf
+        out = csr_matrix((data, g.indices, g.indptr), shape=g.shape, copy=False)
+        out.has_sorted_indices = True
+        return out
+
+
 @dataclass(eq=False)
 class Warehouse:
     """Occupancy grid of a map, with racks inflated by ``inflation`` metres.

@@ -260,6 +260,53 @@ def test_the_grid_graph_holds_both_directions_of_every_edge() -> None:
     assert (g != g.T).nnz == 0 and g.nnz > 0
 
 
+def test_a_pruned_grid_graph_searches_as_the_graph_of_the_smaller_mask() -> None:
+    """Cells shut in a grid's graph (:class:`GridPruner`) give the searches the
+    graph :func:`grid_graph` builds for the mask without them gives: the same
+    distances and the same predecessors, from every source tried."""
+    from scipy.sparse.csgraph import dijkstra
+
+    from sim.warehouse import GridPruner, grid_graph
+
+    spec = MapSpec(
+        width=12, height=8, resolution=0.5, racks=[(3.0, 2.0, 4.0, 6.0), (7, 0, 8, 5)]
+    )
+    free = Warehouse.from_spec(spec, 0.4).free
+    ny, nx = free.shape
+    pruner = GridPruner(grid_graph(free, 0.5), nx)
+    rng = np.random.default_rng(3)
+    sources = np.flatnonzero(free.ravel())[::7]
+    for share in (0.0, 0.02, 0.2, 0.6):
+        shut = free & (rng.random(free.shape) < share)
+        got = pruner.without(shut.ravel())
+        want = grid_graph(free & ~shut, 0.5)
+        for graph in (got, want):
+            assert graph.shape == (nx * ny, nx * ny)
+        kw = {"directed": True, "indices": sources, "return_predecessors": True}
+        d1, p1 = dijkstra(got, **kw)
+        d2, p2 = dijkstra(want, **kw)
+        assert np.array_equal(d1, d2)
+        assert np.array_equal(p1, p2)
+        open_src = ~shut.ravel()[sources]
+        assert np.isinf(d1[open_src][:, shut.ravel()]).all()
+
+
+def test_paths_round_things_to_avoid_match_a_graph_built_for_them() -> None:
+    """A plan round robots to avoid searches the pruned graph; it is the path a
+    graph built from scratch for the same mask gives."""
+    from sim.warehouse import grid_graph
+
+    spec = MapSpec(width=20, height=10, resolution=0.5, racks=[(5.0, 3.0, 15.0, 4.0)])
+    planner = Planner(Warehouse.from_spec(spec, 0.5))
+    avoid = np.array([[8.0, 6.0], [12.0, 5.5], [3.0, 2.0]])
+    got = planner.plan((1.0, 5.0), (19.0, 5.0), avoid=avoid, avoid_radius=1.0)
+    built = Planner(Warehouse.from_spec(spec, 0.5))
+    built._graph_for = lambda free: grid_graph(free, 0.5)  # type: ignore[method-assign]
+    want = built.plan((1.0, 5.0), (19.0, 5.0), avoid=avoid, avoid_radius=1.0)
+    assert got is not None and got == want
+    assert all(np.hypot(x - 8.0, y - 6.0) > 1.0 for x, y in got[1:-1])
+
+
 def test_a_long_way_round_is_found_past_the_first_search_limit() -> None:
     """Two points 1 m apart either side of a long rack row: the way round (about
     50 m) is beyond the first, bounded search, and the whole-floor search finds it,

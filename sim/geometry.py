@@ -7,7 +7,7 @@ boxes. Distances are from a point to the shape's boundary, 0 inside.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,6 +22,7 @@ __all__ = [
     "Shapes",
     "closest_on_rects",
     "polyline_distance",
+    "polylines_distance",
     "shape_of",
     "warm",
 ]
@@ -332,3 +333,33 @@ def polyline_distance(points: np.ndarray, path: np.ndarray) -> np.ndarray:
     t = np.clip(np.einsum("mkj,kj->mk", p[:, None, :] - a[None], d) / length2, 0.0, 1.0)
     closest = a[None] + t[..., None] * d[None]
     return np.hypot(*(p[:, None, :] - closest).transpose(2, 0, 1)).min(axis=1)
+
+
+def polylines_distance(
+    points: np.ndarray, paths: Sequence[np.ndarray], chunk: int = 1 << 20
+) -> np.ndarray:
+    """Distance from each of ``points`` ``(m, 2)`` to each polyline of ``paths``,
+    ``(m, len(paths))``: :func:`polyline_distance` for all of them in one pass over
+    their segments (a single-point path is a segment of no length), ``chunk``
+    point-segment pairs at a time."""
+    p = np.asarray(points, dtype=float).reshape(-1, 2)
+    if not len(paths):
+        return np.zeros((len(p), 0))
+    qs = [np.asarray(q, dtype=float).reshape(-1, 2) for q in paths]
+    a = np.vstack([q[:-1] if len(q) > 1 else q for q in qs])
+    b = np.vstack([q[1:] if len(q) > 1 else q for q in qs])
+    counts = np.array([max(len(q) - 1, 1) for q in qs])
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    d = b - a
+    length2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-12)
+    out = np.empty((len(p), len(qs)))
+    step = max(1, chunk // max(len(a), 1))
+    for i in range(0, len(p), step):
+        pp = p[i : i + step]
+        rel = pp[:, None, :] - a[None]
+        t = np.clip(np.einsum("mkj,kj->mk", rel, d) / length2, 0.0, 1.0)
+        closest = a[None] + t[..., None] * d[None]
+        dist = np.hypot(*(pp[:, None, :] - closest).transpose(2, 0, 1))
+        out[i : i + step] = np.minimum.reduceat(dist, starts, axis=1)
+    return out
+

@@ -7,7 +7,7 @@ import numpy as np
 from sim.executor.context import Context
 from sim.executor.routing import route
 from sim.executor.state import Phase, RobotRun
-from sim.geometry import polyline_distance
+from sim.geometry import polylines_distance
 
 __all__ = ["active_paths", "move_aside", "send_aside"]
 
@@ -57,12 +57,14 @@ def move_aside(ctx: Context) -> None:
     if not idle:
         return
     centres = fleet.estimate[idle, :2]
-    in_way = np.zeros(len(idle), dtype=bool)
-    for path, need, who in paths:  # every idle robot against one path at once
-        near = polyline_distance(centres, path) < need
-        if who:
-            near &= ~np.isin(idle, list(who))
-        in_way |= near
+    need = np.array([n for _, n, _ in paths])
+    near = polylines_distance(centres, [path for path, _, _ in paths]) < need
+    where = {k: i for i, k in enumerate(idle)}
+    for j, (_, _, who) in enumerate(paths):
+        for k in who:  # a robot is never in its own way
+            if k in where:
+                near[where[k], j] = False
+    in_way = near.any(axis=1)
     for k in np.flatnonzero(in_way):
         send_aside(ctx, fleet.robots[idle[int(k)]], paths)
 
@@ -78,10 +80,10 @@ def send_aside(ctx: Context, r: RobotRun, paths: list[PathInUse] | None = None) 
     cand = np.vstack([c + radius * circle for radius in p.aside_rings_m])
     ok = ctx.maps.free(cand)
     margin = np.full(len(cand), np.inf)  # least clearance to a path, less its need
-    for path, need, who in paths:
-        if r.index in who:
-            continue
-        margin = np.minimum(margin, polyline_distance(cand, path) - need)
+    theirs = [(path, need) for path, need, who in paths if r.index not in who]
+    if theirs:
+        dist = polylines_distance(cand, [path for path, _ in theirs])
+        margin = (dist - np.array([need for _, need in theirs])).min(axis=1)
     others = np.delete(fleet.estimate[:, :2], r.index, axis=0)
     if len(others):
         gaps = np.hypot(*(cand[:, None, :] - others[None]).transpose(2, 0, 1))

@@ -121,3 +121,18 @@ def test_collisions_are_counted_once_per_contact() -> None:
         w.step(np.array([[0.3, 0.0], [0, 0], [0, 0], [0, 0]]))
     assert w.collisions.robot_obstacle == 1
     assert w.collisions.as_dict()["robot_robot"] == 0
+
+
+def test_distances_to_many_polylines_at_once_match_one_at_a_time() -> None:
+    """``polylines_distance`` (one pass over every path's segments, in chunks) is
+    ``polyline_distance`` path by path, single-point paths included."""
+    from sim.geometry import polyline_distance, polylines_distance
+
+    rng = np.random.default_rng(5)
+    paths = [rng.uniform(0, 20, (k, 2)) for k in (1, 2, 5, 1, 12, 3)]
+    points = rng.uniform(-2, 22, (57, 2))
+    want = np.column_stack([polyline_distance(points, q) for q in paths])
+    for chunk in (1 << 20, 40, 1):
+        got = polylines_distance(points, paths, chunk=chunk)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    assert polylines_distance(points, []).shape == (57, 0)

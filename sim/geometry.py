@@ -362,4 +362,3 @@ def polylines_distance(
         dist = np.hypot(*(pp[:, None, :] - closest).transpose(2, 0, 1))
         out[i : i + step] = np.minimum.reduceat(dist, starts, axis=1)
     return out
-

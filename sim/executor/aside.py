@@ -64,9 +64,8 @@ def move_aside(ctx: Context) -> None:
         for k in who:  # a robot is never in its own way
             if k in where:
                 near[where[k], j] = False
-    in_way = near.any(axis=1)
-    for k in np.flatnonzero(in_way):
-        send_aside(ctx, fleet.robots[idle[int(k)]], paths)
+    for i in np.flatnonzero(near.any(axis=1)).tolist():
+        send_aside(ctx, fleet.robots[idle[i]], paths)
 
 
 def send_aside(ctx: Context, r: RobotRun, paths: list[PathInUse] | None = None) -> None:

@@ -43,6 +43,12 @@ class ServiceMetrics:
             "Tasks accepted by POST /v1/tasks.",
             registry=self.registry,
         )
+        self.task_writes = Counter(
+            "dispatcher_task_writes_total",
+            "Transactions that stored new tasks: requests that arrive together "
+            "share one.",
+            registry=self.registry,
+        )
         self.queue_depth = Gauge(
             "dispatcher_queue_depth",
             "Tasks waiting for the next batch.",

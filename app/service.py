@@ -42,6 +42,7 @@ from app.errors import (
     ServiceError,
     invalid_field,
 )
+from app.group_commit import GroupCommit
 from app.ha import add_command
 from app.lease import NotLeader
 from app.metrics import ServiceMetrics
@@ -58,6 +59,7 @@ log = logging.getLogger("dispatcher.service")
 
 # Core statements, compiled once: the ORM's per-call work is most of a POST's cost
 _INSERT_TASK = insert(table(TaskRow)).returning(table(TaskRow).c.seq)
+_INSERT_TASKS = insert(table(TaskRow))  # several at once, none with labels
 _INSERT_LABEL = insert(table(TaskLabelRow))
 _INSERT_IDEMPOTENCY = insert(table(IdempotencyRow))
 _INSERT_EVENT = insert(table(EventRow))
@@ -205,6 +207,18 @@ def _overloaded(open_tasks: int, limit: int, asked: int) -> Overloaded:
     )
 
 
+@dataclass(frozen=True)
+class _Accepted:
+    """The tasks of one request, checked and counted open, not stored yet."""
+
+    bodies: Sequence[TaskIn]
+    specs: list[TaskSpec]
+    rows: list[dict[str, Any]]
+    key: str | None
+    digest: str
+    at: datetime
+
+
 class TaskService:
     """Task submission and robot maintenance over a runtime and its database."""
 
@@ -221,6 +235,7 @@ class TaskService:
         self.shared = shared  # other instances may lead: store commands for them
         self.engine = runtime.engine
         self.lock = lock
+        self._group: GroupCommit[_Accepted, list[TaskOut]] = GroupCommit(self._commit)
         self.metrics = metrics
         self.subscriptions = subscriptions
         self.admission = admission or Admission()
@@ -261,12 +276,36 @@ class TaskService:
         tasks, replayed = self._accept([body], idempotency_key, digest, batch=False)
         return tasks[0], replayed
 
+    async def submit_async(
+        self, body: TaskIn, idempotency_key: str | None = None
+    ) -> tuple[TaskOut, bool]:
+        """:meth:`submit` from a handler on the event loop: the tasks of requests
+        that arrive together are stored in one transaction (:class:`GroupCommit`),
+        each answered once its own are committed."""
+        digest = _digest(body.model_dump(mode="json"))
+        tasks, replayed = await self._accept_async(
+            [body], idempotency_key, digest, batch=False
+        )
+        return tasks[0], replayed
+
     def submit_batch(
         self, bodies: Sequence[TaskIn], idempotency_key: str | None = None
     ) -> tuple[list[TaskOut], bool]:
         """Store every task of a batch in one transaction, or none: any bad item is
         an :class:`InvalidField` whose ``loc`` holds its index. Idempotent as
         :meth:`submit`."""
+        digest = self._batch_digest(bodies)
+        return self._accept(bodies, idempotency_key, digest, batch=True)
+
+    async def submit_batch_async(
+        self, bodies: Sequence[TaskIn], idempotency_key: str | None = None
+    ) -> tuple[list[TaskOut], bool]:
+        """:meth:`submit_batch` from the event loop, grouped as
+        :meth:`submit_async`; a batch is still all stored or none."""
+        digest = self._batch_digest(bodies)
+        return await self._accept_async(bodies, idempotency_key, digest, batch=True)
+
+    def _batch_digest(self, bodies: Sequence[TaskIn]) -> str:
         limit = self.admission.max_batch
         if len(bodies) > limit:
             raise invalid_field(
@@ -274,8 +313,7 @@ class TaskService:
                 f"a batch holds at most {limit} tasks, this one {len(bodies)}",
                 "too_long",
             )
-        digest = _digest({"batch": [b.model_dump(mode="json") for b in bodies]})
-        return self._accept(bodies, idempotency_key, digest, batch=True)
+        return _digest({"batch": [b.model_dump(mode="json") for b in bodies]})
 
     def _accept(
         self,
@@ -289,21 +327,42 @@ class TaskService:
         storing it fails if it was seen (unique), and only then, or when the body
         is refused now (the map or the backlog changed since), is it replayed."""
         try:
-            return self._create(bodies, key, digest, batch), False
+            return self._commit([self._prepare(bodies, key, digest, batch)])[0], False
         except (IntegrityError, InvalidField, Overloaded):
-            if key is not None:
-                existing = self._replay(key, digest)
-                if existing is not None:
-                    return existing, True
-            raise
+            existing = self._replayed(key, digest)
+            if existing is None:
+                raise
+            return existing, True
 
-    def _create(
+    async def _accept_async(
         self,
         bodies: Sequence[TaskIn],
         key: str | None,
         digest: str,
         batch: bool,
-    ) -> list[TaskOut]:
+    ) -> tuple[list[TaskOut], bool]:
+        """:meth:`_accept`, its write grouped with others on the event loop."""
+        try:
+            return await self._group(self._prepare(bodies, key, digest, batch)), False
+        except (IntegrityError, InvalidField, Overloaded):
+            existing = self._replayed(key, digest)
+            if existing is None:
+                raise
+            return existing, True
+
+    def _replayed(self, key: str | None, digest: str) -> list[TaskOut] | None:
+        """The tasks an earlier request with ``key`` made, if any."""
+        return None if key is None else self._replay(key, digest)
+
+    def _prepare(
+        self,
+        bodies: Sequence[TaskIn],
+        key: str | None,
+        digest: str,
+        batch: bool,
+    ) -> _Accepted:
+        """The tasks checked and counted open (:class:`Overloaded` past the
+        backlog), not stored yet."""
         specs = [
             self.spec(
                 "t-" + uuid.uuid4().hex[:16],
@@ -323,58 +382,71 @@ class TaskService:
             _row_values(spec, body, at)
             for spec, body in zip(specs, bodies, strict=True)
         ]
+        return _Accepted(bodies, specs, rows, key, digest, at)
+
+    def _commit(self, items: Sequence[_Accepted]) -> list[list[TaskOut]]:
+        """Store ``items`` in one transaction and hand them to the runtime; their
+        tasks as answered. A lone item that fails is no longer counted open."""
         try:
-            self._store(rows, bodies, key, digest, at)
+            self._store(items)
         except BaseException:
-            self.runtime.release(n)
+            if len(items) == 1:
+                self.runtime.release(len(items[0].rows))
             raise
         if self.metrics is not None:
-            self.metrics.tasks_created.inc(n)
+            self.metrics.task_writes.inc()
+        return [self._stored(item) for item in items]
+
+    def _stored(self, item: _Accepted) -> list[TaskOut]:
+        if self.metrics is not None:
+            self.metrics.tasks_created.inc(len(item.rows))
         jobs = [
             (spec, tuple(body.assign_to) if body.assign_to else None)
-            for spec, body in zip(specs, bodies, strict=True)
+            for spec, body in zip(item.specs, item.bodies, strict=True)
         ]
         self.runtime.post(lambda sim: self._admit(sim, jobs))
-        return [task_out(SimpleNamespace(**_NOT_YET, **values)) for values in rows]
+        return [task_out(SimpleNamespace(**_NOT_YET, **v)) for v in item.rows]
 
-    def _store(
-        self,
-        rows: list[dict[str, Any]],
-        bodies: Sequence[TaskIn],
-        key: str | None,
-        digest: str,
-        at: Any,
-    ) -> None:
-        """One transaction: the tasks, their labels, the idempotency key, their
+    def _store(self, items: Sequence[_Accepted]) -> None:
+        """One transaction: the tasks, their labels, the idempotency keys, their
         ``created`` events and the webhook deliveries those cause."""
         sim_time = self.runtime.snapshot.time
+        rows = [values for item in items for values in item.rows]
         with self.lock, self.engine.begin() as conn:
-            for values, body in zip(rows, bodies, strict=True):
-                seq = conn.execute(_INSERT_TASK, values).scalar_one()
-                if body.labels:
-                    conn.execute(
-                        _INSERT_LABEL,
-                        [
-                            {"task_seq": seq, "key": k, "value": v}
-                            for k, v in body.labels.items()
-                        ],
-                    )
-            if key is not None:
-                conn.execute(
-                    _INSERT_IDEMPOTENCY,
-                    {
-                        "key": key,
-                        "request_hash": digest,
-                        "task_id": rows[0]["id"],
-                        "task_ids": [r["id"] for r in rows] if len(rows) > 1 else None,
-                        "created_at": at,
-                    },
-                )
+            if any(body.labels for item in items for body in item.bodies):
+                for item in items:
+                    for values, body in zip(item.rows, item.bodies, strict=True):
+                        seq = conn.execute(_INSERT_TASK, values).scalar_one()
+                        if body.labels:
+                            conn.execute(
+                                _INSERT_LABEL,
+                                [
+                                    {"task_seq": seq, "key": k, "value": v}
+                                    for k, v in body.labels.items()
+                                ],
+                            )
+            else:
+                conn.execute(_INSERT_TASKS, rows)
+            keys = [
+                {
+                    "key": item.key,
+                    "request_hash": item.digest,
+                    "task_id": item.rows[0]["id"],
+                    "task_ids": [r["id"] for r in item.rows]
+                    if len(item.rows) > 1
+                    else None,
+                    "created_at": item.at,
+                }
+                for item in items
+                if item.key is not None
+            ]
+            if keys:
+                conn.execute(_INSERT_IDEMPOTENCY, keys)
             conn.execute(
                 _INSERT_EVENT,
                 [
                     {
-                        "at": at,
+                        "at": values["created_at"],
                         "sim_time": sim_time,
                         "kind": "created",
                         "task_id": values["id"],
@@ -384,12 +456,13 @@ class TaskService:
                     for values in rows
                 ],
             )
-            write_deliveries(
-                conn,
-                self.subscriptions,
-                [_created_hook(values, sim_time) for values in rows],
-                at,
-            )
+            for item in items:
+                write_deliveries(
+                    conn,
+                    self.subscriptions,
+                    [_created_hook(values, sim_time) for values in item.rows],
+                    item.at,
+                )
             if self.shared:  # whichever instance leads admits them from here
                 add_command(conn, "admit", {"tasks": [r["id"] for r in rows]})
 

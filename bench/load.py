@@ -77,6 +77,17 @@ def post_histogram(base: str) -> dict[float, float]:
     return out
 
 
+def task_writes(base: str) -> tuple[float, float]:
+    """(tasks created, transactions that stored them) from ``/metrics``; zeros
+    where the tree counts no such transactions."""
+    got = {"dispatcher_tasks_created_total": 0.0, "dispatcher_task_writes_total": 0.0}
+    for line in httpx.get(f"{base}/metrics", timeout=10).text.splitlines():
+        name, _, value = line.partition(" ")
+        if name in got:
+            got[name] = float(value)
+    return got["dispatcher_tasks_created_total"], got["dispatcher_task_writes_total"]
+
+
 def server_p99(before: dict[float, float], after: dict[float, float]) -> str:
     """The bucket the 99th percentile of the server-side times falls in."""
     bounds = sorted(after)
@@ -155,6 +166,7 @@ def main() -> int:
         assert server.proc is not None
         server_cpu0 = cpu_s(server.proc.pid)
         hist0 = post_histogram(server.base)
+        writes0 = task_writes(server.base)
         client_cpu0 = time.process_time()
         latencies: list[float] = []
         ids: list[str] = []
@@ -222,6 +234,7 @@ def main() -> int:
         sim_wall = time.monotonic() - t_start
         server_cpu = cpu_s(server.proc.pid) - server_cpu0
         hist1 = post_histogram(server.base)
+        writes1 = task_writes(server.base)
         client_cpu = time.process_time() - client_cpu0
         time.sleep(2.0)  # the last commands reach the runtime
         stored: Counter[str] = Counter()
@@ -268,6 +281,12 @@ def main() -> int:
         "POST latency as the server timed it (arrival to last byte sent): p99 "
         + server_p99(hist0, hist1)
     )
+    made, writes = (b - a for a, b in zip(writes0, writes1, strict=True))
+    if writes:
+        print(
+            f"tasks stored per transaction: {made / writes:.2f} "
+            f"({made:.0f} tasks in {writes:.0f} transactions)"
+        )
     print(
         f"stored {sum(stored.values())} tasks, {len(stored)} distinct; 201s not "
         f"stored exactly once: {len(missing)}; by status {dict(statuses)}"

@@ -72,8 +72,9 @@ async def create_task(
     ``Idempotency-Key`` with the same body returns the same task.
 
     Runs on the event loop: its database work is one short local transaction,
-    cheaper than the hand-off to a worker thread it would otherwise take."""
-    task, replayed = service.submit(body, idempotency_key)
+    shared with the requests that arrive with it, cheaper than the hand-off to a
+    worker thread it would otherwise take."""
+    task, replayed = await service.submit_async(body, idempotency_key)
     return _created(task.model_dump_json(), replayed)
 
 
@@ -93,7 +94,7 @@ async def create_tasks(
     a 422 whose ``loc`` holds its index). Urgent items are auctioned at once, as
     single tasks are. The same ``Idempotency-Key`` with the same body returns the
     same tasks."""
-    tasks, replayed = service.submit_batch(body.tasks, idempotency_key)
+    tasks, replayed = await service.submit_batch_async(body.tasks, idempotency_key)
     return _created(BatchOut(tasks=tasks).model_dump_json(), replayed)
 
 

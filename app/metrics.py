@@ -67,6 +67,13 @@ class ServiceMetrics:
             "Wall time of the last control tick.",
             registry=self.registry,
         )
+        self.tick_duration = Histogram(
+            "dispatcher_tick_duration_seconds",
+            "Wall time of each control tick (at 20 Hz a tick past 0.05 s puts the "
+            "simulation behind, made up after).",
+            buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0),
+            registry=self.registry,
+        )
         self.battery = Gauge(
             "dispatcher_robot_battery",
             "State of charge of each robot, 0 to 1 (with a battery model).",

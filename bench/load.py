@@ -77,6 +77,33 @@ def post_histogram(base: str) -> dict[float, float]:
     return out
 
 
+def tick_histogram(base: str) -> dict[float, float]:
+    """The runtime's tick durations: cumulative counts by bucket bound (s), from
+    ``/metrics`` (empty where the tree has no such histogram)."""
+    out: dict[float, float] = {}
+    for line in httpx.get(f"{base}/metrics", timeout=10).text.splitlines():
+        if line.startswith("dispatcher_tick_duration_seconds_bucket"):
+            le = line.split('le="')[1].split('"')[0]
+            bound = math.inf if le == "+Inf" else float(le)
+            out[bound] = float(line.rsplit(" ", 1)[1])
+    return out
+
+
+def tick_summary(before: dict[float, float], after: dict[float, float]) -> str:
+    """How many ticks ran past the control period, and the longest's bucket."""
+    bounds = sorted(after)
+    counts = [after[b] - before.get(b, 0.0) for b in bounds]
+    if not counts or counts[-1] <= 0:
+        return "no ticks counted"
+    total = counts[-1]
+    late = total - next((c for b, c in zip(bounds, counts, strict=True) if b >= 0.05))
+    longest = next(b for b, c in zip(bounds, counts, strict=True) if c >= total)
+    return (
+        f"{total:.0f} ticks, {late:.0f} past 50 ms, the longest <= "
+        f"{'inf' if math.isinf(longest) else f'{1000 * longest:g} ms'}"
+    )
+
+
 def task_writes(base: str) -> tuple[float, float]:
     """(tasks created, transactions that stored them) from ``/metrics``; zeros
     where the tree counts no such transactions."""
@@ -167,6 +194,7 @@ def main() -> int:
         server_cpu0 = cpu_s(server.proc.pid)
         hist0 = post_histogram(server.base)
         writes0 = task_writes(server.base)
+        ticks0 = tick_histogram(server.base)
         client_cpu0 = time.process_time()
         latencies: list[float] = []
         ids: list[str] = []
@@ -235,6 +263,7 @@ def main() -> int:
         server_cpu = cpu_s(server.proc.pid) - server_cpu0
         hist1 = post_histogram(server.base)
         writes1 = task_writes(server.base)
+        ticks1 = tick_histogram(server.base)
         client_cpu = time.process_time() - client_cpu0
         time.sleep(2.0)  # the last commands reach the runtime
         stored: Counter[str] = Counter()
@@ -264,9 +293,11 @@ def main() -> int:
         f"{client_cpu / sim_wall:.2f} of a core (they share this 2-vCPU machine)"
     )
     print(
-        f"simulation ran {sim_s:.0f} s in {sim_wall:.1f} s: {sim_s / sim_wall:.1f}x "
+        f"simulation ran {sim_s:.1f} s in {sim_wall:.1f} s: {sim_s / sim_wall:.2f}x "
         f"real time (asked {args.speed:g}x)"
     )
+    if ticks1:
+        print(f"runtime ticks over the posting: {tick_summary(ticks0, ticks1)}")
     missing = [i for i in ids if stored[i] != 1]
     print(
         f"posted {len(ids)} of {args.tasks} in {wall:.1f} s "

@@ -58,6 +58,9 @@ __all__ = ["Drivers", "Runtime", "spec_of_row"]
 
 log = logging.getLogger("dispatcher.runtime")
 PRUNE_EVERY_S = 60.0  # simulated seconds between prunes of the event log
+# a hitch (a tick of many robots starting at once) is made up afterwards; behind by
+# more than this (wall s: the machine cannot keep the speed) the clock lets it go
+MAX_LAG_S = 5.0
 T = TypeVar("T")
 
 
@@ -392,7 +395,7 @@ class Runtime:
         while not self._stop.is_set():
             idle = self.paused or self.speed <= 0
             self._run_commands(write=idle)
-            if self.paused or self.speed <= 0:
+            if idle:
                 self._stop.wait(0.05)
                 next_at = time.perf_counter()
                 continue
@@ -412,7 +415,7 @@ class Runtime:
                 # behind schedule (a high speed): still hand the interpreter to the
                 # request handlers between ticks, so the API is not starved
                 time.sleep(0.001)
-                if delay < -1.0:
+                if delay < -MAX_LAG_S:
                     next_at = time.perf_counter()  # do not try to catch up
 
     def _fenced(self) -> None:
@@ -530,7 +533,10 @@ class Runtime:
             if self.sim.time - self._last_prune > PRUNE_EVERY_S:
                 self._last_prune = self.sim.time
                 self.prune()
-        self.tick_s.append(time.perf_counter() - t0)
+        spent = time.perf_counter() - t0
+        self.tick_s.append(spent)
+        if self.metrics is not None:
+            self.metrics.tick_duration.observe(spent)
         if len(self.tick_s) > 10_000:
             del self.tick_s[:5_000]
         if self.on_tick is not None:

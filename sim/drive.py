@@ -21,10 +21,12 @@ from control import DiffDrive
 from sim import drive_kernel
 
 __all__ = [
+    "BODY_REACH",
     "OBSTACLE",
     "RACK",
     "ROBOT",
     "DriveParams",
+    "body_rows",
     "closest_velocities",
     "closest_velocity",
     "drive_command",
@@ -36,7 +38,8 @@ __all__ = [
 @dataclass(frozen=True)
 class DriveParams:
     """Cruise speed (m/s), gains, lookahead (m) and safety distances (m) measured from
-    the control point: to obstacle and rack surfaces, and to other robots' centres."""
+    the control point: to obstacle and rack surfaces, and to other robots' centres;
+    ``body_safety`` from the robot's own centre to theirs."""
 
     cruise_speed: float = 0.8
     turn_gain: float = 2.0
@@ -47,6 +50,9 @@ class DriveParams:
     robot_safety: float = 1.45
     avoid_gain: float = 1.0
     keep_right: float = 0.3
+    # body centre to body centre (0: off): the control point keeps robot_safety,
+    # but a robot backing or swinging round a turn moves its body, not the point
+    body_safety: float = 0.0
 
 
 def closest_velocity(
@@ -173,6 +179,30 @@ def lookahead_point(
         k += 1
 
 
+BODY_REACH = 0.5  # m past body_safety: nearer robots get a body row
+
+
+def body_rows(
+    body: np.ndarray,
+    c: float,
+    s: float,
+    others: np.ndarray,
+    safety: float,
+    gain: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``n . pdot >= bound`` keeping the body at ``body`` (heading ``(c, s)``)
+    ``safety`` from the robot centres ``others`` within reach: the body moves at
+    ``v h`` with ``v = h . pdot``, so the row's normal is ``(u . h) h`` for ``u`` the
+    unit vector from the other robot. Rows for robots abeam (no such motion) are
+    left out."""
+    diff = body - others
+    dist = np.hypot(diff[:, 0], diff[:, 1])
+    proj = (diff[:, 0] * c + diff[:, 1] * s) / np.maximum(dist, 1e-9)
+    keep = (dist < safety + BODY_REACH) & (np.abs(proj) >= 1e-6)
+    normals = np.column_stack([proj[keep] * c, proj[keep] * s])
+    return normals, -gain * (dist[keep] - safety)
+
+
 def drive_command(
     pose: np.ndarray,
     target: np.ndarray | None,
@@ -243,6 +273,12 @@ def drive_command(
         n = diff / np.maximum(dist, 1e-9)[:, None]
         normals.append(n)
         bounds.append(-params.avoid_gain * (dist - safety))
+    if params.body_safety > 0 and len(others):
+        bn, bb = body_rows(
+            np.array([x, y]), c, s, others, params.body_safety, params.avoid_gain
+        )
+        normals.append(bn)
+        bounds.append(bb)
     wa, wb = _wheel_rows(theta, model)
     a = np.vstack([*normals, wa]) if normals else wa
     b = np.concatenate([*bounds, wb]) if bounds else wb
@@ -344,11 +380,12 @@ def _param_table(params: list[DriveParams]) -> np.ndarray:
                 p.obstacle_safety,
                 p.rack_safety,
                 p.robot_safety,
+                p.body_safety,
             ]
             for p in params
         ],
         dtype=float,
-    ).reshape(-1, 8)
+    ).reshape(-1, 9)
 
 
 def drive_commands(
@@ -434,21 +471,37 @@ def drive_commands(
         np.maximum.at(push, o[near], 1.0 - rd[near] / 3.0)
         wanted += (keep * push)[:, None] * np.column_stack([s, -c])
 
-    # constraint rows, padded per robot; the four wheel rows last
-    order = np.argsort(owner, kind="stable")
-    owner, pts, kind = owner[order], pts[order], kind[order]
-    counts = np.bincount(owner, minlength=n)
-    k = int(counts.max()) if len(owner) else 0
-    slot = np.arange(len(owner)) - np.repeat(np.cumsum(counts) - counts, counts)
+    # constraint rows, padded per robot: each one's point rows, then its body rows,
+    # the four wheel rows last
+    diff = p[owner] - pts
+    dd = np.hypot(diff[:, 0], diff[:, 1])
+    row_n = diff / np.maximum(dd, 1e-9)[:, None]
+    row_b = -avoid[owner] * (dd - tab[owner, 5 + kind])
+    row_o = owner
+    body = np.flatnonzero((kind == ROBOT) & (tab[owner, 8] > 0))
+    if len(body):
+        o = owner[body]
+        safety = tab[o, 8]
+        g = poses[o, :2] - pts[body]
+        gd = np.hypot(g[:, 0], g[:, 1])
+        proj = (g[:, 0] * c[o] + g[:, 1] * s[o]) / np.maximum(gd, 1e-9)
+        near = (gd < safety + BODY_REACH) & (np.abs(proj) >= 1e-6)
+        o, proj = o[near], proj[near]
+        row_n = np.vstack([row_n, np.column_stack([proj * c[o], proj * s[o]])])
+        row_b = np.concatenate([row_b, -avoid[o] * (gd[near] - safety[near])])
+        row_o = np.concatenate([row_o, o])
+    order = np.argsort(row_o, kind="stable")
+    row_o, row_n, row_b = row_o[order], row_n[order], row_b[order]
+    counts = np.bincount(row_o, minlength=n)
+    k = int(counts.max()) if len(row_o) else 0
+    slot = np.arange(len(row_o)) - np.repeat(np.cumsum(counts) - counts, counts)
     normals = np.zeros((n, k + 4, 2))
     bounds = np.full((n, k + 4), -1.0)
     valid = np.zeros((n, k + 4), dtype=bool)
-    if len(owner):
-        diff = p[owner] - pts
-        dd = np.hypot(diff[:, 0], diff[:, 1])
-        normals[owner, slot] = diff / np.maximum(dd, 1e-9)[:, None]
-        bounds[owner, slot] = -avoid[owner] * (dd - tab[owner, 5 + kind])
-        valid[owner, slot] = True
+    if len(row_o):
+        normals[row_o, slot] = row_n
+        bounds[row_o, slot] = row_b
+        valid[row_o, slot] = True
     v_row = np.column_stack([c, s])
     w_row = np.column_stack([-s, c]) / off
     half = model.wheel_base / 2

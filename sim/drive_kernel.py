@@ -19,6 +19,7 @@ __all__ = ["kernel", "lookahead", "remaining", "warm"]
 
 _BEHIND = 0.8 * math.pi  # sim.drive.BEHIND
 _ROBOT = 2  # sim.drive.ROBOT
+_BODY_REACH = 0.5  # sim.drive.BODY_REACH
 
 
 def _closest(
@@ -119,7 +120,7 @@ def _drive(
     turning: np.ndarray,
     has_turning: bool,
 ) -> np.ndarray:
-    """:func:`sim.drive.drive_commands` robot by robot; ``tab`` ``(n, 8)`` each
+    """:func:`sim.drive.drive_commands` robot by robot; ``tab`` ``(n, 9)`` each
     robot's row of the parameter table."""
     n = poses.shape[0]
     out = np.zeros((n, 2))
@@ -133,7 +134,7 @@ def _drive(
     for q in range(owner.shape[0]):
         mine[fill[owner[q]]] = q
         fill[owner[q]] += 1
-    width = int(counts.max()) + 4
+    width = 2 * int(counts.max()) + 4  # point rows, body rows, wheel rows
     ax = np.empty(width)
     ay = np.empty(width)
     b = np.empty(width)
@@ -196,6 +197,21 @@ def _drive(
             ax[m], ay[m] = g0 / scale, g1 / scale
             b[m] = -avoid * (dd - tab[i, 5 + kind[e]])
             m += 1
+        body = tab[i, 8]
+        if body > 0:
+            # the body's own rows (see sim.drive.body_rows)
+            for q in range(lo, hi):
+                e = mine[q]
+                if kind[e] != _ROBOT:
+                    continue
+                g0, g1 = poses[i, 0] - pts[e, 0], poses[i, 1] - pts[e, 1]
+                dd = math.hypot(g0, g1)
+                proj = (g0 * c + g1 * s) / max(dd, 1e-9)
+                if dd >= body + _BODY_REACH or abs(proj) < 1e-6:
+                    continue
+                ax[m], ay[m] = proj * c, proj * s
+                b[m] = -avoid * (dd - body)
+                m += 1
         k = m
         vr0, vr1 = c, s
         wr0, wr1 = -s / offset, c / offset
@@ -324,7 +340,7 @@ def _trial(
         np.zeros((1, 3)),
         one,
         np.zeros(1, np.bool_),
-        np.ones((1, 8)),
+        np.ones((1, 9)),
         0.1,
         0.2,
         1.0,

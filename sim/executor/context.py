@@ -31,6 +31,12 @@ class Context:
     @cached_property
     def planned_drive(self) -> DriveParams:
         """How a robot drives a planned path: the plan keeps robots a cell apart, so
-        it needs less room round others and no keep-right swerve."""
+        it needs less room round others and no keep-right swerve; its body keeps
+        ``traffic_body_gap_m`` from theirs while it backs or turns in its cell."""
         p = self.params
-        return replace(p.drive, robot_safety=p.traffic_robot_safety, keep_right=0.0)
+        return replace(
+            p.drive,
+            robot_safety=p.traffic_robot_safety,
+            keep_right=0.0,
+            body_safety=2 * self.fleet.world.radius + p.traffic_body_gap_m,
+        )

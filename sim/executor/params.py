@@ -84,6 +84,7 @@ class ExecutorParams:
     traffic_reach: float = 0.4  # of a cell: this close to the next, the move is made
     traffic_gate_m: float = 1.0  # someone this close to a cell's centre: do not enter
     traffic_robot_safety: float = 1.05  # robot_safety when driving a planned path
+    traffic_body_gap_m: float = 0.05  # kept between two bodies on a planned path
     traffic_max_expansions: int = 1500  # per agent and window
     # guided PIBT ("pibt")
     # a move against its soft one-way lane (1: no lanes). 1 by default: lanes at 3

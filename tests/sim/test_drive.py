@@ -183,3 +183,45 @@ def test_a_target_behind_is_turned_to_the_way_the_robot_already_turns() -> None:
     side = np.array([0.0, -2.0])  # well off the back: the shorter way, as before
     u = drive_command(pose, side, False, HUSKY, DriveParams(), none, none, none, 1.0)
     assert u[1] < 0.0
+
+
+@pytest.mark.parametrize("body_safety", [0.0, 1.05])
+def test_two_neighbours_turning_round_keep_their_bodies_apart(
+    body_safety: float,
+) -> None:
+    """Two robots a cell (1.25 m) apart, both facing east, both sent west: each
+    swings its body toward the other as it turns round (the control point, a
+    wheel offset ahead, keeps its margin; the body behind it does not). With
+    ``body_safety`` the bodies keep it; without, they touch (bodies 1 m wide)."""
+    from control import integrate
+
+    params = DriveParams(robot_safety=1.05, keep_right=0.0, body_safety=body_safety)
+    poses = np.array([[8.125, 55.625, 0.0], [8.125, 54.375, 0.0]])
+    targets = np.array([[5.625, 55.625], [5.625, 54.375]])
+    turning = np.array([-1.0, 1.0])  # mirrored: they turn toward each other
+    closest = math.inf
+    for _ in range(120):  # 6 s at 20 Hz
+        cmds = []
+        for i in range(2):
+            cmds.append(
+                drive_command(
+                    poses[i],
+                    targets[i],
+                    False,
+                    HUSKY,
+                    params,
+                    np.zeros((0, 2)),
+                    np.zeros((0, 2)),
+                    poses[1 - i, :2][None, :],
+                    float(turning[i]),
+                )
+            )
+        cmd = np.array(cmds)
+        turning = cmd[:, 1]
+        poses = integrate(poses, cmd, 0.05)
+        closest = min(closest, float(np.hypot(*(poses[0, :2] - poses[1, :2]))))
+    assert (poses[:, 0] < 7.0).all()  # both went west
+    if body_safety:
+        assert closest >= 1.0
+    else:
+        assert closest < 1.0  # the graze this guards against

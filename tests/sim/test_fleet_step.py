@@ -13,6 +13,7 @@ from control import DiffDrive, offset_points
 from sim import drive_kernel, generate_scenario
 from sim.drive import (
     BEHIND,
+    BODY_REACH,
     OBSTACLE,
     RACK,
     ROBOT,
@@ -28,7 +29,11 @@ from sim.geometry import closest_on_rects
 from sim.neighbours import RackIndex, pairs_near, pairs_within
 
 MODEL = DiffDrive(0.1, 0.5, 0.2, 10.0)
-PARAMS = [DriveParams(), DriveParams(robot_safety=1.1, keep_right=0.0)]
+PARAMS = [
+    DriveParams(),
+    DriveParams(robot_safety=1.1, keep_right=0.0),
+    DriveParams(robot_safety=1.05, keep_right=0.0, body_safety=1.05),  # planned
+]
 
 
 def _case(rng: np.random.Generator) -> tuple:
@@ -46,7 +51,7 @@ def _case(rng: np.random.Generator) -> tuple:
     targets[on_goal] = offset_points(poses[on_goal], MODEL.offset) + rng.normal(
         0, 0.1, (int(on_goal.sum()), 2)
     )
-    which = rng.integers(0, 2, n)
+    which = rng.integers(0, len(PARAMS), n)
     per = []
     for i in range(n):
         d = np.hypot(*(poses[:, :2] - poses[i, :2]).T)
@@ -94,6 +99,7 @@ def test_compiled_drive_gives_the_numpy_drive_commands(seed: int) -> None:
     the usual case and the rare ones (inside margins, every pair tried)."""
     assert drive_kernel.kernel() is not None
     assert (drive_kernel._BEHIND, drive_kernel._ROBOT) == (BEHIND, ROBOT)
+    assert drive_kernel._BODY_REACH == BODY_REACH
     rng = np.random.default_rng(100 + seed)
     moved = 0
     for _ in range(60):

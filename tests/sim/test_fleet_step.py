@@ -126,7 +126,9 @@ def test_where_numba_cannot_compile_the_numpy_drive_runs_with_a_warning(
 
     monkeypatch.setattr(numba, "njit", broken)
     monkeypatch.setattr(drive_kernel, "_loaded", False)
-    monkeypatch.setattr(drive_kernel, "_kernel", None)
+    # every kernel the loader sets, so later tests get the compiled ones back
+    for name in ("_kernel", "_look", "_rest"):
+        monkeypatch.setattr(drive_kernel, name, None)
     with pytest.warns(RuntimeWarning, match="numpy drive runs: cannot cache"):
         assert drive_kernel.kernel() is None
     rng = np.random.default_rng(5)

@@ -82,15 +82,14 @@ def task_of(world: World, spec: TaskSpec, what: str | None = None) -> Task:
             f"needs {spec.robots_required} robots but the fleet has "
             f"{len(world.robots)}",
         )
-    joiners = (
-        [r.id for r in world.robots if r.teams] if spec.robots_required > 1 else ()
-    )
-    if spec.robots_required > 1 and spec.robots_required > len(joiners):
-        raise InfeasibleTask(
-            spec.id,
-            f"needs {spec.robots_required} robots in a team but only "
-            f"{len(joiners)} can join one (VDA 5050 vehicles work alone)",
-        )
+    if spec.robots_required > 1:
+        joiners = sum(1 for r in world.robots if r.teams)
+        if spec.robots_required > joiners:
+            raise InfeasibleTask(
+                spec.id,
+                f"needs {spec.robots_required} robots in a team but only "
+                f"{joiners} can join one (VDA 5050 vehicles work alone)",
+            )
     return Task(
         spec.id,
         spec.pickup,

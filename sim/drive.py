@@ -184,23 +184,25 @@ BODY_REACH = 0.5  # m past body_safety: nearer robots get a body row
 
 def body_rows(
     body: np.ndarray,
-    c: float,
-    s: float,
+    c: np.ndarray | float,
+    s: np.ndarray | float,
     others: np.ndarray,
-    safety: float,
-    gain: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Rows ``n . pdot >= bound`` keeping the body at ``body`` (heading ``(c, s)``)
-    ``safety`` from the robot centres ``others`` within reach: the body moves at
-    ``v h`` with ``v = h . pdot``, so the row's normal is ``(u . h) h`` for ``u`` the
-    unit vector from the other robot. Rows for robots abeam (no such motion) are
-    left out."""
+    safety: np.ndarray | float,
+    gain: np.ndarray | float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows ``n . pdot >= bound`` keeping each body ``body`` ``(m, 2)`` (heading
+    ``(c, s)``) ``safety`` from the robot centre ``others`` ``(m, 2)`` beside it,
+    pair by pair (scalars serve every pair): the body moves at ``v h`` with
+    ``v = h . pdot``, so the row's normal is ``(u . h) h`` for ``u`` the unit vector
+    from the other robot. Only pairs within reach, and not abeam (no such motion),
+    get a row: ``(normals, bounds, which pairs)``."""
     diff = body - others
     dist = np.hypot(diff[:, 0], diff[:, 1])
     proj = (diff[:, 0] * c + diff[:, 1] * s) / np.maximum(dist, 1e-9)
     keep = (dist < safety + BODY_REACH) & (np.abs(proj) >= 1e-6)
-    normals = np.column_stack([proj[keep] * c, proj[keep] * s])
-    return normals, -gain * (dist[keep] - safety)
+    normals = np.column_stack([proj * c, proj * s])[keep]
+    bounds = (-gain * (dist - safety)) * np.ones_like(dist)
+    return normals, bounds[keep], keep
 
 
 def drive_command(
@@ -274,8 +276,8 @@ def drive_command(
         normals.append(n)
         bounds.append(-params.avoid_gain * (dist - safety))
     if params.body_safety > 0 and len(others):
-        bn, bb = body_rows(
-            np.array([x, y]), c, s, others, params.body_safety, params.avoid_gain
+        bn, bb, _ = body_rows(
+            np.array([[x, y]]), c, s, others, params.body_safety, params.avoid_gain
         )
         normals.append(bn)
         bounds.append(bb)
@@ -481,15 +483,12 @@ def drive_commands(
     body = np.flatnonzero((kind == ROBOT) & (tab[owner, 8] > 0))
     if len(body):
         o = owner[body]
-        safety = tab[o, 8]
-        g = poses[o, :2] - pts[body]
-        gd = np.hypot(g[:, 0], g[:, 1])
-        proj = (g[:, 0] * c[o] + g[:, 1] * s[o]) / np.maximum(gd, 1e-9)
-        near = (gd < safety + BODY_REACH) & (np.abs(proj) >= 1e-6)
-        o, proj = o[near], proj[near]
-        row_n = np.vstack([row_n, np.column_stack([proj * c[o], proj * s[o]])])
-        row_b = np.concatenate([row_b, -avoid[o] * (gd[near] - safety[near])])
-        row_o = np.concatenate([row_o, o])
+        bn, bb, near = body_rows(
+            poses[o, :2], c[o], s[o], pts[body], tab[o, 8], avoid[o]
+        )
+        row_n = np.vstack([row_n, bn])
+        row_b = np.concatenate([row_b, bb])
+        row_o = np.concatenate([row_o, o[near]])
     order = np.argsort(row_o, kind="stable")
     row_o, row_n, row_b = row_o[order], row_n[order], row_b[order]
     counts = np.bincount(row_o, minlength=n)

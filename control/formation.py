@@ -130,7 +130,15 @@ def nominal_carry_s(
 
 
 class FormationController:
-    """Commands ``(n, 2)`` ``[v, omega]`` for one team, tick by tick."""
+    """Commands ``(n, 2)`` ``[v, omega]`` for one team, tick by tick.
+
+    ``cooperative``: the robots outside the team keep out of its way themselves
+    (planned traffic holds its floor, and each keeps its own distance). Carrying
+    (S2), the team then keeps clear of them a level lower, with navigation: it
+    holds its shape first and moves off as a rigid body, where a robot bearing
+    down on it in the first level bent the shape (a carry's inter-distances out
+    by 10-50 mm on flow-200). Apart from this the levels are Table 2.2's.
+    """
 
     def __init__(
         self,
@@ -138,9 +146,11 @@ class FormationController:
         model: DiffDrive,
         params: ControllerParams | None = None,
         solver: HQPSolver | None = None,
+        cooperative: bool = False,
     ) -> None:
         self.formation = formation
         self.model = model
+        self.cooperative = cooperative
         self.params = params or ControllerParams()
         p = self.params
         self.solver = solver or HQPSolver()
@@ -406,18 +416,22 @@ class FormationController:
         shared = self._shared_obstacles(state, pool)
         if shared is not None:
             limits.append(shared)
+        s2 = self.stage is Stage.S2
+        later: tuple[Inequality, ...] = ()
         if others is not None and len(others[0]):
             sep = self._separation(state, others)
-            if sep is not None:
+            if sep is not None and s2 and self.cooperative:
+                later = (sep,)
+            elif sep is not None:
                 limits.append(sep)
         levels = [
             Level("formation", self.formation_task.equation(state), tuple(limits))
         ]
-        if self.stage is Stage.S2:
+        if s2:
             nav = self.navigation.equation(state, err)
             # ramp the push up: robots that held their S1 headings turn gently to follow
             ramp = min(1.0, (self.time - self._s2_since) / self.params.ramp_s)
-            levels.append(Level("navigation", nav._replace(b=nav.b * ramp)))
+            levels.append(Level("navigation", nav._replace(b=nav.b * ramp), later))
         result = self.solver.solve(2 * n, levels)
         if any(lv.status == "failed" for lv in result.levels):
             return result, np.zeros((n, 2))

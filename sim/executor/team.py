@@ -200,7 +200,12 @@ def _start_forming(ctx: Context, t: TaskRun) -> None:
     for m in t.members:
         fleet.robots[m].clear_motion()
     _relabel(ctx, t)
-    ctl = FormationController(team.formation, fleet.model, ctx.params.controller)
+    ctl = FormationController(
+        team.formation,
+        fleet.model,
+        ctx.params.controller,
+        cooperative=ctx.traffic is not None,
+    )
     team.controller = ctl
     team.planner = ctx.maps.team_planner(team.formation)
     plan_team(ctx, t)
@@ -258,9 +263,14 @@ def command(
     others = None
     idx = near.robots_near(pts, reach, t.members)
     if len(idx):
-        v = fleet.velocity[idx, 0]
-        th = fleet.estimate[idx, 2]
-        vel = np.column_stack([v * np.cos(th), v * np.sin(th)])
+        if ctx.traffic is not None:
+            # planned traffic: they keep out of the team's way themselves, so it
+            # does not flee where they head, only from where they are
+            vel = np.zeros((len(idx), 2))
+        else:
+            v = fleet.velocity[idx, 0]
+            th = fleet.estimate[idx, 2]
+            vel = np.column_stack([v * np.cos(th), v * np.sin(th)])
         others = (fleet.estimate[idx, :2], vel)
     u, rep = ctl.step(poses, fleet.world.dt, obstacles, others)
     team.last_report = rep

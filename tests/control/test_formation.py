@@ -13,6 +13,7 @@ from control import (
     Formation,
     FormationController,
     Stage,
+    integrate,
     offset_points,
     wheel_speeds,
 )
@@ -201,3 +202,34 @@ def test_nominal_carry_time_cruises_at_the_cap_then_closes_in() -> None:
     near = v / k
     assert far == pytest.approx((10.0 - near) / v + math.log(near / 0.01) / k + 1.5)
     assert nominal_carry_s(0.005, p, 0.01) == pytest.approx(0.5 * p.ramp_s)
+
+
+def test_cooperative_team_keeps_its_shape_when_squeezed(husky: DiffDrive) -> None:
+    """Two robots closer than the separation safety on either side of a carrying
+    team: it cannot move off both as a rigid body. In the first level (the
+    default) the separation bends the shape; ``cooperative`` keeps the shape and
+    lets the navigation level's separation give, so no member is pushed nearer."""
+
+    def squeeze(cooperative: bool) -> tuple[float, float]:
+        f = Formation.polygon(3, 2.0)
+        poses = np.column_stack([f.offsets, np.zeros(3)])
+        ctl = FormationController(f, husky, cooperative=cooperative)
+        ctl.set_goal(3.0, 0.0, None)
+        pts = offset_points(poses, husky.offset)
+        i, j = int(np.argmin(pts[:, 0])), int(np.argmax(pts[:, 0]))
+        others = np.array([pts[i] - [1.0, 0.0], pts[j] + [1.0, 0.0]])
+        worst, closest = 0.0, np.inf
+        for _ in range(20):
+            u, rep = ctl.step(poses, 0.05, None, (others, np.zeros((2, 2))))
+            assert rep.stage is Stage.S2
+            poses = integrate(poses, u, 0.05)
+            pts = offset_points(poses, husky.offset)
+            worst = max(worst, float(ctl.formation_task.errors(pts).max()))
+            closest = min(closest, float(np.hypot(*(pts[[i, j]] - others).T).min()))
+        return worst, closest
+
+    bent, _ = squeeze(False)
+    kept, closest = squeeze(True)
+    assert bent > 0.01
+    assert kept < 1e-5
+    assert closest > 1.0 - 1e-3

@@ -266,7 +266,8 @@ def test_a_team_carrying_past_robots_never_waits_on_them_in_a_circle() -> None:
     """A team carries along the floor while robots cross its way under PIBT: no
     plan's dependency graph has a cycle (a robot entering the team's cell of the
     step before, as the team enters its, made each wait for the other), and all is
-    done."""
+    done, the carry within a millimetre: the team's controller counts on the
+    robots to keep out of its way (``cooperative``)."""
     world = _team_world(
         [
             ("m1", [3.0, 5.0, 0.0]),
@@ -281,15 +282,20 @@ def test_a_team_carrying_past_robots_never_waits_on_them_in_a_circle() -> None:
     ex.assign(Job("b", ("s2",), (17.5, 9.5), (17.5, 1.5)))
     st = ex._ctx.traffic
     assert st is not None
-    seen, done, checked = -1, set(), 0
+    seen, done, checked, cooperative = -1, set(), 0, set()
     while ex.time < 600 and len(done) < 3:
         done |= {e.task for e in ex.step() if e.kind == "completed"}
+        run = ex.fleet.tasks.get("team")
+        if run is not None and run.team is not None and run.team.controller:
+            cooperative.add(run.team.controller.cooperative)
         if st.replans != seen and st.adg is not None and "team:team" in st.plans:
             seen = st.replans
             assert not st.adg.has_cycle()
             checked += 1
     assert done == {"team", "a", "b"}
     assert checked > 0
+    assert cooperative == {True}
+    assert ex.records[0].carry_max_interdistance_error_m < 1e-3
     assert ex.team_wait_s > 0  # the first member at its slot waited for the other
     assert ex.driving_s > 0
     assert world.collisions.robot_robot == 0

@@ -597,7 +597,7 @@ def _drive_reactive(ctx: Context, r: RobotRun) -> None:
     of its own, under the reactive rules; the plan steers round where it is."""
     if r.goal is not None and (r.path is None or r.plan_limit is not None):
         r.plan_limit = None
-        r.held = False
+        r.held = r.stand = False
         route(ctx, r, (float(r.goal[0]), float(r.goal[1])))
 
 
@@ -779,7 +779,9 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
     g = st.graph
     touched = adg.take_touched()
     listed = pts.tolist()
-    stand = 0.5 * p.arrive_m + 0.1
+    body = fleet.estimate[:, :2].tolist()
+    # its body this far off its cell's centre: it drives on until this near
+    stand, settle = p.arrive_m, 0.4 * p.arrive_m
     here_of = _here(_watched(st, adg), pts)  # in the order of st.plans
     # the last guard, for every agent whose next move waits on nobody, at once
     gated: list[str] = []
@@ -801,9 +803,12 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
             if r.goal is None and not n:
                 # idle: stand on the centre of its cell, holding that one only
                 hx, hy = listed[r.index]
+                bx, by = body[r.index]
                 cx, cy = g.center(plan.cells[-1])
-                if math.hypot(hx - cx, hy - cy) > stand:
-                    if r.path is not None and r.path is plan.written_path:
+                r.stand = True
+                driving = r.path is not None and r.path is plan.written_path
+                if math.hypot(bx - cx, by - cy) > (settle if driving else stand):
+                    if driving and r.path is not None:
                         r.path[0] = (hx, hy)
                     else:
                         r.path = plan.written_path = np.array([[hx, hy], [cx, cy]])
@@ -831,6 +836,9 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
             r.seg = 0
             r.plan_limit = 1 if allowed == 0 and not (full and not n) else allowed
             r.held = held
+            # the goal point is where its control point is to be; a cell's centre
+            # where its body is, or a neighbour's body could reach into it
+            r.stand = not (full and r.plan_limit == len(r.path) - 1)
         else:
             t = fleet.tasks.get(plan.group)
             if t is None or t.team is None:

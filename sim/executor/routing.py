@@ -53,6 +53,7 @@ def route(
         r.seg = 0
         r.path = None
         r.plan_limit = None
+        r.stand = False
         tr.dirty = True
         return True
     free_zones = [(c, rad) for c, rad, who in zones(ctx) if r.index not in who]

@@ -33,6 +33,11 @@ def target(
         look = params.drive.lookahead_m
         goal, r.seg = lookahead_point(path, p, r.seg, look)
         end = path[-1]
+        if r.stand and which:
+            # its body onto the cell's centre: the control point a wheel offset on
+            theta = float(fleet.estimate[r.index, 2])
+            off = fleet.model.offset
+            end = end + off * np.array([math.cos(theta), math.sin(theta)])
         # near the end only on the last segment: a plan may come back past its end
         on_last = r.seg >= len(path) - 2
         if on_last and math.hypot(p[0] - end[0], p[1] - end[1]) < look + 1e-9:

@@ -178,6 +178,9 @@ class RobotRun:
     blocked_since: float | None = None
     plan_limit: int | None = None  # planned traffic: waypoints it may drive to now
     held: bool = False  # planned traffic: waiting for robots planned before it
+    # planned traffic: the path it may drive ends on a cell's centre, where its
+    # body (not its control point, a wheel offset ahead) is to stand
+    stand: bool = False
     errand: np.ndarray | None = None  # idle, sent to stay at this point (a charger)
     # driven from outside (a VDA 5050 vehicle): no commands of ours, its own reports
     external: bool = False
@@ -187,6 +190,7 @@ class RobotRun:
         """Stop following anything: no route, no recovery under way."""
         self.plan_limit = None
         self.held = False
+        self.stand = False
         self.path = None
         self.goal = None
         self.seg = 0

@@ -275,9 +275,13 @@ def _per_robot(ctx, rows: list[int], seen: list[np.ndarray]) -> np.ndarray:
             path = r.path if r.plan_limit is None else r.path[: r.plan_limit + 1]
             look = params.drive.lookahead_m
             target, seg = lookahead_point(path, p, r.seg, look)
-            final = seg >= len(path) - 2 and bool(np.hypot(*(p - path[-1])) < look)
+            end = path[-1]
+            if r.stand and r.plan_limit is not None:
+                th = est[k, 2]
+                end = end + fleet.model.offset * np.array([np.cos(th), np.sin(th)])
+            final = seg >= len(path) - 2 and bool(np.hypot(*(p - end)) < look)
             if final:
-                target = path[-1]
+                target = end
         drive = params.drive if r.plan_limit is None else ctx.planned_drive
         out.append(
             drive_command(

@@ -455,3 +455,32 @@ def test_a_member_kept_off_its_slot_under_pibt_still_lets_its_team_form() -> Non
         ex.step()
     assert run.phase is not Phase.GATHERING
     assert len(team.at_slot) == 2
+
+
+def test_robots_stand_with_their_bodies_on_their_cells_centres() -> None:
+    """Under PIBT a robot done with its work stands with its body, not its control
+    point (a wheel offset ahead), on its cell's centre: two robots on neighbouring
+    cells facing apart would otherwise stand 0.4 m nearer than the cells allow."""
+    sc = generate_scenario(6, 6, 0.0, seed=3, rows=3, blocks=2, cross_aisle_m=3.5)
+    sim = Simulation(sc, seed=0, executor=PIBT)
+    m = sim.run(400.0).metrics
+    assert m["tasks_completed"] == m["tasks_total"] == 6
+    robots = sim.executor.fleet.robots
+    for _ in range(2000):  # until every robot is idle (moved aside, parked)
+        if all(r.goal is None for r in robots):
+            break
+        sim.tick()
+    for _ in range(100):
+        sim.tick()
+    assert all(r.goal is None for r in robots)
+    st = sim.executor.traffic.state
+    assert st is not None
+    g = st.graph
+    poses = sim.world.poses
+    offsets = []
+    for r in robots:
+        body = poses[r.index, :2]
+        cell = g.cell_at(body)
+        assert cell is not None
+        offsets.append(float(np.hypot(*(body - np.array(g.center(cell))))))
+    assert max(offsets) < 0.06, offsets

@@ -94,6 +94,9 @@ class ExecutorParams:
     traffic_turn_cost: float = 0.25  # a quarter turn, in steps (under 0.45)
     traffic_low_moves: int = 2  # an agent with fewer moves left asks for a plan
     traffic_team_horizon: int = 12  # steps of a carrying team's window under PIBT
+    # a carrying team this few steps from its drop plans before the others: it is
+    # about to set down and leave, and one in its way would wait on it for good
+    traffic_team_near_steps: int = 3
     # watchdog (planned and pibt): a robot with work that may move but has not
     # moved traffic_progress_m in traffic_watchdog_s (held by the plan: four times
     # that) drives on its own, the plan steering round it, for traffic_rescue_s

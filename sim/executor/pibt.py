@@ -167,18 +167,24 @@ def _plan_teams(
     fleet = ctx.fleet
     step_s = _step_s(ctx, st)
 
-    def left(m: tuple) -> float:
+    near = ctx.params.traffic_team_near_steps
+
+    def left(m: tuple) -> tuple[bool, float]:
         """Steps to its drop less steps since it formed: nearest its drop first
         (once it sets down, its members leave its floor), but a team that has
         carried long goes ahead of newer ones, or one far from its drop gave way
-        to every team nearer theirs and wandered the dock band (dense-80: 500 s)."""
+        to every team nearer theirs and wandered the dock band (dense-80: 500 s).
+        Ahead of all, those within ``near`` steps of their drop: on dense-80 one a
+        step from its drop stood for 400 s while two that had carried longer,
+        on either side of it, each gave way to the other's path through it."""
         a, plan = m[1], m[2]
         steps = float(sv.graphs.get(a.id, g).distances_to(a.goal)[a.start])
         t = fleet.tasks.get(plan.group)
         since = None if t is None or t.team is None else t.team.record.assembled_at
-        return steps - (0.0 if since is None else (fleet.time - since) / step_s)
+        carried = 0.0 if since is None else (fleet.time - since) / step_s
+        return steps > near, steps - carried
 
-    order = sorted(teams, key=lambda m: (m[1].id not in st.promoted, left(m)))
+    order = sorted(teams, key=lambda m: (m[1].id not in st.promoted, *left(m)))
     out, stuck = _team_pass(ctx, st, sv, robots, order, steps, set(st.promoted))
     if stuck and [m[1].id for m in order[: len(stuck)]] != stuck:
         order.sort(key=lambda m: m[1].id not in stuck)

@@ -51,7 +51,8 @@ class TravelTimes:
         self.searches = 0
 
     def _search(self, cells: Sequence[int]) -> None:
-        todo = sorted({int(c) for c in cells} - self._dist.keys())
+        known = self._dist
+        todo = sorted({int(c) for c in cells if int(c) not in known})
         if not todo:
             return
         # grid_graph holds both directions of every edge: searching it as
@@ -138,8 +139,11 @@ class TravelTimes:
         tc = self._target_cells(tgt)
         if not len(sc) or not len(tc):
             return np.zeros((len(sc), len(tc)))
-        known = self._dist.keys()
-        if len(set(tc.tolist()) - known) < len(set(sc.tolist()) - known):
+        known = self._dist
+        # counted over the few cells asked for: ``set - dict.keys()`` walks the
+        # whole cache, thousands of cells, twice an auction
+        new_t = len({c for c in tc.tolist() if c not in known})
+        if new_t < len({c for c in sc.tolist() if c not in known}):
             # the grid is undirected: search from the (fewer) new targets instead,
             # task points the cache keeps, not every robot's position
             self._search(tc.tolist())
@@ -179,18 +183,20 @@ class TravelTimes:
             return np.zeros(0)
         sc = self._source_cells(src).tolist()
         tc = self._target_cells(tgt).tolist()
-        known = set(self._dist)
+        cached = self._dist
         share: dict[int, int] = {}
         for a, b in zip(sc, tc, strict=True):
-            if a not in known and b not in known:
+            if a not in cached and b not in cached:
                 share[a] = share.get(a, 0) + 1
                 share[b] = share.get(b, 0) + 1
         todo: list[int] = []
+        picked: set[int] = set()  # searched for an earlier pair of this call
         for a, b in zip(sc, tc, strict=True):
-            if a not in known and b not in known:
-                c = a if share[a] >= share[b] else b
-                known.add(c)
-                todo.append(c)
+            if a in cached or b in cached or a in picked or b in picked:
+                continue
+            c = a if share[a] >= share[b] else b
+            picked.add(c)
+            todo.append(c)
         self._search(todo)
         dist = self._dist
         base = np.array(

@@ -133,11 +133,13 @@ class FormationController:
     """Commands ``(n, 2)`` ``[v, omega]`` for one team, tick by tick.
 
     ``cooperative``: the robots outside the team keep out of its way themselves
-    (planned traffic holds its floor, and each keeps its own distance). Carrying
-    (S2), the team then keeps clear of them a level lower, with navigation: it
-    holds its shape first and moves off as a rigid body, where a robot bearing
-    down on it in the first level bent the shape (a carry's inter-distances out
-    by 10-50 mm on flow-200). Apart from this the levels are Table 2.2's.
+    (planned traffic holds its floor, and each keeps its own distance). The team
+    then takes them as standing where they are (their velocities are not fled),
+    and carrying (S2) keeps clear of them a level lower, with navigation: it
+    holds its shape first and moves off as a rigid body, where a robot driving
+    past, taken as bearing down on it in the first level, bent the shape (a
+    carry's inter-distances out by 10-50 mm on flow-200). Apart from this the
+    levels are Table 2.2's.
     """
 
     def __init__(
@@ -207,9 +209,12 @@ class FormationController:
 
         ``obstacles[i]``: closest points ``(k, 2)`` robot i senses; the team shares
         them, so every robot avoids what any member sees (the idea of Eq. 2.30).
-        ``others``: positions and velocities ``(k, 2)`` of robots outside the team.
+        ``others``: positions and velocities ``(k, 2)`` of robots outside the team
+        (a ``cooperative`` team takes them as standing).
         """
         poses = np.ascontiguousarray(poses, dtype=float).reshape(-1, 3)
+        if self.cooperative and others is not None:
+            others = (others[0], np.zeros_like(others[1], dtype=float))
         turn = None
         if self._last_omega is not None and len(self._last_omega) == len(poses):
             turn = self._last_omega * dt

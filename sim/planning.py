@@ -52,7 +52,7 @@ class TravelTimes:
 
     def _search(self, cells: Sequence[int]) -> None:
         known = self._dist
-        todo = sorted({int(c) for c in cells if int(c) not in known})
+        todo = sorted({c for c in map(int, cells) if c not in known})
         if not todo:
             return
         # grid_graph holds both directions of every edge: searching it as

@@ -263,14 +263,9 @@ def command(
     others = None
     idx = near.robots_near(pts, reach, t.members)
     if len(idx):
-        if ctx.traffic is not None:
-            # planned traffic: they keep out of the team's way themselves, so it
-            # does not flee where they head, only from where they are
-            vel = np.zeros((len(idx), 2))
-        else:
-            v = fleet.velocity[idx, 0]
-            th = fleet.estimate[idx, 2]
-            vel = np.column_stack([v * np.cos(th), v * np.sin(th)])
+        v = fleet.velocity[idx, 0]
+        th = fleet.estimate[idx, 2]
+        vel = np.column_stack([v * np.cos(th), v * np.sin(th)])
         others = (fleet.estimate[idx, :2], vel)
     u, rep = ctl.step(poses, fleet.world.dt, obstacles, others)
     team.last_report = rep

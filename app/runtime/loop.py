@@ -149,6 +149,9 @@ class Runtime:
         # wall seconds between snapshots (None: one every tick); advance and the
         # commands a caller waits on build one whenever the last is older
         self.snapshot_period_s = 1.0 / snapshot_rate_hz if snapshot_rate_hz else 0.0
+        # nor more often than the rate in simulated time: a runtime behind the
+        # clock would otherwise spend more of each tick on views the more it lags
+        self._snapshot_ticks = max(1, round(self.snapshot_period_s / self.dt))
         self._snapshot_at = -math.inf
         self.threaded = threaded
         self.event_retention = event_retention
@@ -527,7 +530,10 @@ class Runtime:
             self._robot_changes()
             self._save_robots()
             self._flush()
-            if t0 - self._snapshot_at >= 0.9 * self.snapshot_period_s:  # jitter
+            if (
+                t0 - self._snapshot_at >= 0.9 * self.snapshot_period_s  # jitter
+                and self.ticks - self.snapshot.tick >= self._snapshot_ticks
+            ):
                 self._snapshot_at = t0
                 self.snapshot = self._snapshots.build(self.ticks)
             if self.sim.time - self._last_prune > PRUNE_EVERY_S:

@@ -10,6 +10,8 @@ from typing import Any
 import numpy as np
 
 from app.simulation import FINAL, Simulation
+from sim.executor import RobotStatus
+from sim.scenario import BatterySpec
 
 __all__ = ["BatteryView", "RobotView", "Snapshot", "SnapshotBuilder", "TeamView"]
 
@@ -98,30 +100,34 @@ class SnapshotBuilder:
         """The snapshot after tick number ``tick``."""
         sim = self.sim
         ex = sim.executor
-        poses = sim.world.poses
+        poses = sim.world.poses.tolist()
+        queue = sim.dispatcher.queue
+        battery = sim.scenario.robot_model.battery
+        drivers = self.drivers
         robots = []
         paths: dict[str, tuple[tuple[float, float], ...]] = {}
-        for k, rid in enumerate(sim.world.ids):
-            state = ex.robot_state(rid).value
+        for s, pose in zip(ex.robot_statuses(), poses, strict=True):  # world order
+            rid = s.id
+            x, y, theta = pose[:3]
+            state = s.state.value
             robots.append(
                 RobotView(
                     rid,
-                    float(poses[k, 0]),
-                    float(poses[k, 1]),
-                    float(poses[k, 2]),
+                    x,
+                    y,
+                    theta,
                     state,
                     state != "offline",
-                    ex.task_of(rid),
-                    sim.dispatcher.queue(rid),
-                    ex.stage_of(rid),
-                    self._battery(rid),
-                    self.drivers.get(rid),
-                    self.connection(rid) if rid in self.drivers else None,
+                    s.task,
+                    queue(rid),
+                    s.stage,
+                    None if battery is None else self._battery(s, battery),
+                    drivers.get(rid),
+                    self.connection(rid) if rid in drivers else None,
                 )
             )
-            path = ex.path_of(rid)
-            if path is not None:
-                paths[rid] = self._path_view(rid, path)
+            if s.path is not None:
+                paths[rid] = self._path_view(rid, s.path)
         teams = tuple(
             TeamView(
                 t.task,
@@ -161,16 +167,14 @@ class SnapshotBuilder:
             got = self._paths[robot_id] = (path, len(path), rest)
         return ((float(path[0, 0]), float(path[0, 1])), *got[2])
 
-    def _battery(self, robot_id: str) -> BatteryView | None:
-        ex = self.sim.executor
-        soc = ex.charge(robot_id)
-        spec = self.sim.scenario.robot_model.battery
-        if soc is None or spec is None:
+    @staticmethod
+    def _battery(s: RobotStatus, spec: BatterySpec) -> BatteryView | None:
+        if s.soc is None:
             return None
         minutes = (
-            soc * spec.capacity_wh / spec.moving_w * 60.0 if spec.moving_w else 0.0
+            s.soc * spec.capacity_wh / spec.moving_w * 60.0 if spec.moving_w else 0.0
         )
-        return BatteryView(soc, ex.charging(robot_id), minutes)
+        return BatteryView(s.soc, s.charging, minutes)
 
     def _tasks(self) -> tuple[dict[str, int], tuple[OpenTask, ...]]:
         counts: dict[str, int] = {}

@@ -19,7 +19,7 @@ Each behaviour module is handed a :class:`~.context.Context` (run state, params,
 sensed map, event log) and none imports :mod:`~.core` back.
 """
 
-from sim.executor.core import Executor, TeamStatus, warm_kernels
+from sim.executor.core import Executor, RobotStatus, TeamStatus, warm_kernels
 from sim.executor.events import ExecEvent
 from sim.executor.params import ExecutorParams
 from sim.executor.state import FormationRecord, Job, Phase, RobotState
@@ -32,6 +32,7 @@ __all__ = [
     "Job",
     "Phase",
     "RobotState",
+    "RobotStatus",
     "TeamStatus",
     "warm_kernels",
 ]

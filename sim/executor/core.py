@@ -37,7 +37,7 @@ from sim.traffic import FloorGraph
 from sim.warehouse import Warehouse
 from sim.world import World
 
-__all__ = ["Executor", "TeamStatus", "warm_kernels"]
+__all__ = ["Executor", "RobotStatus", "TeamStatus", "warm_kernels"]
 
 
 def warm_kernels() -> None:
@@ -59,6 +59,34 @@ class TeamStatus(NamedTuple):
     formation: Formation
     stage: str
     report: TickReport | None
+
+
+class RobotStatus(NamedTuple):
+    """One robot as views show it (:meth:`Executor.robot_statuses`): what it is
+    doing, its task, its stage, the path it (or its team) follows, and its charge
+    (None without a battery model)."""
+
+    id: str
+    state: RobotState
+    task: str | None
+    stage: str
+    path: np.ndarray | None
+    soc: float | None
+    charging: bool
+
+
+def _state(r: RobotRun) -> RobotState:
+    if not r.online:
+        return RobotState.OFFLINE
+    if r.task is not None:
+        return RobotState.BUSY
+    return RobotState.ASIDE if r.aside else RobotState.IDLE
+
+
+def _path(r: RobotRun, t: TaskRun | None) -> np.ndarray | None:
+    if t is not None and t.phase in (Phase.FORMING, Phase.CARRYING):
+        return t.team.path if t.team is not None else None
+    return r.path
 
 
 class Executor:
@@ -172,12 +200,7 @@ class Executor:
 
     def robot_state(self, robot_id: str) -> RobotState:
         """What a robot is doing now."""
-        r = self.fleet.robot(robot_id)
-        if not r.online:
-            return RobotState.OFFLINE
-        if r.task is not None:
-            return RobotState.BUSY
-        return RobotState.ASIDE if r.aside else RobotState.IDLE
+        return _state(self.fleet.robot(robot_id))
 
     def is_free(self, robot_id: str) -> bool:
         """Online and holding no task: it may be given a job."""
@@ -202,11 +225,13 @@ class Executor:
     def stage_of(self, robot_id: str) -> str:
         """What the trace calls the robot's behaviour now."""
         r = self.fleet.robot(robot_id)
+        return self._stage(r, self.fleet.task_of(r))
+
+    def _stage(self, r: RobotRun, t: TaskRun | None) -> str:
         if not r.online:
             return "offline"
-        t = self.fleet.task_of(r)
         if t is None:
-            if self.charging(robot_id):
+            if self.batteries is not None and self.batteries.charging(r.index):
                 return "charging"
             return "aside" if r.aside else "idle"
         if t.team is not None and t.phase in (Phase.FORMING, Phase.CARRYING):
@@ -231,10 +256,28 @@ class Executor:
     def path_of(self, robot_id: str) -> np.ndarray | None:
         """The path the robot (or its team) follows, waypoints ``(k, 2)``."""
         r = self.fleet.robot(robot_id)
-        t = self.fleet.task_of(r)
-        if t is not None and t.phase in (Phase.FORMING, Phase.CARRYING):
-            return t.team.path if t.team is not None else None
-        return r.path
+        return _path(r, self.fleet.task_of(r))
+
+    def robot_statuses(self) -> list[RobotStatus]:
+        """Every robot as views show it, in fleet order: one pass, where a view
+        of the whole fleet asking robot by robot looked each up five times."""
+        fleet = self.fleet
+        soc = self.batteries.soc.tolist() if self.batteries is not None else None
+        out = []
+        for r in fleet.robots:
+            t = fleet.task_of(r)
+            out.append(
+                RobotStatus(
+                    r.id,
+                    _state(r),
+                    r.task,
+                    self._stage(r, t),
+                    _path(r, t),
+                    None if soc is None else soc[r.index],
+                    self.batteries is not None and self.batteries.charging(r.index),
+                )
+            )
+        return out
 
     def teams(self) -> list[TeamStatus]:
         """Running team tasks, in the order they started."""

@@ -645,15 +645,16 @@ class Dispatcher:
         the queues' ends: that auction keeps every robot."""
         if len(ids) <= AUCTION_SHORTLIST or objective is Objective.MAKESPAN:
             return ids
-        states = [self._robots[rid] for rid in ids]
-        drive = np.asarray(
-            self.oracle.times([s.position for s in states], [task.pickup]), dtype=float
-        )[:, 0]
+        robots = self._robots
+        states = [robots[rid] for rid in ids]
+        where = np.array([s.position for s in states], dtype=float)
+        drive = np.asarray(self.oracle.times(where, [task.pickup]), dtype=float)[:, 0]
         key = drive
         if objective is not Objective.TRAVEL:
-            key = drive + np.maximum(now, [s.available_at for s in states])
+            free = np.fromiter((s.available_at for s in states), float, len(states))
+            key = drive + np.maximum(now, free)
         cut = np.partition(key, AUCTION_SHORTLIST - 1)[AUCTION_SHORTLIST - 1]
-        return [rid for rid, k in zip(ids, key, strict=True) if k <= cut]
+        return [ids[k] for k in np.flatnonzero(key <= cut).tolist()]
 
     def _budget(
         self,

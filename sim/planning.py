@@ -47,7 +47,8 @@ class TravelTimes:
         self._pred: dict[int, np.ndarray] = {}
         self._cell_of_point: dict[tuple[float, ...], int] = {}
         self._cell_of_target: dict[tuple[float, ...], int] = {}
-        self._last_sources: tuple[bytes, np.ndarray] = (b"", np.zeros(0, np.int64))
+        # the last call's points and cells, by how many points it asked for
+        self._last_sources: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.searches = 0
 
     def _search(self, cells: Sequence[int]) -> None:
@@ -85,28 +86,43 @@ class TravelTimes:
     def _source_cells(self, src: np.ndarray) -> np.ndarray:
         """:meth:`_source_cell` of each point ``(n, 2)``, remembered by point: a
         fleet's positions as the allocator knows them change only as tasks
-        start and end, and are asked for on every auction."""
-        raw = src.tobytes()
-        if raw == self._last_sources[0]:  # the fleet as the last auction saw it
-            return self._last_sources[1]
+        start and end, and are asked for on every auction. Rows equal to those
+        of the last call with as many points keep its cells (an auction moves one
+        robot's queue end; its shortlist and its winners ask in turn)."""
+        last = self._last_sources.get(len(src))
+        if last is not None:
+            last_src, last_out = last
+            if src.tobytes() == last_src.tobytes():
+                return last_out
+            rows = np.flatnonzero((src != last_src).any(axis=1))
+            if not len(rows):
+                return last_out
+            out = last_out.copy()
+        else:
+            rows = np.arange(len(src))
+            out = np.empty(len(src), np.int64)
         known = self._cell_of_point
-        keys = list(map(tuple, src.tolist()))
-        out = np.fromiter((known.get(k, -1) for k in keys), np.int64, len(keys))
-        miss = np.flatnonzero(out < 0)
+        keys = list(map(tuple, src[rows].tolist()))
+        got = np.fromiter((known.get(k, -1) for k in keys), np.int64, len(keys))
+        miss = np.flatnonzero(got < 0)
         if len(miss):
+            pts = src[rows[miss]]
             try:
-                found = self.warehouse.cells_of(src[miss])
+                found = self.warehouse.cells_of(pts)
             except MapError:
                 found = np.array(
-                    [self._source_cell(p) for p in src[miss].tolist()], dtype=np.int64
+                    [self._source_cell(p) for p in pts.tolist()], dtype=np.int64
                 )
             if len(known) > 100_000:
                 known.clear()
+            got[miss] = found
             for k, c in zip(miss.tolist(), found.tolist(), strict=True):
-                out[k] = c
                 known[keys[k]] = c
+        out[rows] = got
         out.flags.writeable = False  # shared with the next call that asks the same
-        self._last_sources = (raw, out)
+        if len(self._last_sources) > 8:
+            self._last_sources.clear()
+        self._last_sources[len(src)] = (src.copy(), out)
         return out
 
     def _target_cells(self, tgt: np.ndarray) -> np.ndarray:
@@ -142,15 +158,20 @@ class TravelTimes:
         known = self._dist
         # counted over the few cells asked for: ``set - dict.keys()`` walks the
         # whole cache, thousands of cells, twice an auction
-        new_t = len({c for c in tc.tolist() if c not in known})
-        if new_t < len({c for c in sc.tolist() if c not in known}):
-            # the grid is undirected: search from the (fewer) new targets instead,
-            # task points the cache keeps, not every robot's position
-            self._search(tc.tolist())
-            base = np.stack([self._dist[int(c)][sc] for c in tc], axis=1)
+        # the grid is undirected: search from the side with fewer new cells (task
+        # points the cache keeps, not every robot's position), and read the rows
+        # of the side with fewer cells where neither needs a search
+        new_t = {c for c in tc.tolist() if c not in known}
+        if not new_t and len(tc) <= len(sc):  # a fleet to known places
+            by_target = True
         else:
-            self._search(sc.tolist())
-            base = np.stack([self._dist[int(c)][tc] for c in sc])
+            new_s = {c for c in sc.tolist() if c not in known}
+            by_target = len(new_t) < len(new_s)
+            self._search(list(new_t if by_target else new_s))
+        if by_target:
+            base = np.stack([known[c][sc] for c in tc.tolist()], axis=1)
+        else:
+            base = np.stack([known[c][tc] for c in sc.tolist()])
         cx, cy = self.warehouse.cell_centers()
         s_off = np.hypot(src[:, 0] - cx[sc], src[:, 1] - cy[sc])
         t_off = np.hypot(tgt[:, 0] - cx[tc], tgt[:, 1] - cy[tc])

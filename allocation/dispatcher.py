@@ -647,7 +647,7 @@ class Dispatcher:
             return ids
         robots = self._robots
         states = [robots[rid] for rid in ids]
-        where = np.array([s.position for s in states], dtype=float)
+        where = [s.position for s in states]
         drive = np.asarray(self.oracle.times(where, [task.pickup]), dtype=float)[:, 0]
         key = drive
         if objective is not Objective.TRAVEL:

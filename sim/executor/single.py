@@ -32,16 +32,19 @@ def target(
         path = r.path if r.plan_limit is None else r.path[: r.plan_limit + 1]
         look = params.drive.lookahead_m
         goal, r.seg = lookahead_point(path, p, r.seg, look)
-        end = path[-1]
+        # near the end only on the last segment: a plan may come back past its end
+        if r.seg < len(path) - 2:
+            return goal, False, which
+        ex, ey = path[-1].tolist()  # plain floats: this runs per robot per tick
         if r.stand and which:
             # its body onto the cell's centre: the control point a wheel offset on
             theta = float(fleet.estimate[r.index, 2])
             off = fleet.model.offset
-            end = end + off * np.array([math.cos(theta), math.sin(theta)])
-        # near the end only on the last segment: a plan may come back past its end
-        on_last = r.seg >= len(path) - 2
-        if on_last and math.hypot(p[0] - end[0], p[1] - end[1]) < look + 1e-9:
-            return end, True, which
+            ex += off * math.cos(theta)
+            ey += off * math.sin(theta)
+        px, py = p.tolist()
+        if math.hypot(px - ex, py - ey) < look + 1e-9:
+            return np.array((ex, ey)), True, which
         return goal, False, which
     return None, False, which
 

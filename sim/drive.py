@@ -12,7 +12,7 @@ at most two active constraints, so it is solved exactly by trying them all.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +32,7 @@ __all__ = [
     "drive_command",
     "drive_commands",
     "lookahead_point",
+    "lookahead_points",
 ]
 
 
@@ -113,6 +114,40 @@ def _compiled_lookahead() -> Callable[..., tuple[float, float, int]] | None:
     global _look
     _look = drive_kernel.lookahead()
     return _look
+
+
+def lookahead_points(
+    paths: Sequence[np.ndarray],
+    points: np.ndarray,
+    segments: Sequence[int],
+    lookahead: float,
+) -> tuple[np.ndarray, list[int]]:
+    """:func:`lookahead_point` for many paths at once, ``(len(paths), 2)`` and the
+    segments reached: one compiled pass where numba is (the fleet's robots each
+    tick), else path by path."""
+    many = drive_kernel.lookahead_many()
+    if many is None or not paths:
+        got = [
+            lookahead_point(q, pt, s, lookahead)
+            for q, pt, s in zip(paths, points, segments, strict=True)
+        ]
+        out = np.array([g[0] for g in got], dtype=float).reshape(-1, 2)
+        return out, [g[1] for g in got]
+    starts = np.zeros(len(paths) + 1, np.int64)
+    np.cumsum([len(q) for q in paths], out=starts[1:])
+    segs = np.array(segments, dtype=np.int64)
+    out = np.empty((len(paths), 2))
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    many(
+        np.concatenate(paths).astype(float, copy=False),
+        starts,
+        np.ascontiguousarray(pts[:, 0]),
+        np.ascontiguousarray(pts[:, 1]),
+        segs,
+        float(lookahead),
+        out,
+    )
+    return out, segs.tolist()
 
 
 def lookahead_point(

@@ -15,7 +15,7 @@ import numpy as np
 
 from control.jit import compile_kernels
 
-__all__ = ["kernel", "lookahead", "remaining", "warm"]
+__all__ = ["kernel", "lookahead", "lookahead_many", "remaining", "warm"]
 
 _BEHIND = 0.8 * math.pi  # sim.drive.BEHIND
 _ROBOT = 2  # sim.drive.ROBOT
@@ -264,6 +264,27 @@ def _lookahead(
         k += 1
 
 
+def _lookahead_many(
+    buf: np.ndarray,
+    starts: np.ndarray,
+    px: np.ndarray,
+    py: np.ndarray,
+    segs: np.ndarray,
+    ahead: float,
+    out: np.ndarray,
+) -> None:
+    """:func:`_lookahead` for many paths laid end to end in ``buf``, path ``i`` in
+    rows ``starts[i]:starts[i + 1]``: each point into ``out[i]``, each segment
+    reached into ``segs[i]`` (a one-point path: that point, segment 0)."""
+    for i in range(px.shape[0]):
+        a, b = starts[i], starts[i + 1]
+        if b - a == 1:
+            out[i, 0], out[i, 1], segs[i] = buf[a, 0], buf[a, 1], 0
+            continue
+        x, y, seg = _lookahead(buf[a:b], px[i], py[i], segs[i], ahead)
+        out[i, 0], out[i, 1], segs[i] = x, y, seg
+
+
 def _remaining(path: np.ndarray, seg: int, px: float, py: float) -> float:
     """:func:`sim.executor.routing.remaining`: the length of ``path`` from the
     point ``(px, py)`` on, past segment ``seg`` (to the end if none is left)."""
@@ -282,9 +303,10 @@ def _remaining(path: np.ndarray, seg: int, px: float, py: float) -> float:
 _kernel: Callable[..., np.ndarray] | None = None
 _look: Callable[..., tuple[float, float, int]] | None = None
 _rest: Callable[..., float] | None = None
+_many: Callable[..., None] | None = None
 _loaded = False
 # the Python functions the drive calls, callees first
-_CALLEES = ("_meets", "_projection", "_closest")
+_CALLEES = ("_meets", "_projection", "_closest", "_lookahead")
 
 
 def kernel() -> Callable[..., np.ndarray] | None:
@@ -293,17 +315,17 @@ def kernel() -> Callable[..., np.ndarray] | None:
     runs instead. Compiled on first use, once per machine: numba keeps it in its
     cache (beside the source, else in the user's cache directory, else not at all),
     and later processes load it in about 0.2 s."""
-    global _kernel, _look, _rest, _loaded
+    global _kernel, _look, _rest, _many, _loaded
     if not _loaded:
         _loaded = True
         got = compile_kernels(
             globals(),
             _CALLEES,
-            ("_drive", "_lookahead", "_remaining"),
+            ("_drive", "_lookahead", "_remaining", "_lookahead_many"),
             _trial,
             "the compiled fleet drive is off, the numpy drive runs",
         )
-        _kernel, _look, _rest = got if got is not None else (None, None, None)
+        _kernel, _look, _rest, _many = got if got is not None else (None,) * 4
     return _kernel
 
 
@@ -311,6 +333,12 @@ def lookahead() -> Callable[..., tuple[float, float, int]] | None:
     """The compiled :func:`_lookahead`, or None (as :func:`kernel`)."""
     kernel()
     return _look
+
+
+def lookahead_many() -> Callable[..., None] | None:
+    """The compiled :func:`_lookahead_many`, or None (as :func:`kernel`)."""
+    kernel()
+    return _many
 
 
 def remaining() -> Callable[..., float] | None:
@@ -329,11 +357,21 @@ def _trial(
     run: Callable[..., np.ndarray],
     look: Callable[..., tuple[float, float, int]],
     rest: Callable[..., float],
+    many: Callable[..., None],
 ) -> None:
     """One robot through the compiled drive, lookahead and path length: compiles
     them, or loads them from cache."""
     look(np.zeros((2, 2)), 0.0, 0.0, 0, 1.0)
     rest(np.zeros((2, 2)), 0, 0.0, 0.0)
+    many(
+        np.zeros((2, 2)),
+        np.array([0, 2]),
+        np.zeros(1),
+        np.zeros(1),
+        np.zeros(1, np.int64),
+        1.0,
+        np.zeros((1, 2)),
+    )
     one = np.zeros((1, 2))
     empty = np.zeros(0, np.int64)
     run(

@@ -7,7 +7,14 @@ import math
 
 import numpy as np
 
-from sim.drive import OBSTACLE, RACK, ROBOT, drive_commands, lookahead_point
+from sim.drive import (
+    OBSTACLE,
+    RACK,
+    ROBOT,
+    drive_commands,
+    lookahead_point,
+    lookahead_points,
+)
 from sim.executor.context import Context
 from sim.executor.endings import finish
 from sim.executor.recovery import stuck_check
@@ -15,7 +22,7 @@ from sim.executor.routing import arrived, route
 from sim.executor.state import Phase, RobotRun, TaskRun
 from sim.executor.surroundings import Surroundings
 
-__all__ = ["commands", "progress", "target"]
+__all__ = ["commands", "progress", "target", "targets"]
 
 
 def target(
@@ -23,7 +30,8 @@ def target(
 ) -> tuple[np.ndarray | None, bool, int]:
     """Where ``r`` (control point ``p``) heads this tick: back off, the lookahead
     point of its path, or nowhere (None: hold still, keeping clear); whether that
-    is its goal; and which drive it uses (0: its own path, 1: a planned one)."""
+    is its goal; and which drive it uses (0: its own path, 1: a planned one). The
+    reference of :func:`targets`, robot by robot."""
     fleet, params = ctx.fleet, ctx.params
     which = 0 if r.plan_limit is None else 1
     if r.backoff_until > fleet.time and r.backoff_dir is not None:
@@ -32,21 +40,72 @@ def target(
         path = r.path if r.plan_limit is None else r.path[: r.plan_limit + 1]
         look = params.drive.lookahead_m
         goal, r.seg = lookahead_point(path, p, r.seg, look)
-        # near the end only on the last segment: a plan may come back past its end
-        if r.seg < len(path) - 2:
-            return goal, False, which
-        ex, ey = path[-1].tolist()  # plain floats: this runs per robot per tick
-        if r.stand and which:
-            # its body onto the cell's centre: the control point a wheel offset on
-            theta = float(fleet.estimate[r.index, 2])
-            off = fleet.model.offset
-            ex += off * math.cos(theta)
-            ey += off * math.sin(theta)
-        px, py = p.tolist()
-        if math.hypot(px - ex, py - ey) < look + 1e-9:
-            return np.array((ex, ey)), True, which
+        end = _end(ctx, r, path, p, look)
+        if end is not None:
+            return np.array(end), True, which
         return goal, False, which
     return None, False, which
+
+
+def targets(
+    ctx: Context, rows: list[int], points: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`target` for robots ``rows`` (control points ``points``), the
+    lookahead points of all their paths in one pass (:func:`lookahead_points`):
+    the targets ``(m, 2)`` (NaN: hold still), whether each is the goal, and which
+    drive each uses."""
+    fleet, params = ctx.fleet, ctx.params
+    m = len(rows)
+    goals = np.full((m, 2), np.nan)
+    final = np.zeros(m, dtype=bool)
+    which = np.zeros(m, dtype=int)
+    robots, now = fleet.robots, fleet.time
+    follow: list[int] = []
+    paths: list[np.ndarray] = []
+    segs: list[int] = []
+    for i, k in enumerate(rows):
+        r = robots[k]
+        if r.plan_limit is not None:
+            which[i] = 1
+        if r.backoff_until > now and r.backoff_dir is not None:
+            goals[i] = points[i] + r.backoff_dir
+        elif r.path is not None and r.plan_limit != 0:
+            follow.append(i)
+            paths.append(r.path if r.plan_limit is None else r.path[: r.plan_limit + 1])
+            segs.append(r.seg)
+    if not follow:
+        return goals, final, which
+    look = params.drive.lookahead_m
+    ahead, reached = lookahead_points(paths, points[follow], segs, look)
+    goals[follow] = ahead
+    for j, i in enumerate(follow):
+        r = robots[rows[i]]
+        r.seg = reached[j]
+        end = _end(ctx, r, paths[j], points[i], look)
+        if end is not None:
+            goals[i] = end
+            final[i] = True
+    return goals, final, which
+
+
+def _end(
+    ctx: Context, r: RobotRun, path: np.ndarray, p: np.ndarray, look: float
+) -> tuple[float, float] | None:
+    """The end of ``path`` where it is ``r``'s goal now: on the last segment (a plan
+    may come back past its end) and within the lookahead of it."""
+    if r.seg < len(path) - 2:
+        return None
+    ex, ey = path[-1].tolist()  # plain floats: this runs per robot per tick
+    if r.stand and r.plan_limit is not None:
+        # its body onto the cell's centre: the control point a wheel offset on
+        theta = float(ctx.fleet.estimate[r.index, 2])
+        off = ctx.fleet.model.offset
+        ex += off * math.cos(theta)
+        ey += off * math.sin(theta)
+    px, py = p.tolist()
+    if math.hypot(px - ex, py - ey) < look + 1e-9:
+        return ex, ey
+    return None
 
 
 def commands(
@@ -63,13 +122,7 @@ def commands(
     if not m:
         return np.zeros((0, 2))
     reach = params.sensing_range_m
-    targets = np.full((m, 2), np.nan)
-    final = np.zeros(m, dtype=bool)
-    which = np.zeros(m, dtype=int)
-    for i, k in enumerate(rows):
-        goal, final[i], which[i] = target(ctx, fleet.robots[k], near.points[k])
-        if goal is not None:
-            targets[i] = goal
+    goals, final, which = targets(ctx, rows, near.points[rows])
     local = np.full(len(fleet.robots), -1)
     local[rows] = np.arange(m)
     owners, pts, kinds = [], [], []
@@ -89,7 +142,7 @@ def commands(
     kinds.append(np.full(int(sel.sum()), ROBOT))
     return drive_commands(
         fleet.estimate[rows],
-        targets,
+        goals,
         final,
         fleet.model,
         [params.drive, ctx.planned_drive],

@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from control import DiffDrive, wheel_speeds
-from sim.drive import DriveParams, closest_velocity, drive_command, lookahead_point
+from sim.drive import (
+    DriveParams,
+    closest_velocity,
+    drive_command,
+    lookahead_point,
+    lookahead_points,
+)
 
 HUSKY = DiffDrive(0.165, 0.555, 0.2, 6.0)
 
@@ -88,6 +94,36 @@ def test_compiled_lookahead_gives_the_python_pass() -> None:
             np.testing.assert_allclose(got[0], want[0], rtol=1e-14, atol=1e-12)
             compared += 1
     assert compared == 1500
+
+
+def test_lookahead_points_give_each_paths_lookahead_point() -> None:
+    """The fleet's lookahead in one compiled pass gives, path by path, what
+    :func:`lookahead_point` gives: point and segment, one-point paths, paths of
+    whole numbers, segments past the end; and so does its fallback."""
+    from sim import drive_kernel
+
+    assert drive_kernel.lookahead_many() is not None
+    rng = np.random.default_rng(9)
+    paths = [np.array([[1.0, 2.0]]), np.array([[0, 0], [3, 0], [3, 3]])]
+    for _ in range(60):
+        n = int(rng.integers(2, 30))
+        paths.append(np.cumsum(rng.normal(0, rng.choice([0.05, 0.5, 3.0]), (n, 2)), 0))
+    points = np.array([q[rng.integers(len(q))] + rng.normal(0, 1.0, 2) for q in paths])
+    segs = [int(rng.integers(0, len(q) + 2)) for q in paths]
+    for look in (0.3, 1.0, 5.0):
+        got, reached = lookahead_points(paths, points, segs, look)
+        for k, q in enumerate(paths):
+            want, seg = lookahead_point(q, points[k], segs[k], look, reference=True)
+            assert reached[k] == seg
+            np.testing.assert_allclose(got[k], want, rtol=1e-14, atol=1e-12)
+    drive_kernel._many, kept = None, drive_kernel._many  # the fallback: one by one
+    try:
+        again, reached_again = lookahead_points(paths, points, segs, 1.0)
+    finally:
+        drive_kernel._many = kept
+    got, reached = lookahead_points(paths, points, segs, 1.0)
+    assert reached_again == reached
+    np.testing.assert_allclose(again, got, rtol=1e-14, atol=1e-12)
 
 
 def test_compiled_path_left_gives_the_python_pass() -> None:

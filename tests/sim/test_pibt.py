@@ -338,14 +338,17 @@ def test_the_watchdog_sends_a_robot_stalled_on_its_plan_off_on_its_own(
     before, it waited for good."""
     import sim.executor.single as single
 
-    drive = single.target
+    drive = single.targets
 
-    def stuck_on_plans(ctx, r, p):  # type: ignore[no-untyped-def]
-        if r.id == "a" and r.plan_limit is not None:
-            return None, False, 1
-        return drive(ctx, r, p)
+    def stuck_on_plans(ctx, rows, points):  # type: ignore[no-untyped-def]
+        goals, final, which = drive(ctx, rows, points)
+        for i, k in enumerate(rows):
+            r = ctx.fleet.robots[k]
+            if r.id == "a" and r.plan_limit is not None:
+                goals[i], final[i] = np.nan, False  # held still
+        return goals, final, which
 
-    monkeypatch.setattr(single, "target", stuck_on_plans)
+    monkeypatch.setattr(single, "targets", stuck_on_plans)
     world = _team_world([("a", [3.0, 3.0, 0.0]), ("b", [3.0, 9.0, 0.0])])
     params = ExecutorParams(traffic=mode, traffic_watchdog_s=10.0)
     ex = Executor(world, params)

@@ -15,7 +15,14 @@ import numpy as np
 
 from control.jit import compile_kernels
 
-__all__ = ["kernel", "lookahead", "lookahead_many", "remaining", "warm"]
+__all__ = [
+    "kernel",
+    "lookahead",
+    "lookahead_many",
+    "remaining",
+    "remaining_many",
+    "warm",
+]
 
 _BEHIND = 0.8 * math.pi  # sim.drive.BEHIND
 _ROBOT = 2  # sim.drive.ROBOT
@@ -300,13 +307,28 @@ def _remaining(path: np.ndarray, seg: int, px: float, py: float) -> float:
     return total
 
 
+def _remaining_many(
+    buf: np.ndarray,
+    starts: np.ndarray,
+    segs: np.ndarray,
+    px: np.ndarray,
+    py: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """:func:`_remaining` for many paths laid end to end in ``buf`` (path ``i`` in
+    rows ``starts[i]:starts[i + 1]``), into ``out``."""
+    for i in range(px.shape[0]):
+        out[i] = _remaining(buf[starts[i] : starts[i + 1]], segs[i], px[i], py[i])
+
+
 _kernel: Callable[..., np.ndarray] | None = None
 _look: Callable[..., tuple[float, float, int]] | None = None
 _rest: Callable[..., float] | None = None
 _many: Callable[..., None] | None = None
+_rest_many: Callable[..., None] | None = None
 _loaded = False
 # the Python functions the drive calls, callees first
-_CALLEES = ("_meets", "_projection", "_closest", "_lookahead")
+_CALLEES = ("_meets", "_projection", "_closest", "_lookahead", "_remaining")
 
 
 def kernel() -> Callable[..., np.ndarray] | None:
@@ -315,17 +337,25 @@ def kernel() -> Callable[..., np.ndarray] | None:
     runs instead. Compiled on first use, once per machine: numba keeps it in its
     cache (beside the source, else in the user's cache directory, else not at all),
     and later processes load it in about 0.2 s."""
-    global _kernel, _look, _rest, _many, _loaded
+    global _kernel, _look, _rest, _many, _rest_many, _loaded
     if not _loaded:
         _loaded = True
         got = compile_kernels(
             globals(),
             _CALLEES,
-            ("_drive", "_lookahead", "_remaining", "_lookahead_many"),
+            (
+                "_drive",
+                "_lookahead",
+                "_remaining",
+                "_lookahead_many",
+                "_remaining_many",
+            ),
             _trial,
             "the compiled fleet drive is off, the numpy drive runs",
         )
-        _kernel, _look, _rest, _many = got if got is not None else (None,) * 4
+        _kernel, _look, _rest, _many, _rest_many = (
+            got if got is not None else (None,) * 5
+        )
     return _kernel
 
 
@@ -347,6 +377,12 @@ def remaining() -> Callable[..., float] | None:
     return _rest
 
 
+def remaining_many() -> Callable[..., None] | None:
+    """The compiled :func:`_remaining_many`, or None (as :func:`kernel`)."""
+    kernel()
+    return _rest_many
+
+
 def warm() -> None:
     """Compile (or load) the drive now, so a service's first tick does not wait for
     it (once per process)."""
@@ -358,6 +394,7 @@ def _trial(
     look: Callable[..., tuple[float, float, int]],
     rest: Callable[..., float],
     many: Callable[..., None],
+    rest_many: Callable[..., None],
 ) -> None:
     """One robot through the compiled drive, lookahead and path length: compiles
     them, or loads them from cache."""
@@ -371,6 +408,14 @@ def _trial(
         np.zeros(1, np.int64),
         1.0,
         np.zeros((1, 2)),
+    )
+    rest_many(
+        np.zeros((2, 2)),
+        np.array([0, 2]),
+        np.zeros(1, np.int64),
+        np.zeros(1),
+        np.zeros(1),
+        np.zeros(1),
     )
     one = np.zeros((1, 2))
     empty = np.zeros(0, np.int64)

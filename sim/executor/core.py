@@ -19,7 +19,7 @@ from sim.executor.events import EventLog, ExecEvent
 from sim.executor.params import ExecutorParams, noise_aware
 from sim.executor.parking import Parking
 from sim.executor.recovery import watch_progress
-from sim.executor.routing import arrived, route
+from sim.executor.routing import arrived, remaining_all, route
 from sim.executor.sensed import SensedMap
 from sim.executor.state import (
     Fleet,
@@ -609,6 +609,10 @@ class Executor:
         pts = fleet.points()
         near = self._near  # the estimate has not moved since the commands
         assert near is not None
+        # every path's length left in one pass, as the paths stand now: a robot
+        # whose path an earlier one's progress replaced is measured again
+        ahead = remaining_all(fleet.robots, pts)
+        was = [(r.path, r.seg) for r in fleet.robots]
         for r in fleet.robots:
             if r.external:
                 self._external_progress(r)
@@ -617,7 +621,9 @@ class Executor:
                 continue
             p = pts[r.index]
             if r.path is not None:
-                watch_progress(ctx, r, p)
+                path, seg = was[r.index]
+                fresh = r.path is path and r.seg == seg
+                watch_progress(ctx, r, p, ahead[r.index] if fresh else None)
             t = fleet.task_of(r)
             if t is None:
                 self._aside_progress(r, p)

@@ -16,15 +16,19 @@ from sim.executor.surroundings import Surroundings
 __all__ = ["stuck_check", "unstick", "watch_progress"]
 
 
-def watch_progress(ctx: Context, r: RobotRun, p: np.ndarray) -> None:
+def watch_progress(
+    ctx: Context, r: RobotRun, p: np.ndarray, rem: float | None = None
+) -> None:
     """Flag a robot that has not closed on its goal over the stuck window; a
-    blocked robot that moves again resolves its open deadlock."""
+    blocked robot that moves again resolves its open deadlock. ``rem``: its
+    :func:`remaining` path, where the caller measured it already."""
     fleet, params = ctx.fleet, ctx.params
     if r.path is None or r.backoff_until > fleet.time or r.held:
         r.progress.clear()
         r.stuck = False
         return
-    rem = remaining(r, p)
+    if rem is None:
+        rem = remaining(r, p)
     ref = r.progress.push(fleet.time, rem, params.stuck_window_s)
     if ref is None:
         r.stuck = False

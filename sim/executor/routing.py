@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -11,7 +11,15 @@ from sim import drive_kernel
 from sim.executor.context import Context
 from sim.executor.state import Phase, Point, RobotRun, TaskRun
 
-__all__ = ["Zone", "arrived", "plan_team", "remaining", "route", "zones"]
+__all__ = [
+    "Zone",
+    "arrived",
+    "plan_team",
+    "remaining",
+    "remaining_all",
+    "route",
+    "zones",
+]
 
 Zone = tuple[np.ndarray, float, set[int]]
 """Floor a team holds: a disc's centre ``(2,)``, its radius (m), the rows it is for."""
@@ -132,6 +140,42 @@ def remaining(r: RobotRun, p: np.ndarray, reference: bool = False) -> float:
         total += math.hypot(qx - x, qy - y)
         x, y = qx, qy
     return total
+
+
+def remaining_all(robots: Sequence[RobotRun], pts: np.ndarray) -> list[float | None]:
+    """:func:`remaining` of each of ``robots`` (control points ``pts[r.index]``) in
+    one compiled pass over their float paths (None where a robot has no path);
+    the others, robot by robot."""
+    out: list[float | None] = [None] * len(robots)
+    run = drive_kernel.remaining_many()
+    batch: list[int] = []
+    paths: list[np.ndarray] = []
+    for i, r in enumerate(robots):
+        path = r.path
+        if path is None:
+            continue
+        if run is not None and path.dtype is _F64 and path.flags.c_contiguous:
+            batch.append(i)
+            paths.append(path)
+        else:
+            out[i] = remaining(r, pts[r.index])
+    if run is None or not batch:
+        return out
+    starts = np.zeros(len(batch) + 1, np.int64)
+    np.cumsum([len(q) for q in paths], out=starts[1:])
+    rows = pts[[robots[i].index for i in batch]]
+    got = np.empty(len(batch))
+    run(
+        np.concatenate(paths),
+        starts,
+        np.array([robots[i].seg for i in batch], dtype=np.int64),
+        np.ascontiguousarray(rows[:, 0], dtype=float),
+        np.ascontiguousarray(rows[:, 1], dtype=float),
+        got,
+    )
+    for i, v in zip(batch, got.tolist(), strict=True):
+        out[i] = v
+    return out
 
 
 def arrived(ctx: Context, r: RobotRun, p: np.ndarray, tolerance: float) -> bool:

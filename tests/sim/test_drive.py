@@ -261,3 +261,35 @@ def test_two_neighbours_turning_round_keep_their_bodies_apart(
         assert closest >= 1.0
     else:
         assert closest < 1.0  # the graze this guards against
+
+
+def test_the_fleets_paths_left_in_one_pass_give_each_robots() -> None:
+    """:func:`remaining_all` gives, robot by robot, what :func:`remaining` gives
+    (to the bit): float paths in one compiled pass, whole-number and column-major
+    paths and robots with no path as before."""
+    from types import SimpleNamespace
+
+    from sim.executor.routing import remaining, remaining_all
+
+    rng = np.random.default_rng(3)
+    robots = []
+    for k in range(80):
+        n = int(rng.integers(1, 40))
+        path: np.ndarray | None = np.cumsum(rng.normal(0, 1, (n, 2)), 0)
+        if k % 7 == 0:
+            path = np.round(path).astype(int)
+        elif k % 11 == 0:
+            path = np.asfortranarray(path)
+        elif k % 13 == 0:
+            path = None
+        robots.append(
+            SimpleNamespace(path=path, seg=int(rng.integers(0, n + 2)), index=k)
+        )
+    pts = rng.normal(0, 3, (80, 2))
+    got = remaining_all(robots, pts)  # type: ignore[arg-type]
+    want = [
+        None if r.path is None else remaining(r, pts[r.index])  # type: ignore[arg-type]
+        for r in robots
+    ]
+    assert got == want
+    assert sum(g is not None for g in got) > 60

@@ -251,8 +251,8 @@ def test_a_robot_stuck_on_its_way_to_a_charger_sets_off_again(
     real = core.watch_progress
     blocked = {"r1"}
 
-    def watch(ctx: Any, r: Any, p: Any) -> None:
-        real(ctx, r, p)
+    def watch(ctx: Any, r: Any, p: Any, rem: float | None = None) -> None:
+        real(ctx, r, p, rem)
         if r.id in blocked:  # what the watch concludes when something blocks it
             r.stuck = True
 

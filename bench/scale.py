@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -230,6 +231,7 @@ def main() -> None:
                         + (f" (goal >= {goal_x}x of 9b4657d)" if goal_x else "")
                     )
     finally:
+        shutil.rmtree(files, ignore_errors=True)
         if tmp is not None:
             subprocess.run(
                 ["git", "worktree", "remove", "--force", tmp],

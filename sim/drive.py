@@ -133,13 +133,12 @@ def lookahead_points(
         ]
         out = np.array([g[0] for g in got], dtype=float).reshape(-1, 2)
         return out, [g[1] for g in got]
-    starts = np.zeros(len(paths) + 1, np.int64)
-    np.cumsum([len(q) for q in paths], out=starts[1:])
+    buf, starts = drive_kernel.end_to_end(paths)
     segs = np.array(segments, dtype=np.int64)
     out = np.empty((len(paths), 2))
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
     many(
-        np.concatenate(paths).astype(float, copy=False),
+        buf,
         starts,
         np.ascontiguousarray(pts[:, 0]),
         np.ascontiguousarray(pts[:, 1]),

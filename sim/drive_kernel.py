@@ -9,13 +9,14 @@ run."""
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from control.jit import compile_kernels
 
 __all__ = [
+    "end_to_end",
     "kernel",
     "lookahead",
     "lookahead_many",
@@ -305,6 +306,14 @@ def _remaining(path: np.ndarray, seg: int, px: float, py: float) -> float:
         total += math.hypot(qx - x, qy - y)
         x, y = qx, qy
     return total
+
+
+def end_to_end(paths: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """``paths`` laid end to end as the ``_many`` kernels take them: one float
+    buffer ``(sum n_i, 2)`` and the row where each path starts (and the end)."""
+    starts = np.zeros(len(paths) + 1, np.int64)
+    np.cumsum([len(q) for q in paths], out=starts[1:])
+    return np.concatenate(paths).astype(float, copy=False), starts
 
 
 def _remaining_many(

@@ -161,12 +161,11 @@ def remaining_all(robots: Sequence[RobotRun], pts: np.ndarray) -> list[float | N
             out[i] = remaining(r, pts[r.index])
     if run is None or not batch:
         return out
-    starts = np.zeros(len(batch) + 1, np.int64)
-    np.cumsum([len(q) for q in paths], out=starts[1:])
+    buf, starts = drive_kernel.end_to_end(paths)
     rows = pts[[robots[i].index for i in batch]]
     got = np.empty(len(batch))
     run(
-        np.concatenate(paths),
+        buf,
         starts,
         np.array([robots[i].seg for i in batch], dtype=np.int64),
         np.ascontiguousarray(rows[:, 0], dtype=float),

@@ -231,7 +231,7 @@ class Executor:
         if not r.online:
             return "offline"
         if t is None:
-            if self.batteries is not None and self.batteries.charging(r.index):
+            if self._charging(r):
                 return "charging"
             return "aside" if r.aside else "idle"
         if t.team is not None and t.phase in (Phase.FORMING, Phase.CARRYING):
@@ -246,8 +246,11 @@ class Executor:
 
     def charging(self, robot_id: str) -> bool:
         """Whether the robot stands on a charger, charging."""
+        return self._charging(self.fleet.robot(robot_id))
+
+    def _charging(self, r: RobotRun) -> bool:
         b = self.batteries
-        return b is not None and b.charging(self.fleet.robot(robot_id).index)
+        return b is not None and b.charging(r.index)
 
     def task_of(self, robot_id: str) -> str | None:
         """The task the robot is running, if any."""
@@ -274,7 +277,7 @@ class Executor:
                     self._stage(r, t),
                     _path(r, t),
                     None if soc is None else soc[r.index],
-                    self.batteries is not None and self.batteries.charging(r.index),
+                    self._charging(r),
                 )
             )
         return out

@@ -29,6 +29,10 @@ _DETOUR_M = 10.0
 Point = tuple[float, float]
 
 
+_SEARCH_CHUNK = 4
+"""Source cells a Dijkstra call of :class:`TravelTimes` searches at most."""
+
+
 class TravelTimes:
     """Travel-time oracle over a :class:`Warehouse` at a nominal ``speed`` (m/s).
 
@@ -56,14 +60,19 @@ class TravelTimes:
         todo = sorted({c for c in map(int, cells) if c not in known})
         if not todo:
             return
-        # grid_graph holds both directions of every edge: searching it as
-        # directed is the same search without scipy's symmetrising copy (0.6x)
-        dist, pred = dijkstra(
-            self._graph, directed=True, indices=todo, return_predecessors=True
-        )
-        for k, c in enumerate(todo):
-            self._dist[c] = dist[k].astype(np.float32)
-            self._pred[c] = pred[k].astype(np.int32)
+        # a few sources a call: scipy holds the interpreter for the whole call
+        # (about 1.6 ms a source on a 13,000-cell floor), and a service's request
+        # threads wait that long for it; between calls they get their turn
+        for k in range(0, len(todo), _SEARCH_CHUNK):
+            part = todo[k : k + _SEARCH_CHUNK]
+            # grid_graph holds both directions of every edge: searching it as
+            # directed is the same search without scipy's symmetrising copy (0.6x)
+            dist, pred = dijkstra(
+                self._graph, directed=True, indices=part, return_predecessors=True
+            )
+            for i, c in enumerate(part):
+                self._dist[c] = dist[i].astype(np.float32)
+                self._pred[c] = pred[i].astype(np.int32)
         self.searches += len(todo)
 
     def cells(
@@ -193,9 +202,9 @@ class TravelTimes:
     ) -> np.ndarray:
         """Travel times in seconds from each source to its own target, shape
         ``(n,)``: one oracle call for a batch's legs. Each pair searches at most one
-        new cell, the one more pairs share (the grid is undirected), and all in one
-        Dijkstra call, where ``times`` on the pairs' matrix searched every new cell
-        of one side."""
+        new cell, the one more pairs share (the grid is undirected), all in one
+        search, where ``times`` on the pairs' matrix searched every new cell of one
+        side."""
         src = np.asarray(sources, dtype=float).reshape(-1, 2)
         tgt = np.asarray(targets, dtype=float).reshape(-1, 2)
         if len(src) != len(tgt):

@@ -70,6 +70,30 @@ def test_one_search_per_source_cell(one_aisle_oracle: TravelTimes) -> None:
     assert tt.searches == 3
 
 
+def test_many_new_sources_are_searched_a_few_a_call_with_the_same_rows() -> None:
+    """A query with more new source cells than one call takes (``_SEARCH_CHUNK``)
+    searches them in several calls, so no call holds the interpreter long: every
+    cached row and predecessor is the one a single call over them all gives."""
+    from scipy.sparse.csgraph import dijkstra
+
+    from sim.planning import _SEARCH_CHUNK
+
+    spec = MapSpec(width=20, height=10, resolution=0.25, racks=[(0.0, 4.5, 16.0, 5.5)])
+    tt = TravelTimes(Warehouse.from_spec(spec, 0.5), speed=1.0)
+    rng = np.random.default_rng(5)
+    pts = rng.uniform([1, 1], [19, 4], (3 * _SEARCH_CHUNK + 1, 2))
+    far = rng.uniform([1, 6], [19, 9], (6 * _SEARCH_CHUNK, 2))
+    tt.times(pts, far)  # fewer new cells among the sources: searched from them
+    cells = sorted(set(tt.cells(pts)))
+    assert len(cells) > 2 * _SEARCH_CHUNK and tt.searches == len(cells)
+    dist, pred = dijkstra(
+        tt._graph, directed=True, indices=cells, return_predecessors=True
+    )
+    for k, c in enumerate(cells):
+        assert np.array_equal(tt._dist[c], dist[k].astype(np.float32))
+        assert np.array_equal(tt._pred[c], pred[k].astype(np.int32))
+
+
 def test_pairwise_times_are_the_matrix_diagonal_with_fewer_searches() -> None:
     """Each source's time to its own target equals the matrix entry (to the
     float32 cache's last bit either way round); pairs sharing a place search it

@@ -8,11 +8,13 @@ next the other (columns likewise), a move against its lane costing ``against``
 instead of 1; the scenario's hard one-way lanes are already missing from the graph.
 ``extra`` costs (learned ones, say) may be added per move. Cost-to-go tables are
 Dijkstra's over the reversed moves, cached per goal cell: goals come from a finite
-set of places and cells.
+set of places and cells. The search runs compiled where numba is (a heap over the
+reversed moves, skipping closed cells), else by scipy on the matrix without them.
 """
 
 from __future__ import annotations
 
+import math
 from array import array
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
@@ -22,6 +24,7 @@ import numpy as np
 from scipy.sparse import csr_matrix, diags
 from scipy.sparse.csgraph import dijkstra
 
+from control.jit import compile_kernels
 from sim.traffic.graph import FloorGraph
 
 __all__ = ["Guidance"]
@@ -103,14 +106,29 @@ class Guidance:
         return self._cached(("exit", closed), build)
 
     def _dijkstra(
-        self, sources: list[int], closed: frozenset[int] = frozenset()
+        self,
+        sources: list[int],
+        closed: frozenset[int] = frozenset(),
+        reference: bool = False,
     ) -> np.ndarray:
-        return np.asarray(
-            dijkstra(
-                self._matrix(closed), directed=True, indices=sources, min_only=True
-            ),
-            dtype=float,
-        )
+        """Least cost from every cell to the nearest of ``sources`` by moves that
+        neither enter nor leave a ``closed`` cell (compiled where numba is;
+        ``reference``: scipy's search on the matrix without them)."""
+        run = None if reference else _kernels()
+        if run is None:
+            return np.asarray(
+                dijkstra(
+                    self._matrix(closed), directed=True, indices=sources, min_only=True
+                ),
+                dtype=float,
+            )
+        m = self._reverse
+        shut = np.zeros(m.shape[0], dtype=np.bool_)
+        if closed:
+            shut[np.fromiter(closed, np.int64, len(closed))] = True
+        out = np.empty(m.shape[0])
+        run[0](m.indptr, m.indices, m.data, shut, np.asarray(sources, np.int64), out)
+        return out
 
     def _matrix(self, closed: frozenset[int]) -> csr_matrix:
         """The reversed moves less those into or out of ``closed`` cells."""
@@ -140,3 +158,110 @@ class Guidance:
         else:
             self._tables.move_to_end(key)
         return got
+
+
+def _search(
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    weights: np.ndarray,
+    shut: np.ndarray,
+    sources: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """Dijkstra from ``sources`` over a CSR graph's rows (a lazy binary heap):
+    ``out[v]`` the least cost, ``inf`` out of reach; a ``shut`` cell is neither
+    entered nor left (a shut source keeps its 0)."""
+    inf = math.inf
+    for v in range(out.shape[0]):
+        out[v] = inf
+    size = indices.shape[0] + sources.shape[0] + 1
+    keys = np.empty(size)
+    cells = np.empty(size, np.int64)
+    n = 0
+    for s in sources:
+        if out[s] > 0.0:
+            out[s] = 0.0
+            n = _push(keys, cells, n, 0.0, s)
+    while n > 0:
+        d = keys[0]
+        u = cells[0]
+        n = _pop(keys, cells, n)
+        if d > out[u] or shut[u]:
+            continue
+        for k in range(indptr[u], indptr[u + 1]):
+            v = indices[k]
+            if shut[v]:
+                continue
+            nd = d + weights[k]
+            if nd < out[v]:
+                out[v] = nd
+                n = _push(keys, cells, n, nd, v)
+
+
+def _push(keys: np.ndarray, cells: np.ndarray, n: int, key: float, cell: int) -> int:
+    """Put ``(key, cell)`` on the heap of ``n`` entries; its new size."""
+    i = n
+    while i > 0:
+        parent = (i - 1) // 2
+        if keys[parent] <= key:
+            break
+        keys[i] = keys[parent]
+        cells[i] = cells[parent]
+        i = parent
+    keys[i] = key
+    cells[i] = cell
+    return n + 1
+
+
+def _pop(keys: np.ndarray, cells: np.ndarray, n: int) -> int:
+    """Take the least entry off the heap of ``n`` entries; its new size."""
+    n -= 1
+    key = keys[n]
+    cell = cells[n]
+    i = 0
+    while True:
+        child = 2 * i + 1
+        if child >= n:
+            break
+        if child + 1 < n and keys[child + 1] < keys[child]:
+            child += 1
+        if keys[child] >= key:
+            break
+        keys[i] = keys[child]
+        cells[i] = cells[child]
+        i = child
+    if n > 0:
+        keys[i] = key
+        cells[i] = cell
+    return n
+
+
+_compiled: tuple[Callable[..., None], ...] | None = None
+_loaded = False
+
+
+def _kernels() -> tuple[Callable[..., None], ...] | None:
+    """The compiled :func:`_search`, or None (numba off or unable: scipy runs)."""
+    global _compiled, _loaded
+    if not _loaded:
+        _loaded = True
+        _compiled = compile_kernels(
+            globals(),
+            ("_push", "_pop"),
+            ("_search",),
+            _trial,
+            "the compiled guidance search is off, scipy's runs",
+        )
+    return _compiled
+
+
+def warm() -> None:
+    """Compile (or load) the guidance search now, not in a plan."""
+    _kernels()
+
+
+def _trial(search: Callable[..., None]) -> None:
+    """Two cells, one move each way."""
+    out = np.empty(2)
+    rows = (np.array([0, 1, 2], np.int32), np.array([1, 0], np.int32), np.ones(2))
+    search(*rows, np.zeros(2, np.bool_), np.zeros(1, np.int64), out)

@@ -86,6 +86,31 @@ def test_tables_go_round_closed_floor() -> None:
     assert exit_[0] == pytest.approx(2.0) and exit_[2] == 0.0
 
 
+def test_the_compiled_guidance_search_gives_scipys_tables() -> None:
+    """The compiled search (a heap over the reversed moves, closed cells skipped)
+    gives, to the bit, what scipy's search on the matrix without the closed cells
+    gives: lanes, racks, closed floor, a closed goal, several sources."""
+    from sim.traffic import guidance as module
+
+    if module._kernels() is None:
+        pytest.skip("numba is not installed here: only scipy's search runs")
+    rng = np.random.default_rng(4)
+    blocked = tuple((int(x), int(y)) for x, y in rng.integers(0, 12, (20, 2)))
+    g = _grid(14, 12, blocked)
+    guide = Guidance.lanes(g, against=2.5)
+    free = [c for c in range(14 * 12) if g.is_free(c)]
+    for k in range(60):
+        closed = frozenset(rng.choice(free, int(rng.integers(0, 40)), replace=False))
+        sources = [int(c) for c in rng.choice(free, 1 + k % 3)]
+        if k % 7 == 0:
+            closed = closed | {sources[0]}
+        got = guide._dijkstra(sources, closed)
+        want = guide._dijkstra(sources, closed, reference=True)
+        assert np.array_equal(got, want)
+        for c in closed - set(sources):  # never entered
+            assert np.isinf(got[c])
+
+
 def test_the_higher_priority_agent_pushes_the_other_round_a_bypass() -> None:
     """Head-on in a corridor with a three-cell bypass beside it: the urgent agent
     pushes the other, which gives way into the bypass, and both get through

@@ -352,8 +352,11 @@ def _in_the_way(
     who: list[str] = []
     for _, a, _ in teams:
         cover = covers[a.id]
+        swept = frozenset().union(*cover)
+        last = len(cover) - 1
         for (_, ra, _), path in zip(robots, paths, strict=True):
-            last = len(cover) - 1
+            if swept.isdisjoint(path):
+                continue  # nowhere near the team's cells at any step
             hit = any(
                 path[k] in cover[min(k, last)]
                 or (path[k] != path[k - 1] and path[k] in cover[min(k - 1, last)])

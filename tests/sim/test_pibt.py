@@ -89,7 +89,8 @@ def test_tables_go_round_closed_floor() -> None:
 def test_the_compiled_guidance_search_gives_scipys_tables() -> None:
     """The compiled search (a heap over the reversed moves, closed cells skipped)
     gives, to the bit, what scipy's search on the matrix without the closed cells
-    gives: lanes, racks, closed floor, a closed goal, several sources."""
+    gives: lanes, racks, closed floor, a closed goal, several sources; and it is
+    called with the argument types it was compiled with at warm-up."""
     from sim.traffic import guidance as module
 
     if module._kernels() is None:
@@ -109,6 +110,8 @@ def test_the_compiled_guidance_search_gives_scipys_tables() -> None:
         assert np.array_equal(got, want)
         for c in closed - set(sources):  # never entered
             assert np.isinf(got[c])
+    # called with the types it was warmed with: it never compiles inside a plan
+    assert len(module._kernels()[0].signatures) == 1
 
 
 def test_the_higher_priority_agent_pushes_the_other_round_a_bypass() -> None:

@@ -32,28 +32,49 @@ Point = tuple[float, float]
 _SEARCH_CHUNK = 4
 """Source cells a Dijkstra call of :class:`TravelTimes` searches at most."""
 
+_MIN_KEPT = 64
+"""Searches :class:`TravelTimes` keeps however small its cache (a batch's places)."""
+
 
 class TravelTimes:
     """Travel-time oracle over a :class:`Warehouse` at a nominal ``speed`` (m/s).
 
     ``times(sources, targets)`` is the interface ``allocation`` is handed; ``path``
     gives the waypoints of the same shortest path. ``searches`` counts Dijkstra runs,
-    one per distinct source cell over the oracle's lifetime.
+    one per distinct source cell while its search is kept: at most ``cache_mb`` of
+    searches are (each is a distance and a predecessor per cell of the grid), the
+    oldest let go first, so a service that runs for weeks, its robots ending
+    trips on ever new cells, does not grow without bound.
     """
 
-    def __init__(self, warehouse: Warehouse, speed: float) -> None:
+    def __init__(
+        self, warehouse: Warehouse, speed: float, cache_mb: float = 256.0
+    ) -> None:
         if not (speed > 0 and math.isfinite(speed)):
             raise ValueError("speed must be a positive finite number (m/s)")
+        if not (cache_mb > 0 and math.isfinite(cache_mb)):
+            raise ValueError("cache_mb must be a positive finite number")
         self.warehouse = warehouse
         self.speed = float(speed)
         self._graph = grid_graph(warehouse.free, warehouse.resolution)
         self._dist: dict[int, np.ndarray] = {}
         self._pred: dict[int, np.ndarray] = {}
+        row = 8 * self._graph.shape[0]  # a float32 distance and an int32 predecessor
+        self.max_searches = max(_MIN_KEPT, int(cache_mb * 2**20 // row))
         self._cell_of_point: dict[tuple[float, ...], int] = {}
         self._cell_of_target: dict[tuple[float, ...], int] = {}
         # the last call's points and cells, by how many points it asked for
         self._last_sources: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.searches = 0
+
+    def _trim(self) -> None:
+        """Let the oldest searches go past ``max_searches``: before a call reads
+        the cache, never inside it (the call counts on what it found there)."""
+        dist, pred = self._dist, self._pred
+        over = len(dist) - self.max_searches
+        if over > 0:
+            for c in list(itertools.islice(dist, over)):
+                del dist[c], pred[c]
 
     def _search(self, cells: Sequence[int]) -> None:
         known = self._dist
@@ -158,6 +179,7 @@ class TravelTimes:
 
         ``inf`` where a target is not reachable from a source.
         """
+        self._trim()
         src = np.asarray(sources, dtype=float).reshape(-1, 2)
         tgt = np.asarray(targets, dtype=float).reshape(-1, 2)
         sc = self._source_cells(src)
@@ -211,6 +233,7 @@ class TravelTimes:
             raise ValueError("pairwise: as many sources as targets")
         if not len(src):
             return np.zeros(0)
+        self._trim()
         sc = self._source_cells(src).tolist()
         tc = self._target_cells(tgt).tolist()
         cached = self._dist
@@ -269,6 +292,7 @@ class TravelTimes:
         ca, cb = self.warehouse.cell_of(a), self.warehouse.cell_of(b)
         if not self.warehouse.reachable(ca, cb):
             raise MapError((b[0], b[1]), f"cannot be reached from ({a[0]:g}, {a[1]:g})")
+        self._trim()
         self._search([ca])
         pred = self._pred[ca]
         cells = [cb]

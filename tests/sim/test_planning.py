@@ -94,6 +94,31 @@ def test_many_new_sources_are_searched_a_few_a_call_with_the_same_rows() -> None
         assert np.array_equal(tt._pred[c], pred[k].astype(np.int32))
 
 
+def test_the_kept_searches_are_bounded_and_answers_stay_the_same() -> None:
+    """Past ``max_searches`` the oldest searches are let go before the next call:
+    the cache stays within one call's searches of the bound, and every answer,
+    paths included, is what an oracle that keeps everything gives."""
+    spec = MapSpec(width=20, height=10, resolution=0.25, racks=[(0.0, 4.5, 16.0, 5.5)])
+    wh = Warehouse.from_spec(spec, 0.5)
+    small = TravelTimes(wh, 1.0, cache_mb=1e-6)
+    whole = TravelTimes(wh, 1.0)
+    assert small.max_searches == 64 and whole.max_searches > 1000
+    rng = np.random.default_rng(6)
+    for _ in range(12):
+        pts = rng.uniform([1, 1], [19, 4], (20, 2))
+        far = rng.uniform([1, 6], [19, 9], (30, 2))
+        np.testing.assert_array_equal(small.times(pts, far), whole.times(pts, far))
+        np.testing.assert_array_equal(
+            small.pairwise(pts, far[:20]), whole.pairwise(pts, far[:20])
+        )
+        assert small.path(pts[0], far[0]) == whole.path(pts[0], far[0])
+        assert len(small._dist) <= small.max_searches + 31
+        assert len(small._dist) == len(small._pred)
+    assert len(whole._dist) > small.max_searches + 31
+    with pytest.raises(ValueError, match="cache_mb"):
+        TravelTimes(wh, 1.0, cache_mb=0.0)
+
+
 def test_pairwise_times_are_the_matrix_diagonal_with_fewer_searches() -> None:
     """Each source's time to its own target equals the matrix entry (to the
     float32 cache's last bit either way round); pairs sharing a place search it

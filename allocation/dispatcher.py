@@ -35,7 +35,7 @@ from allocation.cost import Problem, QueueCosts
 from allocation.energy import EnergyBudget, EnergyModel
 from allocation.errors import InfeasibleTask, InvalidInput, InvalidPlan
 from allocation.oracle import TravelTimeOracle
-from allocation.problem import Objective, Objectives, Plan, Robot, Task
+from allocation.problem import Objective, Objectives, Plan, Robot, Task, _point
 from allocation.ruin import Recreate
 from allocation.schedule import Schedule
 from allocation.stop import (
@@ -1131,6 +1131,21 @@ class Dispatcher:
             return self._tasks[task_id]
         except KeyError:
             raise InvalidInput(f"task {task_id!r}: unknown") from None
+
+    def batch_due(self, now: float) -> bool:
+        """Whether :meth:`tick` at ``now`` runs the batch (a caller may then tell
+        it where free robots stand, :meth:`locate`)."""
+        return now >= self._next_batch
+
+    def locate(self, positions: Mapping[str, Point]) -> None:
+        """Where robots with no task started stand now: between tasks they move
+        aside and park, and work is priced from where they are, not from their last
+        dropoff (an idle robot parked 50 m from it was given a team's load as if it
+        stood there). A robot with a task started keeps its estimate."""
+        for rid, pos in positions.items():
+            st = self._state(rid)
+            if st.active is None:
+                st.position = _point(pos, f"robot {rid}.position")
 
     def set_offline(
         self, robot_id: str, now: float, position: Point | None = None

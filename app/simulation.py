@@ -287,6 +287,8 @@ class Simulation:
             self._next_watch = now + WATCH_PERIOD_S
             self._report_charge()
         t0 = time.perf_counter()
+        if watch or self.dispatcher.batch_due(now):
+            self._locate_free()
         decision = self.dispatcher.tick(now)
         self.timers["allocation"] += time.perf_counter() - t0
         if decision is not None:
@@ -416,6 +418,18 @@ class Simulation:
         for tid, rec in self.records.items():
             if rec.status == TaskStatus.ASSIGNED and not self.dispatcher.robots_of(tid):
                 self._set(rec, TaskStatus.QUEUED, why)
+
+    def _locate_free(self) -> None:
+        """Tell the dispatcher where the free robots stand: they move aside and
+        park between tasks, away from the dropoff it last knew."""
+        ex = self.executor
+        self.dispatcher.locate(
+            {
+                rid: ex.position(rid)
+                for rid in self.dispatcher.online()
+                if ex.is_free(rid)
+            }
+        )
 
     def _start_ready(self, now: float) -> None:
         """Start every task whose robots are all free and have it next."""

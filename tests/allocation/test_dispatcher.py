@@ -415,3 +415,37 @@ def test_an_urgent_auction_of_a_shortlist_decides_as_the_whole_fleet(
             d.start(t.id, now)  # it sets off: busy until a time of its own
         now += float(rng.uniform(0, 3))
     assert sum(d.active(r.id) is not None for r in robots) >= 6  # busy ones bid
+
+
+def test_work_is_priced_from_where_a_free_robot_was_located() -> None:
+    """Between tasks robots move aside and park: told where a free robot stands
+    (``locate``), the next batch prices its work from there, not from its last
+    dropoff; a robot on a started task keeps its estimate, and a bad position or an
+    unknown robot is refused by name."""
+
+    def run(parked: tuple[float, float] | None) -> tuple[str, ...]:
+        d = _dispatcher([Robot("r0", (0.0, 0.0)), Robot("r1", (20.0, 0.0))])
+        d.assign(Task("a", (1.0, 0.0), (2.0, 0.0)), 0.0, ["r0"])
+        d.start("a", 0.0)
+        d.finish("a", 5.0)  # r0 is believed at (2, 0) now
+        if parked is not None:
+            d.locate({"r0": parked})
+        d.submit(Task("b", (35.0, 0.0), (36.0, 0.0)), 6.0)
+        assert d.batch_due(6.0)
+        d.tick(6.0)
+        return d.robots_of("b")
+
+    assert run(None) == ("r1",)  # 15 m against 33 m from r0's last dropoff
+    assert run((40.0, 0.0)) == ("r0",)  # parked 5 m from the pickup
+
+    d = _dispatcher([Robot("r0", (0.0, 0.0)), Robot("r1", (20.0, 0.0))])
+    d.assign(Task("long", (0.0, 0.0), (0.0, 100.0)), 0.0, ["r0"])
+    d.start("long", 0.0)
+    d.locate({"r0": (19.0, 0.0)})  # on its way: it still ends at (0, 100)
+    d.submit(Task("c", (18.0, 0.0), (17.0, 0.0)), 1.0)
+    d.batch(1.0)
+    assert d.robots_of("c") == ("r1",)
+    with pytest.raises(InvalidInput, match="r9"):
+        d.locate({"r9": (1.0, 1.0)})
+    with pytest.raises(InvalidInput, match=r"r1\.position"):
+        d.locate({"r1": (float("nan"), 1.0)})

@@ -13,7 +13,8 @@ import scenarios
 from allocation import DispatcherParams
 from app.cli import main
 from app.simulation import Simulation
-from sim import Noise, load_scenario, parse_scenario
+from sim import Noise, generate_scenario, load_scenario, parse_scenario
+from sim.executor import ExecutorParams
 
 _MOVING_KEYS = ("wall_time_s", "real_time_factor", "controller", "time_share")
 
@@ -358,3 +359,31 @@ def test_snapshot_paths_follow_replans_and_the_first_point_moved_in_place() -> N
     new = np.array([[3.0, 2.0], [9.0, 9.0], [20.0, 3.0]])
     sim.executor.fleet.robot("a").path = new  # planned again
     assert snaps.build(3).paths["a"] == ((3.0, 2.0), (9.0, 9.0), (20.0, 3.0))
+
+
+def test_the_dispatcher_hears_where_free_robots_stand() -> None:
+    """Done with their work, robots move aside and park away from their last
+    dropoff; the dispatcher is told where they stand (every second, and before a
+    batch), so it prices new work from there."""
+    sc = generate_scenario(6, 6, 0.0, seed=3, rows=3, blocks=2, cross_aisle_m=3.5)
+    sim = Simulation(sc, seed=0, executor=ExecutorParams(traffic="pibt"))
+    m = sim.run(400.0).metrics
+    assert m["tasks_completed"] == m["tasks_total"] == 6
+    drop = {t.id: t.dropoff for t in sc.tasks}
+    last_drop = {
+        rid: drop[rec.id] for rec in sim.records.values() for rid in rec.robots
+    }
+    for _ in range(2000):  # until every robot is idle (moved aside, parked)
+        if all(r.goal is None for r in sim.executor.fleet.robots):
+            break
+        sim.tick()
+    for _ in range(300):  # settled, and past the next second
+        sim.tick()
+    moved = 0
+    for rid in sim.dispatcher.online():
+        believed = np.array(sim.dispatcher._robots[rid].position)
+        here = np.array(sim.executor.position(rid))
+        assert np.allclose(believed, here, atol=0.02), rid
+        if rid in last_drop:
+            moved += np.hypot(*(here - np.array(last_drop[rid]))) > 1.0
+    assert moved, "some robot should have left its last dropoff"

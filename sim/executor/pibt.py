@@ -44,6 +44,9 @@ from sim.traffic import (
 __all__ = ["guidance", "plan", "running_low"]
 
 _CARRYING, _WORKING = 20.0, 10.0  # priority above idle robots, in steps
+# on its goal cell a robot with work still has its goal point to reach (within
+# arrive_m), and pushed off it before then it came back round for minutes
+_AT_GOAL = 200.0
 
 
 def guidance(ctx: Context, st: TrafficState) -> Guidance:
@@ -294,6 +297,10 @@ def _agents(
             if math.isinf(dist[a.start]):
                 dist = guide.table(goal)
         prio = base + (fleet.time - since[1]) / step_s + (i % 97) / 97.0
+        if dist is not None:
+            base += _AT_GOAL
+            if a.start == goal:
+                prio = base + (i % 97) / 97.0
         avoid = st.clear_of.get(a.id)
         mine = a.id if a.id in holds else None
         closed = closed_of.get((zid, mine))

@@ -515,3 +515,46 @@ def test_robots_stand_with_their_bodies_on_their_cells_centres() -> None:
         assert cell is not None
         offsets.append(float(np.hypot(*(body - np.array(g.center(cell))))))
     assert max(offsets) < 0.06, offsets
+
+
+def test_a_robot_on_its_goal_cell_is_not_pushed_off_before_it_arrives(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """On its goal's cell a robot still has its goal point to reach (within
+    ``arrive_m``; a cell is 1.25 m): it outranks every robot still on its way, on
+    the cell and once back on it, so PIBT sends the others round (pushed off, it
+    came back round for minutes on dense-40's dock row). Robots leaving floor
+    closed to them still go first."""
+    import sim.executor.pibt as executor_pibt
+
+    seen: list[list[tuple[int, int, float, float]]] = []
+    real = executor_pibt.rollout
+
+    def spy(adjacent, move_cost, nx, agents, *args, **kwargs):  # type: ignore[no-untyped-def]
+        seen.append([(a.cell, a.goal, a.priority, a.base) for a in agents])
+        return real(adjacent, move_cost, nx, agents, *args, **kwargs)
+
+    monkeypatch.setattr(executor_pibt, "rollout", spy)
+    world = _team_world([("a", [5.0, 6.0, 0.0]), ("b", [1.5, 6.0, 0.0])])
+    ex = Executor(world, PIBT)
+    ex.assign(Job("b-trip", ("b",), (28.0, 6.0), (28.0, 2.0)))
+    for _ in range(100):  # b on its way a while: its priority grows
+        ex.step()
+    ex.assign(Job("a-trip", ("a",), (5.45, 6.3), (25.0, 2.0)))
+    while ex.time < 20.0 and ex.phase("a-trip") is Phase.TO_PICKUP:
+        ex.step()
+    assert ex.phase("a-trip") is Phase.CARRYING
+    at_goal = [
+        (prio, base, others)
+        for agents in seen
+        for (cell, goal, prio, base), others in (
+            (agents[k], [x for j, x in enumerate(agents) if j != k])
+            for k in range(len(agents))
+        )
+        if cell == goal >= 0
+    ]
+    assert at_goal, "robot a should have planned from its goal cell"
+    for prio, base, others in at_goal:
+        # (a robot leaving floor closed to it, +500, outranks everyone)
+        on_the_way = [p for cell, goal, p, _ in others if 0 <= goal != cell and p < 500]
+        assert all(prio > p and base > p for p in on_the_way), (prio, base, others)

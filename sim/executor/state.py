@@ -292,6 +292,9 @@ class Fleet:
         self.last_command = np.zeros((len(self.robots), 2))
         self.velocity = np.zeros((len(self.robots), 2))
         self.counts = Counters()
+        # team jobs held back from meeting a team head on: task -> (first and
+        # last time refused, its pickup, its dropoff), the oldest go first
+        self.held_back: dict[str, tuple[float, float, Point, Point]] = {}
 
     @property
     def time(self) -> float:

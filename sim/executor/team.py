@@ -5,6 +5,7 @@ error), and set it down (thesis Table 2.2, :class:`control.FormationController`)
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -15,7 +16,15 @@ from sim.executor.context import Context
 from sim.executor.endings import finish
 from sim.executor.recovery import stuck_check
 from sim.executor.routing import arrived, plan_team, route
-from sim.executor.state import FormationRecord, Job, Phase, RobotRun, TaskRun, TeamRun
+from sim.executor.state import (
+    Fleet,
+    FormationRecord,
+    Job,
+    Phase,
+    RobotRun,
+    TaskRun,
+    TeamRun,
+)
 from sim.executor.surroundings import Surroundings
 
 __all__ = [
@@ -30,7 +39,8 @@ __all__ = [
 def spot_free(ctx: Context, job: Job) -> bool:
     """Whether a team job may start: its pickup is clear of every other team's
     load (two loads cannot lie on one spot), and, under planned traffic, no other
-    team is at work on a load for the same drop (gathering, forming or carrying).
+    team is at work on a load for the same drop (gathering, forming or carrying),
+    nor would the two meet head on (:func:`_head_on`).
     There teams that share a drop go one at a time: five carrying to one spot of
     dense-80 circled it, each in the others' way, for 1000 s. The reactive rules
     set a load down as near as they get, and lose more than they gain by waiting
@@ -39,6 +49,7 @@ def spot_free(ctx: Context, job: Job) -> bool:
         return True
     fleet = ctx.fleet
     mine = job.reach()
+    planned = ctx.traffic is not None
     for t in fleet.tasks.values():
         team = t.team
         if team is None:
@@ -50,19 +61,97 @@ def spot_free(ctx: Context, job: Job) -> bool:
         room = mine + team.reach + ctx.maps.warehouse.inflation
         if np.hypot(where[0] - job.pickup[0], where[1] - job.pickup[1]) < room:
             return False
+        if not planned:
+            continue
         drop = t.job.dropoff
-        if (
-            ctx.traffic is not None
-            and np.hypot(drop[0] - job.dropoff[0], drop[1] - job.dropoff[1]) < room
-        ):
+        if np.hypot(drop[0] - job.dropoff[0], drop[1] - job.dropoff[1]) < room:
             return False
+        start = where if t.lifted else t.job.pickup
+        if _head_on(start, drop, job.pickup, job.dropoff, room):
+            return _hold_back(fleet, job)
+    return not planned or _first_of_its_way(ctx, job, mine)
+
+
+def _first_of_its_way(ctx: Context, job: Job, mine: float) -> bool:
+    """No team job held back longer would meet this one head on (those go first,
+    or a stream of teams one way would keep the other way waiting for good);
+    entries not asked about for a second are gone (started, or given up)."""
+    fleet = ctx.fleet
+    now = fleet.time
+    held = fleet.held_back
+    for tid in [k for k, v in held.items() if now - v[1] > 1.0]:
+        del held[tid]
+    mine_since = held[job.task][0] if job.task in held else math.inf
+    room = 2.0 * mine + ctx.maps.warehouse.inflation
+    for tid, (since, _, pickup, drop) in held.items():
+        if (since, tid) < (mine_since, job.task) and _head_on(
+            pickup, drop, job.pickup, job.dropoff, room
+        ):
+            return _hold_back(fleet, job)
+    held.pop(job.task, None)
     return True
+
+
+def _hold_back(fleet: Fleet, job: Job) -> bool:
+    """Note that ``job`` waits to keep out of a team's way; False."""
+    now = fleet.time
+    first = fleet.held_back.get(job.task, (now,))[0]
+    fleet.held_back[job.task] = (first, now, job.pickup, job.dropoff)
+    return False
+
+
+def _head_on(
+    a_from: Sequence[float],
+    a_to: Sequence[float],
+    b_from: Sequence[float],
+    b_to: Sequence[float],
+    room: float,
+) -> bool:
+    """Whether two carries go opposite ways (more than a right angle apart) along
+    straight ways that pass within ``room``: the teams would meet face to face.
+    On dense-80's dock band a team carrying west met three carrying east,
+    abreast in its way, and the four stood for 800 s."""
+    a0, a1 = np.asarray(a_from, dtype=float), np.asarray(a_to, dtype=float)
+    b0, b1 = np.asarray(b_from, dtype=float), np.asarray(b_to, dtype=float)
+    if float((a1 - a0) @ (b1 - b0)) >= 0.0:
+        return False
+    return _segments_gap(a0, a1, b0, b1) < room
+
+
+def _segments_gap(
+    a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray
+) -> float:
+    """The least distance between segments ``a0 a1`` and ``b0 b1`` (0 where they
+    cross)."""
+
+    def side(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> float:
+        return float((q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0]))
+
+    if (
+        side(a0, a1, b0) * side(a0, a1, b1) < 0.0
+        and side(b0, b1, a0) * side(b0, b1, a1) < 0.0
+    ):
+        return 0.0
+
+    def to_segment(p: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> float:
+        d = s1 - s0
+        n = float(d @ d)
+        u = 0.0 if n == 0.0 else min(1.0, max(0.0, float((p - s0) @ d) / n))
+        return float(np.hypot(*(s0 + u * d - p)))
+
+    return min(
+        to_segment(a0, b0, b1),
+        to_segment(a1, b0, b1),
+        to_segment(b0, a0, a1),
+        to_segment(b1, a0, a1),
+    )
 
 
 def start(ctx: Context, job: Job, members: list[int]) -> TaskRun:
     """A team task gathering: slots about the load, each member routed to its own."""
     fleet = ctx.fleet
     record = FormationRecord(job.task, len(members))
+    fleet.held_back.pop(job.task, None)
     t = TaskRun(job, members, Phase.GATHERING, fleet.time)
     t.team = TeamRun(job.formation(), record)
     fleet.tasks[job.task] = t

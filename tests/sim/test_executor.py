@@ -382,6 +382,33 @@ def test_teams_bound_for_one_drop_go_one_at_a_time_under_planned_traffic() -> No
     assert ex.spot_free(same)
 
 
+def test_teams_that_would_meet_head_on_wait_under_planned_traffic() -> None:
+    """Under planned traffic a team job whose way runs against a team at work,
+    within both shapes' room of its way, waits (on dense-80's dock band one team
+    carrying west met three carrying east abreast, and the four stood for 800 s);
+    one the same way, one far off and one across are free. A job held back goes
+    ahead of a later one that would meet it head on, so a stream one way cannot
+    keep the other waiting for good; once the first team has set down, it starts.
+    The reactive rules do not wait."""
+    first = Job("first", ("a", "b", "c"), (4.0, 9.5), (26.0, 10.0), 0.0)  # east
+    against = Job("second", ("d", "e", "f"), (22.0, 10.5), (12.0, 9.0))
+    reactive = Executor(_team_world())
+    reactive.assign(first)
+    assert reactive.spot_free(against)
+    ex = Executor(_team_world(), ExecutorParams(traffic="pibt"))
+    ex.assign(first)
+    assert ex.spot_free(replace(against, pickup=(12.0, 9.0), dropoff=(20.0, 10.5)))
+    assert ex.spot_free(replace(against, pickup=(22.0, 17.5), dropoff=(12.0, 17.5)))
+    assert ex.spot_free(replace(against, pickup=(14.0, 17.0), dropoff=(15.0, 2.0)))
+    assert not ex.spot_free(against)
+    behind = Job("third", ("g", "h", "i"), (10.0, 9.0), (20.0, 10.0))  # east too
+    assert not ex.spot_free(behind)  # the job held back goes first
+    _run(ex, 300, until="completed")
+    assert ex.spot_free(against)
+    ex.assign(replace(against, robots=("a", "b", "c")))
+    assert not ex.spot_free(behind)  # now it meets that one head on
+
+
 def test_the_tick_calls_each_compiled_part_as_it_was_compiled() -> None:
     """A team gathering, forming and carrying past a box it senses and a rack
     calls every compiled kernel with the types it was warmed with: none compiles

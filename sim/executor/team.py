@@ -40,7 +40,9 @@ def spot_free(ctx: Context, job: Job) -> bool:
     """Whether a team job may start: its pickup is clear of every other team's
     load (two loads cannot lie on one spot), and, under planned traffic, no other
     team is at work on a load for the same drop (gathering, forming or carrying),
-    nor would the two meet head on (:func:`_head_on`).
+    nor would it meet a carrying team head on (:func:`_head_on`; teams still
+    gathering stand, and counting them too held dense-80's chain of loads to one
+    drop back 130 s at a time).
     There teams that share a drop go one at a time: five carrying to one spot of
     dense-80 circled it, each in the others' way, for 1000 s. The reactive rules
     set a load down as near as they get, and lose more than they gain by waiting
@@ -66,8 +68,7 @@ def spot_free(ctx: Context, job: Job) -> bool:
         drop = t.job.dropoff
         if np.hypot(drop[0] - job.dropoff[0], drop[1] - job.dropoff[1]) < room:
             return False
-        start = where if t.lifted else t.job.pickup
-        if _head_on(start, drop, job.pickup, job.dropoff, room):
+        if t.lifted and _head_on(where, drop, job.pickup, job.dropoff, room):
             return _hold_back(fleet, job)
     return not planned or _first_of_its_way(ctx, job, mine)
 

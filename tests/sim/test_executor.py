@@ -383,20 +383,26 @@ def test_teams_bound_for_one_drop_go_one_at_a_time_under_planned_traffic() -> No
 
 
 def test_teams_that_would_meet_head_on_wait_under_planned_traffic() -> None:
-    """Under planned traffic a team job whose way runs against a team at work,
+    """Under planned traffic a team job whose way runs against a carrying team,
     within both shapes' room of its way, waits (on dense-80's dock band one team
     carrying west met three carrying east abreast, and the four stood for 800 s);
-    one the same way, one far off and one across are free. A job held back goes
-    ahead of a later one that would meet it head on, so a stream one way cannot
-    keep the other waiting for good; once the first team has set down, it starts.
-    The reactive rules do not wait."""
+    before that team lifts, and for one the same way, one far off and one across,
+    it is free. A job held back goes ahead of a later one that would meet it head
+    on, so a stream one way cannot keep the other waiting for good; once the first
+    team has set down, it starts. The reactive rules do not wait."""
     first = Job("first", ("a", "b", "c"), (4.0, 9.5), (26.0, 10.0), 0.0)  # east
     against = Job("second", ("d", "e", "f"), (22.0, 10.5), (12.0, 9.0))
     reactive = Executor(_team_world())
     reactive.assign(first)
+    while reactive.time < 120 and reactive.phase("first") is not Phase.CARRYING:
+        reactive.step()
     assert reactive.spot_free(against)
     ex = Executor(_team_world(), ExecutorParams(traffic="pibt"))
     ex.assign(first)
+    assert ex.spot_free(against)  # gathering: it stands where it is
+    while ex.time < 120 and ex.phase("first") is not Phase.CARRYING:
+        ex.step()
+    assert ex.phase("first") is Phase.CARRYING
     assert ex.spot_free(replace(against, pickup=(12.0, 9.0), dropoff=(20.0, 10.5)))
     assert ex.spot_free(replace(against, pickup=(22.0, 17.5), dropoff=(12.0, 17.5)))
     assert ex.spot_free(replace(against, pickup=(14.0, 17.0), dropoff=(15.0, 2.0)))
@@ -406,6 +412,9 @@ def test_teams_that_would_meet_head_on_wait_under_planned_traffic() -> None:
     _run(ex, 300, until="completed")
     assert ex.spot_free(against)
     ex.assign(replace(against, robots=("a", "b", "c")))
+    while ex.time < 600 and ex.phase("second") is not Phase.CARRYING:
+        ex.step()
+    assert ex.phase("second") is Phase.CARRYING
     assert not ex.spot_free(behind)  # now it meets that one head on
 
 

@@ -33,7 +33,7 @@ from sim.executor.state import (
 )
 from sim.executor.surroundings import Surroundings
 from sim.neighbours import RackIndex
-from sim.traffic import FloorGraph, guidance
+from sim.traffic import FloorGraph, guidance, pibt_kernel
 from sim.warehouse import Warehouse
 from sim.world import World
 
@@ -43,13 +43,14 @@ __all__ = ["Executor", "RobotStatus", "TeamStatus", "warm_kernels"]
 def warm_kernels() -> None:
     """Compile (or load from numba's cache) every compiled part of the tick: the
     fleet drive (with the lookahead point and the path length left), the team tick,
-    the obstacle geometry, the rack and robot lookups and PIBT's guidance search
-    (once per process)."""
+    the obstacle geometry, the rack and robot lookups, PIBT's guidance search and
+    its rollout (once per process)."""
     drive_kernel.warm()
     team_kernel.warm()
     geometry.warm()
     neighbours.warm()
     guidance.warm()
+    pibt_kernel.warm()
 
 
 class TeamStatus(NamedTuple):

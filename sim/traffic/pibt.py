@@ -30,6 +30,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 
+import numpy as np
+
+from sim.traffic import pibt_kernel
 from sim.traffic.graph import corner_cells
 
 __all__ = ["TURN_PENALTY", "PibtAgent", "pibt_step", "rollout"]
@@ -283,11 +286,20 @@ def rollout(
     closed_at: Callable[[int], frozenset[int] | set[int]] | None = None,
     turn_penalty: float = TURN_PENALTY,
     tie: int = 0,
+    reference: bool = False,
 ) -> list[list[int]]:
     """Each agent's cells over ``steps`` PIBT steps (``paths[i][k]`` at step ``k``,
     ``paths[i][0]`` its cell now). Priorities grow by one a step away from the goal
     and fall back to ``base`` on it; ``closed_at(k)`` is what is closed at step
-    ``k``. The agents are updated in place (cells, headings, priorities)."""
+    ``k``. The agents are updated in place (cells, headings, priorities).
+
+    Compiled where numba is (:mod:`sim.traffic.pibt_kernel`, the same paths);
+    ``reference``: the Python steps."""
+    run = None if reference or not agents else pibt_kernel.kernel()
+    if run is not None:
+        return _compiled_rollout(
+            run, adjacent, move_cost, nx, agents, steps, closed_at, turn_penalty, tie
+        )
     paths = [[a.cell] for a in agents]
     nobody: frozenset[int] = frozenset()
     for k in range(1, steps + 1):
@@ -308,3 +320,89 @@ def rollout(
                 a.priority += 1.0
             paths[i].append(v)
     return paths
+
+
+# per floor graph and its move costs: the flat arrays the compiled rollout reads
+_FLAT: dict[tuple[int, int, int], tuple[object, object, tuple[np.ndarray, ...]]] = {}
+
+
+def _flat(
+    adjacent: Sequence[Sequence[int]], move_cost: Sequence[Sequence[float]], nx: int
+) -> tuple[np.ndarray, ...]:
+    """The graph as rows of moves: ``indptr``, each move's cell, cost, direction
+    index (8: none) and the two corners a diagonal passes (-1: none)."""
+    key = (id(adjacent), id(move_cost), nx)
+    got = _FLAT.get(key)
+    if got is None or got[0] is not adjacent or got[1] is not move_cost:
+        if len(_FLAT) >= 8:
+            _FLAT.clear()
+        dirs, sides = _tables(adjacent, nx)
+        lengths = np.array([len(vs) for vs in adjacent], np.int64)
+        indptr = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        nbr = np.array([v for vs in adjacent for v in vs], np.int64)
+        cost = np.array([c for cs in move_cost for c in cs], float)
+        edir = np.array([d if d >= 0 else 8 for ds in dirs for d in ds], np.int64)
+        side = np.full((len(nbr), 2), -1, np.int64)
+        for e, corners in enumerate(c for cs in sides for c in cs):
+            if corners:
+                side[e] = corners
+        got = _FLAT[key] = (adjacent, move_cost, (indptr, nbr, cost, edir, side))
+    return got[2]
+
+
+def _compiled_rollout(
+    run: Callable[..., None],
+    adjacent: Sequence[Sequence[int]],
+    move_cost: Sequence[Sequence[float]],
+    nx: int,
+    agents: Sequence[PibtAgent],
+    steps: int,
+    closed_at: Callable[[int], frozenset[int] | set[int]] | None,
+    turn_penalty: float,
+    tie: int,
+) -> list[list[int]]:
+    """:func:`rollout` by the compiled kernel: the agents' tables and closed floor
+    gathered into matrices (each distinct one once), the kernel run, the agents
+    written back."""
+    graph = _flat(adjacent, move_cost, nx)
+    cells = len(adjacent)
+    dists = [a.dist for a in agents]
+    exits = [a.exit for a in agents]
+    shared = {id(t): t for t in (*dists, *exits) if t is not None}
+    row = {k: i for i, k in enumerate(shared)}  # None's id is in none of them
+    tables = [np.asarray(t, dtype=float) for t in shared.values()]
+    walls = [a.closed for a in agents]
+    kinds = {id(c): c for c in walls if c}
+    mask = {k: i for i, k in enumerate(kinds)}
+    closed = list(kinds.values())
+    here = np.array([a.cell for a in agents], np.int64)
+    heading = np.array([a.heading for a in agents], np.int64)
+    prio = np.array([a.priority for a in agents], float)
+    base = np.array([a.base for a in agents], float)
+    goal = np.array([a.goal for a in agents], np.int64)
+    dist_row = np.array([row.get(id(t), -1) for t in dists], np.int64)
+    exit_row = np.array([row.get(id(t), -1) for t in exits], np.int64)
+    closed_row = np.array([mask.get(id(c), -1) for c in walls], np.int64)
+    table_m = np.stack(tables) if tables else np.zeros((1, cells))
+    closed_m = np.zeros((max(1, len(closed)), cells), np.bool_)
+    for k, cs in enumerate(closed):
+        closed_m[k, np.fromiter(cs, np.int64, len(cs))] = True
+    shut = np.zeros((steps + 1, cells), np.bool_)
+    if closed_at is not None:
+        for k in range(1, steps + 1):
+            now = closed_at(k)
+            if now:
+                shut[k, np.fromiter(now, np.int64, len(now))] = True
+    turns = np.array(_turn_costs(turn_penalty))
+    out = np.empty((len(agents), steps + 1), np.int64)
+    run(
+        here, heading, prio, base, goal, dist_row, exit_row, closed_row, *graph,
+        turns, table_m, closed_m, shut, nx, tie, out,
+    )  # fmt: skip
+    for i, a in enumerate(agents):
+        a.cell = int(here[i])
+        a.heading = int(heading[i])
+        a.priority = float(prio[i])
+        if exit_row[i] < 0:
+            a.exit = None
+    return out.tolist()

@@ -114,6 +114,61 @@ def test_the_compiled_guidance_search_gives_scipys_tables() -> None:
     assert len(module._kernels()[0].signatures) == 1
 
 
+def test_the_compiled_rollout_gives_the_python_rollouts_paths() -> None:
+    """The compiled rollout (PIBT's recursion on a stack) moves every agent as the
+    Python one does, step by step, and leaves the agents as it does: crowded floors
+    with racks, lanes or none, agents with no goal, tied priorities, floor closed
+    to some agents (they leave it by their way out) and floor closed step by step;
+    and it is called with the argument types it was compiled with at warm-up."""
+    import copy
+    import random
+
+    from sim.traffic import pibt_kernel
+
+    if pibt_kernel.kernel() is None:
+        pytest.skip("numba is not installed here: only the Python rollout runs")
+    pushed = 0
+    for seed in range(300):
+        rnd = random.Random(seed)
+        nx, ny = rnd.randint(3, 12), rnd.randint(3, 10)
+        blocked = tuple(
+            (rnd.randrange(nx), rnd.randrange(ny)) for _ in range(nx * ny // 6)
+        )
+        g = _grid(nx, ny, blocked)
+        guide = Guidance.lanes(g, rnd.choice([1.0, 3.0]))
+        free = [c for c in range(nx * ny) if g.is_free(c)]
+        wall = frozenset(rnd.sample(free, min(3, len(free))))
+        agents = []
+        for start in rnd.sample(free, rnd.randint(1, max(1, len(free) * 2 // 3))):
+            goal = rnd.choice(free)
+            dist = None if rnd.random() < 0.15 else guide.table(goal)
+            prio = rnd.random() * 10 if seed % 3 else float(rnd.randint(0, 2))
+            closed = wall if rnd.random() < 0.3 else frozenset()
+            a = PibtAgent(
+                start, dist, prio, rnd.random(), rnd.randint(-1, 7),
+                goal if dist is not None else -1, closed,
+            )  # fmt: skip
+            if start in closed:
+                a.exit = guide.exit_table(closed)
+            agents.append(a)
+        shut = {k: frozenset(rnd.sample(free, rnd.randint(0, 3))) for k in range(13)}
+        steps, tie = rnd.randint(1, 12), rnd.randint(0, 5000)
+        closed_at = shut.__getitem__ if seed % 2 else None
+        ours, theirs = copy.deepcopy(agents), copy.deepcopy(agents)
+        got = rollout(g.adjacency, guide.costs, g.nx, ours, steps, closed_at, 0.25, tie)
+        want = rollout(
+            g.adjacency, guide.costs, g.nx, theirs, steps, closed_at, 0.25, tie,
+            reference=True,
+        )  # fmt: skip
+        assert got == want, f"seed {seed}"
+        assert [(a.cell, a.heading, a.priority, a.exit is None) for a in ours] == [
+            (a.cell, a.heading, a.priority, a.exit is None) for a in theirs
+        ], f"seed {seed}"
+        pushed += sum(p[-1] != p[0] for p in got)
+    assert pushed > 1000  # the agents moved: the floors were not all locked solid
+    assert len(pibt_kernel.kernel().signatures) == 1
+
+
 def test_the_higher_priority_agent_pushes_the_other_round_a_bypass() -> None:
     """Head-on in a corridor with a three-cell bypass beside it: the urgent agent
     pushes the other, which gives way into the bypass, and both get through

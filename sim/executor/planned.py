@@ -709,8 +709,9 @@ def _here(w: MoveWatch, pts: np.ndarray) -> np.ndarray:
     """Where each agent of the plan is ``(n, 2)``, in its order: its robot's control
     point, or its team's centre."""
     here = pts[w.rows]
-    for k, rows in w.teams:
-        here[k] = pts[rows].mean(axis=0)
+    if w.teams:
+        sums = np.add.reduceat(pts[w.members], w.starts, axis=0)
+        here[w.team_index] = sums / w.sizes[:, None]
     return here
 
 
@@ -736,7 +737,8 @@ def _watch(
         if len(plans[aid].rows) > 1:
             teams.append((k, plans[aid].rows))
     rows = np.array([plans[aid].rows[0] for aid in ids], dtype=np.int64)
-    return MoveWatch(adg, ids, rows, teams, dst)
+    last = [g.center(plans[aid].cells[-1]) for aid in ids]
+    return MoveWatch(adg, ids, rows, teams, dst, np.array(last).reshape(-1, 2))
 
 
 def _lookahead(
@@ -778,51 +780,52 @@ def _apply(ctx: Context, st: TrafficState, pts: np.ndarray) -> None:
         return
     g = st.graph
     touched = adg.take_touched()
-    listed = pts.tolist()
-    body = fleet.estimate[:, :2].tolist()
+    w = _watched(st, adg)
     # its body this far off its cell's centre: it drives on until this near
     stand, settle = p.arrive_m, 0.4 * p.arrive_m
-    here_of = _here(_watched(st, adg), pts)  # in the order of st.plans
+    here_of = _here(w, pts)  # in the order of st.plans
+    body = fleet.estimate[w.rows, :2]
+    off = np.hypot(body[:, 0] - w.last[:, 0], body[:, 1] - w.last[:, 1]).tolist()
     # the last guard, for every agent whose next move waits on nobody, at once
-    gated: list[str] = []
-    for aid, plan in st.plans.items():
+    gated: list[int] = []
+    for i, (aid, plan) in enumerate(st.plans.items()):
         if plan.ahead is None or aid in touched:
             plan.ahead = _lookahead(adg, aid, plan)
         if plan.ahead[2]:
-            gated.append(aid)
-    blocked = _gates_blocked(fleet, st, gated, pts, p.traffic_gate_m)
+            gated.append(i)
+    blocked = _gates_blocked(fleet, st, w, gated, here_of, pts, p.traffic_gate_m)
+    robots = fleet.robots
     for i, (aid, plan) in enumerate(st.plans.items()):
         assert plan.ahead is not None
         k0, n, ok, full = plan.ahead
-        moves = adg.moves[aid]
         single = len(plan.rows) == 1
-        r = fleet.robots[plan.rows[0]]
+        r = robots[plan.rows[0]]
         if single:
             if r.index in st.fallback:
                 continue
             if r.goal is None and not n:
                 # idle: stand on the centre of its cell, holding that one only
-                hx, hy = listed[r.index]
-                bx, by = body[r.index]
-                cx, cy = g.center(plan.cells[-1])
                 r.stand = True
                 driving = r.path is not None and r.path is plan.written_path
-                if math.hypot(bx - cx, by - cy) > (settle if driving else stand):
+                if off[i] > (settle if driving else stand):
                     if driving and r.path is not None:
-                        r.path[0] = (hx, hy)
+                        r.path[0] = pts[r.index]
                     else:
+                        cx, cy = w.last[i]
+                        hx, hy = pts[r.index]
                         r.path = plan.written_path = np.array([[hx, hy], [cx, cy]])
                     r.seg, r.plan_limit = 0, 1
                 else:
                     r.path, r.plan_limit = None, None
                 r.held = False
                 continue
-        allowed = 0 if aid in blocked else ok
+        allowed = 0 if i in blocked else ok
         if allowed == n and full:
             allowed += 1
         held = allowed == 0 and n > 0
         here = here_of[i]
         sig = (k0, n, allowed, full)
+        moves = adg.moves[aid]
         if single:
             if (
                 r.path is not None
@@ -883,45 +886,47 @@ def _drive_path(
 
 
 def _gates_blocked(
-    fleet: Fleet, st: TrafficState, agents: list[str], pts: np.ndarray, gate: float
-) -> set[str]:
-    """Which of ``agents`` have a robot outside their group where their next move
-    takes them: on the cell a robot enters, or where a team's members will stand
-    once its centre is on the cell it enters (the load's middle is empty floor). A
-    body the plan did not know of: the last guard against a stale plan. All tested
-    at once."""
-    if not agents or st.adg is None:
+    fleet: Fleet,
+    st: TrafficState,
+    w: MoveWatch,
+    agents: list[int],
+    here: np.ndarray,
+    pts: np.ndarray,
+    gate: float,
+) -> set[int]:
+    """Which of ``agents`` (indices into the plan's :class:`MoveWatch`; ``here``
+    where each is) have a robot outside their group where their next move takes
+    them: on the cell a robot enters, or where a team's members will stand once
+    its centre is on the cell it enters (the load's middle is empty floor). A body
+    the plan did not know of: the last guard against a stale plan. All tested at
+    once."""
+    if not agents:
         return set()
-    adg, g = st.adg, st.graph
-    owner: list[int] = []
-    targets: list[tuple[float, float]] = []
-    for k, a in enumerate(agents):
-        plan = st.plans[a]
-        assert plan.ahead is not None
-        cx, cy = g.center(adg.moves[a][plan.ahead[0]].dst)
-        if len(plan.rows) > 1:
-            members = pts[plan.rows]
-            mx, my = members.mean(axis=0).tolist()
-            targets.extend(
-                zip(
-                    (members[:, 0] + (cx - mx)).tolist(),
-                    (members[:, 1] + (cy - my)).tolist(),
-                    strict=True,
-                )
-            )
-            owner.extend([k] * len(plan.rows))
-        else:
-            targets.append((cx, cy))
-            owner.append(k)
-    ks, js = pairs_near(np.array(targets), pts, gate)
-    out = set()
-    robots = fleet.robots
-    for i, j in zip(ks.tolist(), js.tolist(), strict=True):
-        aid = agents[owner[i]]
-        plan = st.plans[aid]
-        if aid in out or j in plan.rows:
+    owner = np.asarray(agents, dtype=np.int64)
+    teams = w.is_team[owner]
+    singles = owner[~teams]
+    targets = w.dst[singles]
+    if teams.any():
+        team_rows = dict(w.teams)
+        parts, owners = [targets], [singles]
+        for i in owner[teams].tolist():
+            members = pts[team_rows[i]]
+            parts.append(members + (w.dst[i] - here[i]))
+            owners.append(np.full(len(members), i, dtype=np.int64))
+        targets, owner = np.vstack(parts), np.concatenate(owners)
+    own = np.full(len(owner), -1, dtype=np.int64)  # a robot's own body is no obstacle
+    own[: len(singles)] = w.rows[singles]
+    ks, js = pairs_near(targets, pts, gate)
+    keep = js != own[ks]
+    out: set[int] = set()
+    robots, plans, ids = fleet.robots, st.plans, w.ids
+    for i, j in zip(owner[ks[keep]].tolist(), js[keep].tolist(), strict=True):
+        if i in out:
+            continue
+        plan = plans[ids[i]]
+        if j in plan.rows:
             continue
         task = robots[j].task
         if task is None or task != plan.group:
-            out.add(aid)
+            out.add(i)
     return out

@@ -19,14 +19,34 @@ __all__ = ["AgentPlan", "MoveWatch", "TrafficState"]
 class MoveWatch:
     """The plan in force's agents as arrays, for the test every tick of who has
     reached the cell its next move goes to: ``ids[k]``'s robot row ``rows[k]`` (a
-    team's first member; ``teams`` lists each team's index and rows) and the centre
-    ``dst[k]`` of its next move's cell (NaN once its plan is done)."""
+    team's first member; ``teams`` lists each team's index and rows), the centre
+    ``dst[k]`` of its next move's cell (NaN once its plan is done) and ``last[k]``
+    the centre of its plan's last cell."""
 
     adg: DependencyGraph
     ids: list[str]
     rows: np.ndarray
     teams: list[tuple[int, list[int]]]
     dst: np.ndarray
+    last: np.ndarray
+    # per team (in ``teams`` order): its index, its size, where its rows start in
+    # ``members`` (every team's rows one after another); and which agents are teams
+    team_index: np.ndarray = field(init=False)
+    sizes: np.ndarray = field(init=False)
+    starts: np.ndarray = field(init=False)
+    members: np.ndarray = field(init=False)
+    is_team: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        sizes = [len(rows) for _, rows in self.teams]
+        self.team_index = np.array([k for k, _ in self.teams], dtype=np.int64)
+        self.sizes = np.array(sizes, dtype=float)
+        self.starts = np.cumsum([0, *sizes[:-1]]).astype(np.int64)[: len(sizes)]
+        self.members = np.array(
+            [r for _, rows in self.teams for r in rows], dtype=np.int64
+        )
+        self.is_team = np.zeros(len(self.ids), dtype=bool)
+        self.is_team[self.team_index] = True
 
 
 @dataclass(eq=False)

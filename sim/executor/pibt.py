@@ -270,6 +270,7 @@ def _agents(
     eighth = math.pi / 4
     holds = _goal_holds(ctx, st, guide, robots, shares)
     closed_of: dict[tuple[str | None, str | None], frozenset[int]] = {}
+    floors: dict[str | None, tuple[frozenset[int], frozenset[int]]] = {}
     out = []
     for i, (_, a, pl) in enumerate(robots):
         r = fleet.robots[pl.rows[0]]
@@ -279,7 +280,11 @@ def _agents(
         if since is None or since[0] != key:
             since = st.since[a.id] = (key, fleet.time)
         zid = shares.get(a.id)
-        zones = all_zones - zone_of.get(zid, frozenset()) if zid else all_zones
+        floor = floors.get(zid)
+        if floor is None:  # one set per team's floor: hashed once, not per robot
+            zones = all_zones - zone_of.get(zid, frozenset()) if zid else all_zones
+            floor = floors[zid] = (zones, zones | still)
+        zones, around = floor
         if a.anywhere or pl.goal_cell is None:
             base, dist, goal = 0.0, None, -1
         else:
@@ -291,7 +296,7 @@ def _agents(
             goal = a.goal
             # round the floor teams hold (it stays closed a while), unless the goal
             # lies on it: then up to its edge, to wait there
-            dist = guide.table(goal, zones | still)
+            dist = guide.table(goal, around)
             if math.isinf(dist[a.start]):
                 dist = guide.table(goal, zones)
             if math.isinf(dist[a.start]):

@@ -99,38 +99,27 @@ def _closes_ring(
 
 
 def _step(
-    n: int,
-    here: np.ndarray,
-    heading: np.ndarray,
-    prio: np.ndarray,
-    dist_row: np.ndarray,
-    exit_row: np.ndarray,
-    closed_row: np.ndarray,
-    indptr: np.ndarray,
-    nbr: np.ndarray,
-    cost: np.ndarray,
-    edir: np.ndarray,
-    side: np.ndarray,
-    turns: np.ndarray,
+    agents: tuple[np.ndarray, ...],
+    graph: tuple[np.ndarray, ...],
     tables: np.ndarray,
     closed: np.ndarray,
     shut_now: np.ndarray,
     salt_tie: int,
-    occupied: np.ndarray,
-    taken: np.ndarray,
-    brushed: np.ndarray,
-    out: np.ndarray,
-    stack: np.ndarray,
-    cand_v: np.ndarray,
-    cand_e: np.ndarray,
-    cand_c: np.ndarray,
+    scratch: tuple[np.ndarray, ...],
 ) -> None:
     """One PIBT step of the fleet into ``out`` (as the reference's
-    :func:`sim.traffic.pibt.pibt_step`); the scratch arrays come back cleared."""
+    :func:`sim.traffic.pibt.pibt_step`). ``agents``: each one's cell, heading,
+    priority and rows of ``tables`` (its goal's, its way out's) and ``closed``;
+    ``graph``: the moves (as :func:`sim.traffic.pibt._flat`) and turn costs;
+    ``scratch`` comes back cleared."""
+    here, heading, prio, dist_row, exit_row, closed_row = agents
+    indptr, nbr, cost, edir, side, turns = graph
+    occupied, taken, brushed, out, stack, cand_v, cand_e, cand_c = scratch
+    n = here.shape[0]
     for i in range(n):
         occupied[here[i]] = i
         out[i] = -1
-    order = np.argsort(-prio[:n], kind="mergesort")
+    order = np.argsort(-prio, kind="mergesort")
     for sweep in range(2):
         for oi in range(n):
             root = order[oi]
@@ -301,15 +290,14 @@ def _rollout(
     cand_v = np.empty((n + 1, _MOVES), np.int64)
     cand_e = np.empty((n + 1, _MOVES), np.int64)
     cand_c = np.empty((n + 1, _MOVES))
+    agents = (here, heading, prio, dist_row, exit_row, closed_row)
+    graph = (indptr, nbr, cost, edir, side, turns)
+    scratch = (occupied, taken, brushed, out, stack, cand_v, cand_e, cand_c)
     for i in range(n):
         paths[i, 0] = here[i]
     for k in range(1, paths.shape[1]):
         salt_tie = ((tie * 7919 + k) * 40503) & 0xFFFF
-        _step(
-            n, here, heading, prio, dist_row, exit_row, closed_row, indptr, nbr,
-            cost, edir, side, turns, tables, closed, shut[k], salt_tie, occupied,
-            taken, brushed, out, stack, cand_v, cand_e, cand_c,
-        )  # fmt: skip
+        _step(agents, graph, tables, closed, shut[k], salt_tie, scratch)
         for i in range(n):
             v = out[i]
             u = here[i]

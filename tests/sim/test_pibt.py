@@ -3,6 +3,10 @@ driving with it (``ExecutorParams(traffic="pibt")``)."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -270,6 +274,32 @@ def test_pibt_runs_a_generated_warehouse_to_the_end() -> None:
     assert lost["team_members_waiting"] == 0  # single-robot work only
     assert 0 <= lost["idle_while_work_waits"] <= 10 * m["sim_time_s"]
     assert lost["waiting_in_traffic"] == traffic["waiting_s"]
+
+
+def test_a_pibt_run_calls_its_compiled_parts_as_they_were_compiled() -> None:
+    """A generated warehouse with team tasks under PIBT calls the compiled rollout
+    and guidance search with the types they were warmed with: neither compiles
+    again inside a plan. In a fresh process, so other tests' calls do not count."""
+    code = """
+from app.simulation import Simulation
+from sim import generate_scenario
+from sim.executor import ExecutorParams
+from sim.traffic import guidance, pibt_kernel
+sc = generate_scenario(10, 20, 0.2, seed=1, rows=3, blocks=2, cross_aisle_m=3.5)
+sim = Simulation(sc, seed=0, executor=ExecutorParams(traffic="pibt"))
+m = sim.run(60.0).metrics
+assert m["traffic"]["pibt_step_ms"] > 0
+kernels = [pibt_kernel.kernel(), guidance._kernels()[0]]
+print(*[len(k.signatures) if k is not None else "none" for k in kernels])
+"""
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=root, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    if "none" in out.stdout.split():
+        pytest.skip("numba is not installed here: the Python passes run")
+    assert out.stdout.split() == ["1", "1"]
 
 
 def test_pibt_is_a_traffic_mode_and_others_are_refused() -> None:

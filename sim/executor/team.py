@@ -39,14 +39,17 @@ __all__ = [
 def spot_free(ctx: Context, job: Job) -> bool:
     """Whether a team job may start: its pickup is clear of every other team's
     load (two loads cannot lie on one spot), and, under planned traffic, no other
-    team is at work on a load for the same drop (gathering, forming or carrying),
-    nor would it meet a carrying team head on (:func:`_head_on`; teams still
-    gathering stand, and counting them too held dense-80's chain of loads to one
-    drop back 130 s at a time).
-    There teams that share a drop go one at a time: five carrying to one spot of
-    dense-80 circled it, each in the others' way, for 1000 s. The reactive rules
-    set a load down as near as they get, and lose more than they gain by waiting
-    (dense-80: 1117 s became 1310 s and one task failed)."""
+    team is gathering or forming for a load to the same drop, nor would it meet a
+    carrying team head on (:func:`_head_on`; teams still gathering stand, and
+    counting them too held dense-80's chain of loads to one drop back 130 s at a
+    time).
+    There teams that share a drop start one at a time: five started together for
+    one spot of dense-80 circled it, each in the others' way, for 1000 s. Once the
+    one before carries, the next may start and follow it: waiting for its set-down
+    too made each drop's chain of loads serial (dense-80 seeds 0-2 1228, 1080,
+    1064 s, against 1096, 1009, 1080 s following). The reactive rules set a load
+    down as near as they get, and lose more than they gain by waiting (dense-80:
+    1117 s became 1310 s and one task failed)."""
     if len(job.robots) < 2:
         return True
     fleet = ctx.fleet
@@ -66,7 +69,8 @@ def spot_free(ctx: Context, job: Job) -> bool:
         if not planned:
             continue
         drop = t.job.dropoff
-        if np.hypot(drop[0] - job.dropoff[0], drop[1] - job.dropoff[1]) < room:
+        same = np.hypot(drop[0] - job.dropoff[0], drop[1] - job.dropoff[1]) < room
+        if same and not t.lifted:
             return False
         if t.lifted and _head_on(where, drop, job.pickup, job.dropoff, room):
             return _hold_back(fleet, job)

@@ -362,24 +362,47 @@ def test_a_second_team_load_waits_for_the_first_to_leave_its_spot() -> None:
     assert ex.spot_free(again)
 
 
-def test_teams_bound_for_one_drop_go_one_at_a_time_under_planned_traffic() -> None:
+def test_teams_bound_for_one_drop_start_one_at_a_time_under_planned_traffic() -> None:
     """Under planned traffic a team job whose drop lies within both shapes' reach
-    of the drop another team is carrying (or gathering) to waits until that team
-    has set down, one to a drop elsewhere does not: on dense-80 five teams bound
-    for one spot circled it in each other's way for 1000 s. The reactive rules
-    do not wait."""
+    of the drop another team is gathering or forming for waits, one to a drop
+    elsewhere does not: on dense-80 five teams started for one spot circled it in
+    each other's way for 1000 s. Once that team carries, the next may start and
+    follow it (dense-80 seeds 0-2: 1096, 1009, 1080 s against 1228, 1080, 1064 s
+    waiting for its set-down), and a third only once the second carries too. The
+    reactive rules do not wait."""
     first = Job("first", ("a", "b", "c"), (4.0, 9.5), (26.0, 10.0), 0.0)
     same = Job("second", ("d", "e", "f"), (15.0, 9.5), (26.5, 10.0))
+    third = Job("third", ("g", "h", "i"), (22.0, 17.5), (26.5, 10.5))
     reactive = Executor(_team_world())
     reactive.assign(first)
     assert reactive.spot_free(same)
-    ex = Executor(_team_world(), ExecutorParams(traffic="pibt"))
+    robots = [
+        ("a", [3.0, 8.0, 0.0]),
+        ("b", [3.0, 11.0, 0.5]),
+        ("c", [5.5, 9.5, -0.5]),
+        ("d", [12.0, 15.0, 0.0]),
+        ("e", [14.0, 15.0, 0.0]),
+        ("f", [16.0, 15.0, 0.0]),
+    ]
+    world = World(_scenario(robots))
+    ex = Executor(world, ExecutorParams(traffic="pibt"))
     ex.assign(first)
-    assert not ex.spot_free(same)
+    assert not ex.spot_free(same)  # it gathers
     assert ex.spot_free(replace(same, dropoff=(26.0, 3.0)))
     assert ex.spot_free(replace(same, robots=("d",)))  # one robot carries no shape
-    _run(ex, 300, until="completed")
-    assert ex.spot_free(same)
+    while ex.time < 120 and ex.phase("first") is not Phase.CARRYING:
+        ex.step()
+    assert ex.phase("first") is Phase.CARRYING
+    assert ex.spot_free(same)  # it carries: the next one follows
+    ex.assign(same)
+    assert not ex.spot_free(third)  # the follower gathers
+    while ex.time < 600 and ex.phase("second") is not Phase.CARRYING:
+        ex.step()
+    assert ex.phase("second") is Phase.CARRYING
+    assert ex.spot_free(third)
+    done = [e.task for e in _run(ex, 900) if e.kind == "completed"]
+    assert sorted(done) == ["first", "second"]  # one set down, then the other
+    assert sum(world.collisions.as_dict().values()) == 0
 
 
 def test_teams_that_would_meet_head_on_wait_under_planned_traffic() -> None:

@@ -1,10 +1,11 @@
 """PIBT's rollout (:func:`sim.traffic.pibt.rollout`) compiled with numba: every step
 of the whole fleet in one call, on flat arrays (the floor graph as rows of moves,
-goal tables and closed floor as rows of a matrix each agent points into). The
-Python rollout took 2.3 ms a step at 200 robots; this one takes a few hundredths of
-that. The recursion of PIBT's ``choose`` runs on an explicit stack, and every choice,
-tie-break and ring rule is the reference's, so the two give the same paths (tests
-hold them to it). Without numba, :func:`kernel` is None and the reference runs."""
+goal tables and closed floor as rows of a matrix each agent points into). At 200
+robots on the generated flow site the Python rollout took 1.84 ms a step, this one
+0.34 ms with its set-up (the kernel alone about 0.09 ms). The recursion of PIBT's
+``choose`` runs on an explicit stack, and every choice, tie-break and ring rule is
+the reference's, so the two give the same paths (tests hold them to it). Without
+numba, :func:`kernel` is None and the reference runs."""
 
 from __future__ import annotations
 

@@ -41,7 +41,7 @@ class MoveWatch:
         sizes = [len(rows) for _, rows in self.teams]
         self.team_index = np.array([k for k, _ in self.teams], dtype=np.int64)
         self.sizes = np.array(sizes, dtype=float)
-        self.starts = np.cumsum([0, *sizes[:-1]]).astype(np.int64)[: len(sizes)]
+        self.starts = np.cumsum([0, *sizes], dtype=np.int64)[:-1]
         self.members = np.array(
             [r for _, rows in self.teams for r in rows], dtype=np.int64
         )
